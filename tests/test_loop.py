@@ -1,0 +1,123 @@
+"""train.loop: exact resume, the non-finite guard, and sharded == single-device steps."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fpjax import checkpoint, optim
+from train import loop
+
+OPT = optim.OptimConfig(lr=1e-2, warmup_steps=2, total_steps=10, ema_decay=0.9)
+
+
+def _init():
+    k1, k2 = jax.random.split(jax.random.key(1))
+    return {"w": jax.random.normal(k1, (3, 4)), "b": jax.random.normal(k2, (3,))}
+
+
+def _loss(params, batch, key):
+    noise = 0.01 * jax.random.normal(key, batch["y"].shape)
+    pred = batch["x"] @ params["w"].T + params["b"]
+    return jnp.mean((pred - batch["y"] - noise) ** 2), {"pred_mean": jnp.mean(pred)}
+
+
+def _batch_at(step):
+    rng = np.random.default_rng(step)
+    x = rng.normal(size=(8, 4)).astype(np.float32)
+    return {"x": x, "y": (x @ np.arange(12.0).reshape(3, 4).T).astype(np.float32)}
+
+
+def _run(run_dir, steps, resume=False, batch_at=_batch_at, max_nonfinite=10):
+    cfg = loop.LoopConfig(
+        steps=steps, batch_size=8, log_every=1, ckpt_every=2, resume=resume, max_nonfinite=max_nonfinite
+    )
+    return loop.run(str(run_dir), cfg, OPT, _loss, _init, batch_at, {"test": True})
+
+
+def test_two_plus_two_steps_equal_four(tmp_path):
+    full = _run(tmp_path / "a", 4)
+    _run(tmp_path / "b", 2)
+    resumed = _run(tmp_path / "b", 4, resume=True)
+    assert int(resumed.step) == 4
+    for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(jax.tree.leaves(full.opt), jax.tree.leaves(resumed.opt), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    lines = [json.loads(x) for x in open(tmp_path / "b" / "metrics.jsonl")]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4]
+    # The loss actually goes down on this convex problem.
+    first = [json.loads(x) for x in open(tmp_path / "a" / "metrics.jsonl")]
+    assert first[-1]["loss"] < first[0]["loss"]
+
+
+def test_existing_run_dir_is_refused_without_resume(tmp_path):
+    _run(tmp_path / "a", 2)
+    with pytest.raises(FileExistsError, match="resume"):
+        _run(tmp_path / "a", 4)
+
+
+def test_nonfinite_step_is_skipped_then_stops(tmp_path):
+    def bad_at(step):
+        b = _batch_at(step)
+        if step == 1:
+            b["y"] = b["y"] * np.nan
+        return b
+
+    state = _run(tmp_path / "a", 3, batch_at=bad_at)
+    ref = _run(tmp_path / "r", 1)
+    assert int(state.skipped) == 1
+    logs = [json.loads(x) for x in open(tmp_path / "a" / "metrics.jsonl")]
+    assert logs[1]["finite"] is False and logs[2]["finite"] is True
+    # The skipped step changed nothing: state after step 2 (skip) equals the state after step 1.
+    template = loop.init_state(_init(), OPT, 0)
+    ckpt_step2 = jax.tree.leaves(checkpoint.load(checkpoint.step_dir(tmp_path / "a", 2), template).params)
+    for a, b in zip(ckpt_step2, jax.tree.leaves(ref.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    def always_bad(step):
+        b = _batch_at(step)
+        b["y"] = b["y"] * np.inf
+        return b
+
+    with pytest.raises(FloatingPointError, match="non-finite steps in a row"):
+        _run(tmp_path / "c", 10, batch_at=always_bad, max_nonfinite=3)
+
+
+SHARDED_SCRIPT = textwrap.dedent(
+    """
+    import jax, numpy as np
+    import tests.test_loop as t
+    from train import loop
+    assert jax.device_count() == 8, jax.devices()
+    out = {}
+    for n in (1, 8):
+        mesh = jax.make_mesh((n,), (loop.DATA_AXIS,), devices=jax.devices()[:n])
+        step = loop.make_train_step(t._loss, t.OPT, mesh=mesh)
+        state = loop.replicate(loop.init_state(t._init(), t.OPT, 0), mesh)
+        losses = []
+        for i in range(3):
+            state, m = step(state, loop.shard_batch(t._batch_at(i), mesh))
+            losses.append(float(m["loss"]))
+        out[n] = (losses, [np.asarray(x) for x in jax.tree.leaves(state.params)])
+    np.testing.assert_allclose(out[1][0], out[8][0], rtol=1e-6, atol=1e-6)
+    for a, b in zip(out[1][1], out[8][1]):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    print("SHARDED_OK")
+    """
+)
+
+
+def test_sharded_step_equals_single_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    res = subprocess.run(
+        [sys.executable, "-c", SHARDED_SCRIPT], env=env, cwd=root, capture_output=True, text=True, timeout=300
+    )
+    assert "SHARDED_OK" in res.stdout, res.stderr[-3000:]

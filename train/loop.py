@@ -1,0 +1,229 @@
+"""One data-parallel training loop shared by every entry point.
+
+`make_train_step(loss_fn, optim_cfg, ...)` builds `train_step(state, batch) -> (state, metrics)`: one
+`jax.jit` over a 1-D `jax.make_mesh` of every device, the batch sharded on its leading axis, the
+parameters and optimizer state replicated. It also runs on a single CPU device.
+
+Determinism: the step's randomness is `fold_in(state.key, state.step)`, and batches come from a
+sampler indexed by the step, so a run resumed from a checkpoint continues exactly (2 + 2 steps = 4).
+
+Non-finite guard: a step whose loss or gradient norm is not finite leaves parameters and optimizer
+state untouched, increments `skipped`, and `run` stops with a clear error after `max_nonfinite` in a row.
+
+`loss_fn(params, batch, key) -> (loss, aux_metrics)` is pure; params arrive in the compute dtype.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from fpjax import checkpoint, optim
+
+DATA_AXIS = "data"
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    steps: int = 1000
+    batch_size: int = 32  # global batch over all devices and processes
+    seed: int = 0
+    compute_dtype: str = "float32"  # or "bfloat16": master weights stay float32
+    log_every: int = 10
+    ckpt_every: int = 500
+    keep_ckpts: int = 3
+    max_nonfinite: int = 10
+    resume: bool = False  # an existing run directory is refused unless resume or overwrite
+    overwrite: bool = False
+
+
+class TrainState(NamedTuple):
+    step: jax.Array
+    params: Any
+    opt: optim.OptState
+    key: jax.Array
+    nonfinite_streak: jax.Array
+    skipped: jax.Array
+
+
+def maybe_initialize_distributed() -> None:
+    """Multi-host: call jax.distributed.initialize when the launcher set the settings.
+
+    Reads FLOWPILOT_COORDINATOR (host:port), FLOWPILOT_NUM_PROCESSES and FLOWPILOT_PROCESS_ID.
+    """
+    addr = os.environ.get("FLOWPILOT_COORDINATOR")
+    if not addr:
+        return
+    try:
+        nproc = int(os.environ["FLOWPILOT_NUM_PROCESSES"])
+        pid = int(os.environ["FLOWPILOT_PROCESS_ID"])
+    except (KeyError, ValueError) as err:
+        raise ValueError(
+            "FLOWPILOT_COORDINATOR is set, so FLOWPILOT_NUM_PROCESSES and FLOWPILOT_PROCESS_ID must be "
+            f"integers too ({err})"
+        ) from None
+    jax.distributed.initialize(coordinator_address=addr, num_processes=nproc, process_id=pid)
+
+
+def data_mesh():
+    return jax.make_mesh((jax.device_count(),), (DATA_AXIS,))
+
+
+def init_state(params, optim_cfg: optim.OptimConfig, seed: int) -> TrainState:
+    zero = jnp.zeros((), jnp.int32)
+    return TrainState(
+        zero, params, optim.init(params, optim_cfg), jax.random.key_data(jax.random.key(seed)), zero, zero
+    )
+
+
+def _cast(tree, dtype):
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+def make_train_step(
+    loss_fn: Callable, optim_cfg: optim.OptimConfig, compute_dtype: str = "float32", mesh=None
+):
+    """-> jitted `train_step(state, batch) -> (state, metrics)` sharded over `mesh` (default: all devices)."""
+    mesh = mesh or data_mesh()
+    dtype = jnp.dtype(compute_dtype)
+    replicated = NamedSharding(mesh, P())
+
+    def step_fn(state: TrainState, batch):
+        key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
+
+        def objective(params):
+            loss, aux = loss_fn(_cast(params, dtype), batch, key)
+            return loss.astype(jnp.float32), aux
+
+        (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+        grads = _cast(grads, jnp.float32)
+        new_params, new_opt, opt_metrics = optim.update(grads, state.opt, state.params, optim_cfg)
+        finite = jnp.isfinite(loss) & jnp.isfinite(opt_metrics["grad_norm"])
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
+        state = TrainState(
+            step=state.step + 1,
+            params=keep(new_params, state.params),
+            opt=keep(new_opt, state.opt),
+            key=state.key,
+            nonfinite_streak=jnp.where(finite, 0, state.nonfinite_streak + 1),
+            skipped=state.skipped + (~finite).astype(jnp.int32),
+        )
+        metrics = {"loss": loss, **aux, **opt_metrics, "finite": finite}
+        return state, metrics
+
+    return jax.jit(step_fn, out_shardings=(replicated, replicated), donate_argnums=(0,))
+
+
+def shard_batch(batch, mesh=None):
+    """Host batch (this process's rows) -> global arrays sharded on the leading axis."""
+    mesh = mesh or data_mesh()
+    sharding = NamedSharding(mesh, P(DATA_AXIS))
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batch)
+
+
+def replicate(tree, mesh=None):
+    mesh = mesh or data_mesh()
+    # Copy each leaf: the train step donates its state, and aliased leaves (the EMA starts as the
+    # parameters) would be donated twice.
+    tree = jax.tree.map(lambda x: np.array(x, copy=True), tree)
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+class _Progress:
+    def __init__(self, total: int, start: int, desc: str):
+        self.total, self.start, self.desc = total, start, desc
+        self.t0 = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def update(self, step: int, metrics: dict, samples_per_step: int) -> None:
+        done = step - self.start
+        rate = done / max(time.perf_counter() - self.t0, 1e-9)
+        frac = step / max(self.total, 1)
+        bar = "#" * int(24 * frac) + "." * (24 - int(24 * frac))
+        shown = " ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, float))
+        speed = f"{rate:.2f} it/s {rate * samples_per_step:.1f} samples/s"
+        line = f"{self.desc} [{bar}] {step}/{self.total} {speed} {shown}"
+        print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
+
+    def close(self):
+        if self.tty:
+            print(file=sys.stderr)
+
+
+def _to_host(metrics: dict) -> dict:
+    out = {}
+    for k, v in jax.device_get(metrics).items():
+        v = np.asarray(v)
+        out[k] = bool(v) if v.dtype == bool else float(v)
+    return out
+
+
+def run(
+    run_dir: str,
+    loop_cfg: LoopConfig,
+    optim_cfg: optim.OptimConfig,
+    loss_fn: Callable,
+    init_params: Callable[[], Any],
+    batch_at: Callable[[int], dict],
+    config_json: dict,
+    desc: str = "train",
+) -> TrainState:
+    """Train to `loop_cfg.steps`, resuming from the latest checkpoint in `run_dir` when asked.
+
+    `batch_at(step)` returns this process's rows of the batch for that step (deterministic in step).
+    Metrics go to `run_dir/metrics.jsonl` (appended across resumes) and the console.
+    """
+    if loop_cfg.steps < 0 or loop_cfg.batch_size <= 0:
+        raise ValueError(
+            f"steps and batch_size must be positive, got {loop_cfg.steps}, {loop_cfg.batch_size}"
+        )
+    ndev = jax.device_count()
+    if loop_cfg.batch_size % ndev:
+        raise ValueError(f"batch_size={loop_cfg.batch_size} is not divisible by the {ndev} devices")
+    checkpoint.prepare_run_dir(run_dir, resume=loop_cfg.resume, overwrite=loop_cfg.overwrite)
+    mesh = data_mesh()
+    state = init_state(init_params(), optim_cfg, loop_cfg.seed)
+    restored = checkpoint.restore_latest(run_dir, state)
+    if restored is not None:
+        state, meta = restored
+        print(f"{desc}: resumed from step {meta.step} in {run_dir}", file=sys.stderr)
+    state = replicate(state, mesh)
+    step_fn = make_train_step(loss_fn, optim_cfg, loop_cfg.compute_dtype, mesh)
+    start = int(state.step)
+    progress = _Progress(loop_cfg.steps, start, desc)
+    log_path = os.path.join(run_dir, "metrics.jsonl")
+    with open(log_path, "a") as log:
+        for step in range(start, loop_cfg.steps):
+            state, metrics = step_fn(state, shard_batch(batch_at(step), mesh))
+            done = step + 1
+            if done % loop_cfg.log_every == 0 or done == loop_cfg.steps:
+                host = _to_host(metrics)
+                host["step"] = done
+                host["skipped_total"] = int(state.skipped)
+                log.write(json.dumps(host) + "\n")
+                log.flush()
+                progress.update(done, host, loop_cfg.batch_size)
+            if int(state.nonfinite_streak) >= loop_cfg.max_nonfinite:
+                progress.close()
+                raise FloatingPointError(
+                    f"{desc}: {int(state.nonfinite_streak)} non-finite steps in a row at step {done} "
+                    f"(loss or gradient NaN/inf); lower the learning rate or check the data. "
+                    f"The last good checkpoint is in {run_dir}."
+                )
+            if (done % loop_cfg.ckpt_every == 0 or done == loop_cfg.steps) and jax.process_index() == 0:
+                checkpoint.save(
+                    run_dir, done, jax.device_get(state), config=config_json, keep=loop_cfg.keep_ckpts
+                )
+    progress.close()
+    return state
