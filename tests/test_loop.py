@@ -98,7 +98,7 @@ SHARDED_SCRIPT = textwrap.dedent(
     assert jax.device_count() == 8, jax.devices()
     out = {}
     for n in (1, 8):
-        mesh = jax.make_mesh((n,), (loop.DATA_AXIS,), devices=jax.devices()[:n])
+        mesh = loop.data_mesh(jax.devices()[:n])
         step = loop.make_train_step(t._loss, t.OPT, mesh=mesh)
         state = loop.replicate(loop.init_state(t._init(), t.OPT, 0), mesh)
         losses = []

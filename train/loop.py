@@ -26,7 +26,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding
+from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from fpjax import checkpoint, optim
@@ -76,8 +76,11 @@ def maybe_initialize_distributed() -> None:
     jax.distributed.initialize(coordinator_address=addr, num_processes=nproc, process_id=pid)
 
 
-def data_mesh():
-    return jax.make_mesh((jax.device_count(),), (DATA_AXIS,))
+def data_mesh(devices=None):
+    """1-D mesh over all devices (or `devices`). Auto axis types: XLA propagates the batch sharding
+    through vmapped env and model code without sharding annotations inside."""
+    devices = jax.devices() if devices is None else list(devices)
+    return jax.make_mesh((len(devices),), (DATA_AXIS,), (AxisType.Auto,), devices=devices)
 
 
 def init_state(params, optim_cfg: optim.OptimConfig, seed: int) -> TrainState:

@@ -1,0 +1,270 @@
+"""`python -m envs.generate`: roll the privileged expert out in many worlds and write MCAP shards.
+
+Work is cut into segments: segment j resets every world slot from key fold_in(seed, process, j),
+flies `segment_steps` replans with auto-reset, and becomes exactly one shard (envs.mcap_shards,
+written atomically). A rerun counts this process's complete shards and resumes at the next segment,
+so nothing written is redone or lost, and the data are identical to an uninterrupted run.
+
+A sample at replan step i (DESIGN.md table) is the observation at i, the expert's plan at i (its
+free points b3..b7 in the ego frame are the label), and the depth frames at i + 2k, k = 1..8 (0.2 s
+apart over the 1.6 s horizon). It is kept only when those steps belong to the same episode; one in
+every `sample_every` steps is kept.
+
+Worlds are sharded over all local devices with the training mesh (train.loop.data_mesh); across hosts
+each process writes its own shards (process index in the seed and the file names).
+
+Shapes: B worlds, S steps in a chunk, H x W depth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from envs import env as envlib
+from envs import expert as expertlib
+from envs import mcap_shards, quadrotor
+from fpjax import bernstein as bz
+from fpjax import statevec as sv
+
+FUTURE = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+    out_dir: str = "data/sim"
+    worlds: int = 8  # parallel world slots (over all local devices)
+    segments: int = 1  # shards per process
+    segment_steps: int = 150  # replans per world per segment (0.1 s each)
+    chunk_steps: int = 50  # replans per jitted scan
+    sample_every: int = 1
+    seed: int = 0
+    level: int = 0  # pyramid level of the output: 0 sim
+    write: bool = True  # False: roll out and count only (benchmark)
+    env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
+    expert: expertlib.ExpertConfig = expertlib.ExpertConfig()
+
+    def __post_init__(self):
+        for name in ("worlds", "segments", "segment_steps", "chunk_steps", "sample_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"GenerateConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if not self.env.auto_reset:
+            raise ValueError("GenerateConfig.env.auto_reset must be True for data generation")
+        if self.level not in (0, 1, 2):
+            raise ValueError(f"GenerateConfig.level={self.level!r} must be 0, 1 or 2")
+
+    @property
+    def frame_stride(self) -> int:
+        return round(mcap_shards.FRAME_DT_S / self.env.replan_dt)
+
+    @property
+    def window(self) -> int:
+        return FUTURE * self.frame_stride
+
+
+PRESETS = {
+    "quick": GenerateConfig(),
+    "small": GenerateConfig(worlds=64, segments=4, segment_steps=300, chunk_steps=100, sample_every=2),
+    "base": GenerateConfig(worlds=4096, segments=8, segment_steps=300, chunk_steps=100, sample_every=4),
+}
+
+
+def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig):
+    """Plan with the expert for every world and advance; -> (new_state, record of the pre-step obs)."""
+    cfg = state.cfg
+    qs = jax.vmap(quadrotor.read_state)(state.data)
+    a0 = jnp.where(
+        state.plan_valid[:, None], bz.acceleration(state.plan_8x3, cfg.replan_dt, cfg.horizon_s), 0.0
+    )
+    keys = jax.random.split(key, qs.pos_x3.shape[0])
+    plan = jax.vmap(expertlib.plan, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
+    ctrl_w, info = plan(
+        state.world, qs.pos_x3, qs.vel_x3, a0, state.world.goal_x3, state.speed_cmd,
+        state.plan_8x3, state.plan_valid, keys, ecfg,
+    )  # fmt: skip
+    yaw = sv.yaw_of_quat(qs.quat_x4)
+    ctrl_ego = jax.vmap(sv.world_to_ego_points)(ctrl_w, qs.pos_x3, yaw)
+    obs = state.obs
+    rec = {
+        "depth": obs.depth_HxW,
+        "state_goal": obs.state_goal_25,
+        "speed_cmd": obs.speed_cmd,
+        "prev_ctrl": obs.prev_ctrl_8x3,
+        "prev_valid": obs.prev_valid,
+        "label_free": ctrl_ego[:, bz.NUM_FIXED :],
+        "episode": state.episode,
+        "expert_feasible": info["feasible"],
+    }
+    new = jax.vmap(envlib.step)(state, ctrl_ego)
+    rec.update(done=new.status.done, success=new.status.success, collision=new.status.collision)
+    return new, rec
+
+
+def make_chunk_fn(ecfg: expertlib.ExpertConfig, n_steps: int):
+    def chunk(state, key):
+        return jax.lax.scan(lambda s, k: expert_step(s, k, ecfg), state, jax.random.split(key, n_steps))
+
+    return jax.jit(chunk)
+
+
+def select_samples(episode_SxB: np.ndarray, first_step: int, cfg: GenerateConfig) -> np.ndarray:
+    """(row, world) pairs whose 8 future frames lie in the same episode; row r is step first_step + r."""
+    n = episode_SxB.shape[0] - cfg.window
+    if n <= 0:
+        return np.zeros((0, 2), np.int64)
+    rows = np.arange(n)
+    rows = rows[(first_step + rows) % cfg.sample_every == 0]
+    same_RxB = episode_SxB[rows + cfg.window] == episode_SxB[rows]
+    r, b = np.nonzero(same_RxB)
+    return np.stack([rows[r], b], -1).astype(np.int64)
+
+
+def assemble(recs: dict, pairs_Nx2: np.ndarray, cfg: GenerateConfig, id_base: int, n_worlds: int) -> dict:
+    """DESIGN.md sample rows from buffered step records (numpy fancy indexing, no per-sample loop)."""
+    i, b = pairs_Nx2[:, 0], pairs_Nx2[:, 1]
+    frames = i[:, None] + cfg.frame_stride * np.arange(FUTURE + 1)
+    episode = recs["episode"][i, b].astype(np.int64)
+    ids = id_base + episode * n_worlds + b
+    return {
+        "depth": recs["depth"][frames, b[:, None]].astype(np.float32),
+        "state_goal": recs["state_goal"][i, b].astype(np.float32),
+        "speed_cmd": recs["speed_cmd"][i, b].astype(np.float32),
+        "prev_ctrl": recs["prev_ctrl"][i, b].astype(np.float32),
+        "prev_valid": recs["prev_valid"][i, b].astype(bool),
+        "label_free": recs["label_free"][i, b].astype(np.float32),
+        "episode_id": ids,
+        "world_id": ids,  # every episode flies a freshly generated world
+        "level": np.full(len(i), cfg.level, np.int8),
+    }
+
+
+def _shard_worlds(tree, mesh):
+    sharding = NamedSharding(mesh, P("data"))
+    return jax.device_put(tree, sharding)
+
+
+def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress):
+    """Fly one segment; `on_samples(rows)` receives sample batches. Returns episode counts."""
+    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), jax.process_index()), segment)
+    k_reset, k_run = jax.random.split(key)
+    state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
+    state = _shard_worlds(state, mesh)
+    buf, buf_start = None, 0  # buffered step records; row 0 is step buf_start of the segment
+    counts = {"episodes": 0, "success": 0, "collision": 0, "steps": 0, "samples": 0}
+    id_base = ((jax.process_index() << 20) + segment) << 32
+    done_steps = 0
+    while done_steps < cfg.segment_steps:
+        n = min(cfg.chunk_steps, cfg.segment_steps - done_steps)
+        state, rec = chunk_fn(n)(state, jax.random.fold_in(k_run, done_steps))
+        rec = jax.device_get(rec)
+        counts["episodes"] += int(rec["done"].sum())
+        counts["success"] += int(rec["success"].sum())
+        counts["collision"] += int((rec["collision"] & rec["done"]).sum())
+        counts["steps"] += n * cfg.worlds
+        buf = rec if buf is None else {k: np.concatenate([buf[k], rec[k]]) for k in rec}
+        pairs = select_samples(buf["episode"], buf_start, cfg)
+        if len(pairs):
+            counts["samples"] += len(pairs)
+            on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds))
+        # Steps whose future window is not complete yet carry over to the next chunk.
+        cut = max(buf["episode"].shape[0] - cfg.window, 0)
+        buf = {k: v[cut:] for k, v in buf.items()}
+        buf_start += cut
+        done_steps += n
+        on_progress(counts)
+    return counts
+
+
+def main(cfg: GenerateConfig) -> dict:
+    from train.loop import data_mesh, maybe_initialize_distributed
+
+    maybe_initialize_distributed()
+    mesh = data_mesh()
+    if cfg.worlds % jax.local_device_count():
+        raise ValueError(
+            f"GenerateConfig.worlds={cfg.worlds} is not divisible by {jax.local_device_count()} devices"
+        )
+    pid = jax.process_index()
+    first = len(mcap_shards.list_complete_shards(cfg.out_dir, pid)) if cfg.write else 0
+    if first >= cfg.segments:
+        print(
+            f"generate: {cfg.out_dir} already holds {first} complete shards for process {pid}; nothing to do"
+        )
+    fns: dict[int, object] = {}
+
+    def chunk_fn(n):
+        if n not in fns:
+            fns[n] = make_chunk_fn(cfg.expert, n)
+        return fns[n]
+
+    total = {"episodes": 0, "success": 0, "collision": 0, "steps": 0, "samples": 0}
+    t0 = time.perf_counter()
+    meta = {
+        "config": json.dumps(dataclasses.asdict(cfg), sort_keys=True),
+        "seed": cfg.seed,
+        "level": cfg.level,
+    }
+    for segment in range(first, cfg.segments):
+        writer = (
+            mcap_shards.ShardWriter(cfg.out_dir, 1 << 40, {**meta, "segment": segment}, pid)
+            if cfg.write
+            else None
+        )
+
+        def progress(c, segment=segment):
+            steps = total["steps"] + c["steps"]
+            rate = steps / max(time.perf_counter() - t0, 1e-9)
+            frac = (segment - first + c["steps"] / (cfg.worlds * cfg.segment_steps)) / max(
+                cfg.segments - first, 1
+            )
+            bar = "#" * int(24 * frac) + "." * (24 - int(24 * frac))
+            print(
+                f"\rgenerate [{bar}] segment {segment + 1}/{cfg.segments} {rate:,.0f} frames/s "
+                f"{rate * cfg.env.replan_dt * 60 / 3600:.2f} flight-h/min",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        try:
+            counts = run_segment(
+                cfg, segment, chunk_fn, mesh, writer.add if writer else (lambda rows: None), progress
+            )
+        except BaseException:
+            if writer:
+                writer.abort()
+            raise
+        if writer:
+            writer.close()
+        for k in total:
+            total[k] += counts[k]
+    print(file=sys.stderr)
+    wall = time.perf_counter() - t0
+    hours = total["steps"] * cfg.env.replan_dt / 3600
+    summary = {
+        "flight_hours": hours,
+        "frames": total["steps"],
+        "samples": total["samples"],
+        "episodes_finished": total["episodes"],
+        "expert_success_rate": total["success"] / max(total["episodes"], 1),
+        "expert_collision_rate": total["collision"] / max(total["episodes"], 1),
+        "wall_s": wall,
+        "flight_hours_per_minute": hours / max(wall / 60, 1e-9),
+        "out_dir": cfg.out_dir,
+    }
+    print("generate: " + json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    from train.cli import parse
+
+    main(parse(GenerateConfig, PRESETS, prog="envs.generate"))

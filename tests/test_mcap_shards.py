@@ -1,0 +1,180 @@
+"""envs.mcap_shards: exact round trip, valid ROS 2 MCAP, atomic shards and resume."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from envs import mcap_shards as ms
+
+META = {"config": {"sparsity": 15, "speeds": [3.0, 8.0]}, "seed": 7, "level": 0}
+T = 1.6
+
+
+def episode_batch(rng, n, world=3, episode=11):
+    """n consecutive samples of one episode at 0.1 s: sample k sees frames k, k+2, ..., k+16, so
+    neighbours share future frames exactly as the generator's output will."""
+    frames = rng.uniform(0.3, 6.0, size=(n + 16, 96, 160)).astype(np.float32)
+    frames[rng.random(frames.shape) < 0.1] = 0.0  # invalid pixels
+    idx = np.arange(n)[:, None] + 2 * np.arange(9)
+    q = rng.normal(size=(n, 4))
+    q[:, 3] = 0.0  # ego attitude has no yaw component; roll/pitch only
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    sg = rng.normal(size=(n, 25)).astype(np.float32)
+    sg[:, 0:3] = 0.0
+    sg[:, 12:16] = q
+    return {
+        "depth": frames[idx],
+        "state_goal": sg,
+        "speed_cmd": rng.uniform(3, 8, n).astype(np.float32),
+        "prev_ctrl": rng.normal(size=(n, 8, 3)).astype(np.float32),
+        "prev_valid": rng.random(n) < 0.8,
+        "label_free": rng.normal(size=(n, 5, 3)).astype(np.float32),
+        "episode_id": np.full(n, episode, np.int64),
+        "world_id": np.full(n, world, np.int64),
+        "level": np.zeros(n, np.int8),
+    }
+
+
+def concat(batches):
+    return {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
+
+
+def assert_rows_identical(got, want):
+    assert set(got) == set(ms.SAMPLE_SPEC)
+    for key, (shape, dtype) in ms.SAMPLE_SPEC.items():
+        assert got[key].dtype == dtype and got[key].shape[1:] == shape, key
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
+def test_write_then_read_identical_across_shard_boundaries(tmp_path):
+    rng = np.random.default_rng(0)
+    batches = [episode_batch(rng, 4, episode=e) for e in range(3)]
+    with ms.ShardWriter(str(tmp_path), shard_size=5, metadata=META, process_index=2) as w:
+        for b in batches:
+            w.add(b)
+    paths = ms.list_complete_shards(str(tmp_path))
+    assert [os.path.basename(p) for p in paths] == [ms.shard_name(2, i) for i in range(3)]
+    assert paths == w.written
+    assert_rows_identical(concat([ms.read_shard(p) for p in paths]), concat(batches))
+    # Shared future frames are stored once: shard 0 holds samples 0-3 of episode 0 (frames 0..19)
+    # and sample 0 of episode 1 (9 frames) -> 20 + 9 instead of 45.
+    meta = ms.read_shard_metadata(paths[0])
+    assert (meta["num_samples"], meta["num_frames"]) == ("5", "29")
+    assert json.loads(meta["config"]) == META["config"]
+    assert (meta["seed"], meta["level"], meta["process_index"], meta["shard_index"]) == ("7", "0", "2", "0")
+
+
+def _decode_all(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        out = {}
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            out.setdefault(channel.topic, {})[message.sequence] = (schema.name, decoded)
+        return reader.get_header(), summary, out
+
+
+def test_files_are_ros2_mcap_decodable_by_mcap_ros2(tmp_path):
+    rng = np.random.default_rng(1)
+    batch = episode_batch(rng, 3)
+    with ms.ShardWriter(str(tmp_path), shard_size=10, metadata=META) as w:
+        w.add(batch, stamp_s=np.array([1.0, 1.1, 1.2]))
+    header, summary, topics = _decode_all(w.written[0])
+    assert header.profile == "ros2"
+    assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
+    assert set(topics) == {ms.TOPIC_DEPTH, ms.TOPIC_SAMPLE, ms.TOPIC_ODOM, ms.TOPIC_PLAN}
+    sg = batch["state_goal"].astype(np.float64)
+    for i in range(3):
+        name, s = topics[ms.TOPIC_SAMPLE][i]
+        assert name == "flowpilot_msgs/msg/TrainingSample"
+        assert (s.header.stamp.sec, s.header.stamp.nanosec) == (1, int(round((0.1 * i) * 1e9)))
+        for j, seq in enumerate(s.depth_seq):
+            img_name, img = topics[ms.TOPIC_DEPTH][seq]
+            assert img_name == "sensor_msgs/msg/Image" and img.encoding == "32FC1"
+            assert (img.height, img.width, img.step, img.is_bigendian) == (96, 160, 640, 0)
+            got = np.frombuffer(img.data, "<f4").reshape(96, 160)
+            np.testing.assert_array_equal(got, batch["depth"][i, j])
+        _, odom = topics[ms.TOPIC_ODOM][i]
+        o = odom.pose.pose.orientation
+        np.testing.assert_allclose([o.w, o.x, o.y, o.z], sg[i, 12:16], rtol=0, atol=0)
+        # Body-frame twist: R(q)^T v0 with R written out independently (float64).
+        w_, x, y, z = sg[i, 12:16]
+        R = np.array(
+            [
+                [w_**2 + x**2 - y**2 - z**2, 2 * (x * y - w_ * z), 2 * (x * z + w_ * y)],
+                [2 * (x * y + w_ * z), w_**2 - x**2 + y**2 - z**2, 2 * (y * z - w_ * x)],
+                [2 * (x * z - w_ * y), 2 * (y * z + w_ * x), w_**2 - x**2 - y**2 + z**2],
+            ]
+        )
+        tw = odom.twist.twist.linear
+        np.testing.assert_allclose([tw.x, tw.y, tw.z], R.T @ sg[i, 3:6], atol=1e-6)
+        # Plan: paper eq. (4) for b0..b2, then the label's five free points.
+        _, plan = topics[ms.TOPIC_PLAN][i]
+        p0, v0, a0 = sg[i, 0:3], sg[i, 3:6], sg[i, 6:9]
+        b1 = p0 + T / 7 * v0
+        want = np.concatenate([[p0, b1, 2 * b1 - p0 + T * T / 42 * a0], batch["label_free"][i]])
+        got = np.array([[p.x, p.y, p.z] for p in plan.control_points])
+        np.testing.assert_allclose(got, want, atol=1e-5)
+        assert plan.duration == pytest.approx(T) and plan.num_fixed == 3
+
+
+def test_interrupted_write_leaves_no_visible_shard_and_resume(tmp_path):
+    rng = np.random.default_rng(2)
+    d = str(tmp_path)
+    with pytest.raises(RuntimeError), ms.ShardWriter(d, 4, META) as w:
+        w.add(episode_batch(rng, 6))  # one complete shard, two samples pending
+        raise RuntimeError("generator crashed")
+    assert [os.path.basename(p) for p in ms.list_complete_shards(d)] == [ms.shard_name(0, 0)]
+    assert sorted(os.listdir(d)) == [ms.shard_name(0, 0)]
+    assert ms.last_complete_shard(d) == (0, os.path.join(d, ms.shard_name(0, 0)))
+    assert ms.last_complete_shard(d, process_index=1) is None
+    # A hard kill (no __exit__) leaves only the hidden temp file, never a visible shard.
+    w = ms.ShardWriter(d, 4, META)
+    assert w.next_shard_index == 1
+    w.add(episode_batch(rng, 2))
+    assert len(ms.list_complete_shards(d)) == 1 and len(os.listdir(d)) == 2
+    w._shard.file.flush()
+    del w
+    w = ms.ShardWriter(d, 4, META)  # resumes and removes the stale temp file
+    assert w.next_shard_index == 1 and sorted(os.listdir(d)) == [ms.shard_name(0, 0)]
+    w.add(episode_batch(rng, 4))
+    assert [os.path.basename(p) for p in w.close()] == [ms.shard_name(0, 1)]
+
+
+def test_truncated_shard_is_not_listed_and_read_names_the_file(tmp_path):
+    rng = np.random.default_rng(3)
+    with ms.ShardWriter(str(tmp_path / "a"), 8, META) as w:
+        w.add(episode_batch(rng, 3))
+    good = w.written[0]
+    bad_dir = tmp_path / "b"
+    bad_dir.mkdir()
+    bad = str(bad_dir / os.path.basename(good))
+    shutil.copy(good, bad)
+    with open(bad, "r+b") as f:
+        f.truncate(os.path.getsize(good) // 2)
+    assert ms.list_complete_shards(str(bad_dir)) == []
+    with pytest.raises(ms.ShardError, match=os.path.basename(bad)):
+        ms.read_shard(bad)
+
+
+def test_bad_batches_are_rejected(tmp_path):
+    rng = np.random.default_rng(4)
+    w = ms.ShardWriter(str(tmp_path), 8, META)
+    batch = episode_batch(rng, 2)
+    with pytest.raises(KeyError):
+        w.add({k: v for k, v in batch.items() if k != "level"})
+    with pytest.raises(TypeError, match="state_goal"):
+        w.add({**batch, "state_goal": batch["state_goal"].astype(np.float64)})
+    with pytest.raises(ValueError, match="prev_ctrl"):
+        w.add({**batch, "prev_ctrl": batch["prev_ctrl"][:, :5]})
+    with pytest.raises(ValueError, match="level"):
+        w.add({**batch, "level": np.ones(2, np.int8)})
+    # Lossless casts are fine (JAX without x64 hands out int32 ids).
+    w.add({**batch, "episode_id": batch["episode_id"].astype(np.int32)})
+    assert ms.read_shard(w.close()[0])["episode_id"].dtype == np.int64

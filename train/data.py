@@ -1,0 +1,283 @@
+"""The three-level data pyramid (paper Sec. III-D), read from MCAP, for training.
+
+Sources are our simulation shards (envs.mcap_shards) and recorded ROS 2 bags (train.rosbag), each
+tagged with a pyramid level (0 sim, 1 photoreal, 2 real). Every file is decoded once into a cache
+entry of .npy arrays (unique depth frames, per-sample frame indices, the other DESIGN fields), keyed
+by the file's absolute path, size and mtime plus the reader config, built under a temp name and
+renamed into place; later runs memory-map it. Batches are gathered with numpy fancy indexing (one
+vectorized gather per file a batch touches, never a per-sample loop).
+
+Sampling: step `k` draws its global batch from `default_rng([seed, k])`: each row picks a level with
+probability `level_weights` (renormalized over levels that have data), then a uniform row of that
+level, with replacement. A batch is a pure function of (seed, step), so a resumed run sees exactly
+the data order it would have seen, and `batch_at(step)` returns this process's slice of it.
+
+Bad files (truncated/corrupt MCAP, missing topic, wrong encoding or size) raise a DataError naming
+the file and topic while the index is built, before training starts; with `skip_bad` they are
+skipped with a warning and listed in `bad_files`, so nothing can fail in the middle of an epoch.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import os
+import queue
+import resource
+import shutil
+import threading
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from envs.mcap_shards import SAMPLE_SPEC, ShardError, read_shard_frames
+from train.rosbag import BagConfig, DataError, DepthConfig, preprocess_depth, read_bag
+
+__all__ = ["BagConfig", "DataError", "DepthConfig", "PyramidConfig", "PyramidDataset"]
+__all__ += ["Prefetcher", "Source", "preprocess_depth"]
+
+CACHE_VERSION = "1"
+NUM_LEVELS = 3
+_FIELDS = [k for k in SAMPLE_SPEC if k != "depth"]
+
+
+@dataclass(frozen=True)
+class Source:
+    """Files of one kind at one level: paths are files, directories (their *.mcap) or globs."""
+
+    paths: tuple[str, ...]
+    level: int
+    kind: str = "shard"  # "shard" (envs.mcap_shards) | "bag" (ROS 2 recording)
+    bag: BagConfig = field(default_factory=BagConfig)
+
+    def __post_init__(self):
+        if isinstance(self.paths, str):  # a bare string would be read as a tuple of characters
+            object.__setattr__(self, "paths", (self.paths,))
+
+
+@dataclass(frozen=True)
+class PyramidConfig:
+    sources: tuple[Source, ...] = ()
+    # Default mix: the paper's hours per level (16 h sim, 8 h photoreal, 2 h real).
+    level_weights: tuple[float, float, float] = (16 / 26, 8 / 26, 2 / 26)
+    cache_dir: str = "data/cache"
+    seed: int = 0
+    skip_bad: bool = False
+    prefetch: int = 2
+
+
+def _resolve(source: Source) -> list[str]:
+    out = []
+    for p in source.paths:
+        if os.path.isdir(p):
+            out += sorted(glob.glob(os.path.join(glob.escape(p), "*.mcap")))
+        elif os.path.isfile(p):
+            out.append(p)
+        else:
+            out += sorted(glob.glob(p)) or [p]  # a missing path fails (or is skipped) on read
+    return out
+
+
+def _cache_key(path: str, source: Source) -> str:
+    st = os.stat(path)
+    reader = repr(source.bag) if source.kind == "bag" else "shard"
+    ident = [CACHE_VERSION, os.path.abspath(path), st.st_size, st.st_mtime_ns, source.level, reader]
+    return hashlib.sha1(json.dumps(ident).encode()).hexdigest()[:24]
+
+
+def _build_entry(path: str, source: Source, out_dir: str):
+    frames_path = os.path.join(out_dir, "frames.npy")
+    if source.kind == "shard":
+        frames, depth_idx, fields = read_shard_frames(path)
+        np.save(frames_path, frames)
+        if np.any(fields["level"] != source.level):
+            raise DataError(f"{path}: holds level {np.unique(fields['level'])}, source says {source.level}")
+    elif source.kind == "bag":
+        _, depth_idx, fields = read_bag(path, source.bag, source.level, frames_path)
+    else:
+        raise ValueError(f"source kind must be 'shard' or 'bag', got {source.kind!r}")
+    np.save(os.path.join(out_dir, "depth_idx.npy"), depth_idx)
+    for key in _FIELDS:
+        np.save(os.path.join(out_dir, f"{key}.npy"), fields[key])
+    with open(os.path.join(out_dir, "complete.json"), "w") as f:
+        json.dump({"path": os.path.abspath(path), "samples": len(depth_idx)}, f)
+
+
+def load_entry(path: str, source: Source, cache_dir: str) -> dict[str, np.ndarray]:
+    """Memory-mapped cache entry of one file, built first if missing or stale."""
+    try:
+        final = os.path.join(cache_dir, _cache_key(path, source))
+    except OSError as e:
+        raise DataError(f"{path}: cannot stat ({e})") from e
+    if not os.path.exists(os.path.join(final, "complete.json")):
+        shutil.rmtree(final, ignore_errors=True)  # a copied or foreign partial entry
+        tmp = f"{final}.tmp-{os.getpid()}-{threading.get_ident()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        os.makedirs(tmp)
+        try:
+            _build_entry(path, source, tmp)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        try:
+            os.replace(tmp, final)
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not os.path.exists(os.path.join(final, "complete.json")):
+                raise
+            # else another process built the same entry first; use theirs
+    # Only the frames are memory-mapped; the small per-sample arrays are concatenated into RAM.
+    out = {k: np.load(os.path.join(final, f"{k}.npy")) for k in ["depth_idx", *_FIELDS]}
+    out["frames"] = np.load(os.path.join(final, "frames.npy"), mmap_mode="r")
+    return out
+
+
+def _allow_open_files(n: int):
+    """Each memory map holds a file descriptor; lift the soft limit (up to the hard one) to fit n."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = n + 256
+    if soft != resource.RLIM_INFINITY and soft < want:
+        new = want if hard == resource.RLIM_INFINITY else min(want, hard)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+
+
+class PyramidDataset:
+    """All sources of a PyramidConfig, indexed once; `batch_at(step)` gives this process's rows."""
+
+    def __init__(self, cfg: PyramidConfig, batch_size: int, process_index=0, process_count=1):
+        if batch_size % process_count:
+            raise ValueError(f"batch_size {batch_size} not divisible by {process_count} processes")
+        self.cfg, self.batch_size = cfg, batch_size
+        self.process_index, self.process_count = process_index, process_count
+        self.bad_files: list[tuple[str, str]] = []
+        entries, paths = [], []
+        os.makedirs(cfg.cache_dir, exist_ok=True)
+        files = [(path, source) for source in cfg.sources for path in _resolve(source)]
+        _allow_open_files(len(files))
+        for path, source in files:
+            try:
+                entries.append(load_entry(path, source, cfg.cache_dir))
+                paths.append(path)
+            except Exception as e:
+                known = isinstance(e, DataError | ShardError)  # these already name file and topic
+                err = e if known else DataError(f"{path}: {type(e).__name__}: {e}")
+                if not cfg.skip_bad:
+                    if known:
+                        raise
+                    raise err from e
+                warnings.warn(f"skipping bad input: {err}", stacklevel=2)
+                self.bad_files.append((path, str(err)))
+        self.paths = paths
+        if not entries:
+            raise DataError(f"no readable samples in {[s.paths for s in cfg.sources]}")
+        self._frames = [e["frames"] for e in entries]
+        sizes = np.array([len(e["depth_idx"]) for e in entries])
+        self.file_of_row = np.repeat(np.arange(len(entries)), sizes)
+        self._depth_idx = np.concatenate([e["depth_idx"] for e in entries])
+        self._fields = {k: np.concatenate([e[k] for e in entries]) for k in _FIELDS}
+        level = self._fields["level"].astype(np.int64)
+        if level.min() < 0 or level.max() >= NUM_LEVELS:
+            raise DataError(f"levels {np.unique(level)} outside 0..{NUM_LEVELS - 1}")
+        self._rows_by_level = np.argsort(level, kind="stable")
+        self.level_counts = np.bincount(level, minlength=NUM_LEVELS)
+        self._level_start = np.concatenate([[0], np.cumsum(self.level_counts)[:-1]])
+        w = np.asarray(cfg.level_weights, np.float64)
+        if w.shape != (NUM_LEVELS,) or np.any(w < 0):
+            raise ValueError(f"level_weights must be {NUM_LEVELS} non-negative numbers, got {w}")
+        if np.any((w > 0) & (self.level_counts == 0)):
+            empty = np.flatnonzero((w > 0) & (self.level_counts == 0)).tolist()
+            warnings.warn(f"levels {empty} have weight but no data; renormalizing", stacklevel=2)
+        w = np.where(self.level_counts > 0, w, 0.0)
+        if w.sum() <= 0:
+            raise ValueError("no level with data has a positive weight")
+        self.level_probs = w / w.sum()
+
+    def __len__(self) -> int:
+        return len(self._depth_idx)
+
+    def sample_rows(self, step: int) -> np.ndarray:
+        """Global batch of row indices for `step`, a pure function of (seed, step)."""
+        rng = np.random.default_rng([self.cfg.seed, step])
+        u_level, u_row = rng.random(self.batch_size), rng.random(self.batch_size)
+        level = np.searchsorted(np.cumsum(self.level_probs), u_level, side="right")
+        level = np.minimum(level, NUM_LEVELS - 1)  # guards u == cumsum[-1] after rounding
+        within = np.minimum((u_row * self.level_counts[level]).astype(np.int64), self.level_counts[level] - 1)
+        return self._rows_by_level[self._level_start[level] + within]
+
+    def gather(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+        """DESIGN arrays for the given rows (leading dim = len(rows))."""
+        rows = np.asarray(rows, np.int64)
+        out = {k: v[rows] for k, v in self._fields.items()}
+        first = self._frames[0]
+        depth = np.empty((len(rows), 9) + first.shape[1:], np.float32)
+        fid = self.file_of_row[rows]
+        order = np.argsort(fid, kind="stable")
+        cuts = np.flatnonzero(np.diff(fid[order])) + 1
+        for part in np.split(order, cuts):  # one vectorized gather per file touched
+            depth[part] = self._frames[fid[part[0]]][self._depth_idx[rows[part]]]
+        out["depth"] = depth
+        return out
+
+    def batch_at(self, step: int) -> dict[str, np.ndarray]:
+        """This process's rows of the global batch for `step` (train.loop.run's batch_at)."""
+        n = self.batch_size // self.process_count
+        rows = self.sample_rows(step)[self.process_index * n : (self.process_index + 1) * n]
+        return self.gather(rows)
+
+    def loader(self) -> Prefetcher:
+        """`batch_at` with batches built ahead in a background thread."""
+        return Prefetcher(self.batch_at, self.cfg.prefetch)
+
+
+class Prefetcher:
+    """Calls fn(step), fn(step + 1), ... ahead in a daemon thread; call it like fn. A request for a
+    step other than the next one (a resume, a jump) restarts the thread at that step."""
+
+    def __init__(self, fn: Callable[[int], dict], depth: int = 2):
+        self.fn, self.depth = fn, max(1, depth)
+        self._thread, self._stop, self._queue, self._next = None, None, None, None
+
+    def _worker(self, start: int, q: queue.Queue, stop: threading.Event):
+        step = start
+        while not stop.is_set():
+            try:
+                item = (step, self.fn(step), None)
+            except BaseException as e:  # re-raised in the caller's thread
+                item = (step, None, e)
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if item[2] is not None:
+                return
+            step += 1
+
+    def _start(self, step: int):
+        self.close()
+        self._stop, self._queue = threading.Event(), queue.Queue(self.depth)
+        args = (step, self._queue, self._stop)
+        self._thread = threading.Thread(target=self._worker, args=args, daemon=True)
+        self._thread.start()
+        self._next = step
+
+    def __call__(self, step: int) -> dict:
+        if self._thread is None or step != self._next:
+            self._start(step)
+        got, value, err = self._queue.get()
+        self._next = step + 1
+        if err is not None:
+            self._thread = None  # the worker stopped; the next call restarts it
+            raise err
+        assert got == step
+        return value
+
+    def close(self):
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self._thread = None
