@@ -1,0 +1,126 @@
+"""Closed-loop episodes of any planner in the batched environment, jitted end to end.
+
+A planner is `plan_fn(state_B, key) -> ctrl_Bx8x3` (ego frame of `state_B.obs`), replanning every
+`replan_dt`; the controller tracks the latest plan at 100 Hz inside `envs.env.step`. Every world runs
+one episode (no auto-reset) until it ends or `max_steps` pass; finished worlds are frozen.
+
+`python -m envs.closed_loop` measures the privileged expert's success over a speed x sparsity grid.
+Shapes: B worlds (episodes), S steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import env as envlib
+from envs import expert as expertlib
+from envs import forest, quadrotor
+from fpjax import bernstein as bz
+from fpjax import statevec as sv
+
+
+def expert_planner(ecfg: expertlib.ExpertConfig):
+    """The privileged expert as a planner: reads the true state and the world."""
+
+    def plan_fn(state: envlib.State, key):
+        cfg = state.cfg
+        qs = jax.vmap(quadrotor.read_state)(state.data)
+        a0 = jnp.where(
+            state.plan_valid[:, None], bz.acceleration(state.plan_8x3, cfg.replan_dt, cfg.horizon_s), 0.0
+        )
+        keys = jax.random.split(key, qs.pos_x3.shape[0])
+        plan = jax.vmap(expertlib.plan, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
+        ctrl_w, _ = plan(
+            state.world, qs.pos_x3, qs.vel_x3, a0, state.world.goal_x3, state.speed_cmd,
+            state.plan_8x3, state.plan_valid, keys, ecfg,
+        )  # fmt: skip
+        return jax.vmap(sv.world_to_ego_points)(ctrl_w, qs.pos_x3, sv.yaw_of_quat(qs.quat_x4))
+
+    return plan_fn
+
+
+def reset_episodes(keys_B, speeds_B, cfg: envlib.EnvConfig) -> envlib.State:
+    """One world per key with a given commanded speed each (same scenes for every planner)."""
+
+    def one(k, v):
+        s = envlib.reset(k, cfg)
+        obs = s.obs._replace(speed_cmd=jnp.asarray(v, jnp.float32))
+        return dataclasses.replace(s, speed_cmd=jnp.asarray(v, jnp.float32), obs=obs)
+
+    return jax.vmap(one)(keys_B, speeds_B)
+
+
+def run(plan_fn, state_B: envlib.State, key, max_steps: int, record: bool = False):
+    """Fly until every world is done or `max_steps`; -> (final state, per-step trace or None)."""
+
+    def body(state, k):
+        ctrl = plan_fn(state, k)
+        new = jax.vmap(envlib.step)(state, ctrl)
+        out = None
+        if record:
+            qs = jax.vmap(quadrotor.read_state)(new.data)
+            out = {"pos": qs.pos_x3, "vel": qs.vel_x3, "done": new.status.done, "ctrl_ego": ctrl}
+        return new, out
+
+    return jax.lax.scan(body, state_B, jax.random.split(key, max_steps))
+
+
+def summarize(state_B: envlib.State, speeds_B) -> dict:
+    st, m = jax.device_get(state_B.status), jax.device_get(state_B.metrics)
+    ok = np.asarray(st.success)
+    t = np.asarray(m.time)
+    mean_speed = np.asarray(m.path_length) / np.maximum(t, 1e-6)
+    return {
+        "episodes": int(ok.size),
+        "success_rate": float(ok.mean()),
+        "collision_rate": float(np.asarray(st.collision).mean()),
+        "timeout_rate": float(np.mean(~np.asarray(st.done))) + float(np.asarray(st.timeout).mean()),
+        "task_time_s": float(t[ok].mean()) if ok.any() else float("nan"),
+        "mean_speed": float(mean_speed[ok].mean()) if ok.any() else float("nan"),
+        "v_cmd_ratio": float((mean_speed / np.asarray(speeds_B))[ok].mean()) if ok.any() else float("nan"),
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertEvalConfig:
+    speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
+    sparsities: tuple[float, ...] = (10.0, 15.0)
+    trials: int = 100
+    seed: int = 0
+    max_steps: int = 300
+    out: str = ""
+    expert: expertlib.ExpertConfig = expertlib.ExpertConfig()
+
+
+def main(cfg: ExpertEvalConfig) -> dict:
+    results = {}
+    plan_fn = expert_planner(cfg.expert)
+    for s in cfg.sparsities:
+        ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=s))
+        runner = jax.jit(lambda st, k, ecfg=ecfg: run(plan_fn, st, k, cfg.max_steps)[0])
+        for v in cfg.speeds:
+            t0 = time.perf_counter()
+            keys = jax.random.split(jax.random.key(cfg.seed), cfg.trials)
+            speeds = jnp.full((cfg.trials,), v)
+            final = runner(reset_episodes(keys, speeds, ecfg), jax.random.key(cfg.seed + 1))
+            r = summarize(final, speeds)
+            r["wall_s"] = time.perf_counter() - t0
+            results[f"sparsity={s:g},speed={v:g}"] = r
+            print(f"sparsity {s:g} speed {v:g}: " + json.dumps(r), file=sys.stderr, flush=True)
+    if cfg.out:
+        with open(cfg.out, "w") as f:
+            json.dump(results, f, indent=1)
+    return results
+
+
+if __name__ == "__main__":
+    from train.cli import parse
+
+    main(parse(ExpertEvalConfig, {"default": ExpertEvalConfig()}, prog="envs.closed_loop"))

@@ -1,0 +1,94 @@
+"""envs.generate: generate-then-read identity, sample windows, resume; the expert flies closed loop."""
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import closed_loop, forest, generate, mcap_shards
+from envs import env as envlib
+from train.loop import data_mesh
+
+CFG = dataclasses.replace(
+    generate.GenerateConfig(), worlds=2, segments=2, segment_steps=26, chunk_steps=13, sample_every=2
+)
+
+
+def test_select_samples_keeps_only_whole_windows():
+    cfg = CFG
+    ep = np.zeros((30, 2), np.int32)
+    ep[20:, 1] = 1  # world 1 resets at step 20
+    pairs = generate.select_samples(ep, 0, cfg)
+    rows_w0 = pairs[pairs[:, 1] == 0, 0]
+    rows_w1 = pairs[pairs[:, 1] == 1, 0]
+    np.testing.assert_array_equal(rows_w0, np.arange(0, 30 - 16, 2))
+    np.testing.assert_array_equal(rows_w1, np.arange(0, 4, 2))  # i + 16 < 20
+    # Offsets keep the global stride: first_step = 1 selects odd rows.
+    assert np.all((generate.select_samples(ep, 1, cfg)[:, 0] + 1) % 2 == 0)
+
+
+def test_generate_then_read_identical_and_resume(tmp_path):
+    out = str(tmp_path / "sim")
+    cfg = dataclasses.replace(CFG, out_dir=out)
+    captured = []
+    mesh = data_mesh()
+    fns = {}
+
+    def chunk_fn(n):
+        return fns.setdefault(n, generate.make_chunk_fn(cfg.expert, n))
+
+    for seg in range(2):
+        rows = []
+        generate.run_segment(cfg, seg, chunk_fn, mesh, rows.append, lambda c: None)
+        captured.append({k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
+    summary = generate.main(cfg)
+    assert summary["samples"] == sum(len(c["level"]) for c in captured)
+    shards = mcap_shards.list_complete_shards(out, 0)
+    assert len(shards) == 2
+    for path, ref in zip(shards, captured, strict=True):
+        got = mcap_shards.read_shard(path)
+        assert set(got) == set(ref)
+        for k in ref:
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+    # Samples are self-consistent: the label starts from the sample's own state (p0 = 0 in ego).
+    s = captured[0]
+    assert np.allclose(s["state_goal"][:, 0:3], 0.0, atol=1e-5)
+    assert s["depth"].shape[1:] == (9, 96, 160) and np.any(s["depth"] > 0)
+    # Consecutive conditioning frames of one world reappear as future frames of earlier samples.
+    same_ep = s["episode_id"] == s["episode_id"][0]
+    first, second = np.nonzero(same_ep)[0][:2]
+    np.testing.assert_array_equal(s["depth"][first, 1], s["depth"][second, 0])
+    # Rerun: nothing to do; remove the last shard: only it is regenerated, identically.
+    assert generate.main(cfg)["samples"] == 0
+    os.remove(shards[-1])
+    again = generate.main(cfg)
+    assert again["samples"] == len(captured[1]["level"])
+    np.testing.assert_array_equal(mcap_shards.read_shard(shards[-1])["label_free"], captured[1]["label_free"])
+
+
+def test_bad_config_names_the_field():
+    with pytest.raises(ValueError, match="worlds"):
+        generate.GenerateConfig(worlds=0)
+
+
+@pytest.mark.slow
+def test_expert_flies_closed_loop():
+    cfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=10.0))
+    keys = jax.random.split(jax.random.key(5), 4)
+    speeds = jnp.array([3.0, 5.0, 7.0, 8.0])
+    plan_fn = closed_loop.expert_planner(generate.GenerateConfig().expert)
+    final, trace = jax.jit(lambda s, k: closed_loop.run(plan_fn, s, k, 160, record=True))(
+        closed_loop.reset_episodes(keys, speeds, cfg), jax.random.key(0)
+    )
+    summary = closed_loop.summarize(final, speeds)
+    assert summary["success_rate"] == 1.0, summary
+    # The flown path keeps the collision radius from every trunk (checked against the world data).
+    world = jax.device_get(final.world)
+    pos = np.asarray(trace["pos"])
+    for b in range(4):
+        trees = world.trees_Nx3[b][world.tree_valid_N[b]]
+        d = np.hypot(pos[:, b, None, 0] - trees[:, 0], pos[:, b, None, 1] - trees[:, 1]) - trees[:, 2]
+        assert d.min() > cfg.drone_radius
