@@ -1,7 +1,10 @@
 """Closed-loop episodes of any planner in the batched environment, jitted end to end.
 
-A planner is `plan_fn(state_B, key) -> ctrl_Bx8x3` (ego frame of `state_B.obs`), replanning every
-`replan_dt`; the controller tracks the latest plan at 100 Hz inside `envs.env.step`. Every world runs
+A planner is a `Planner(init, plan)` pair: `init(state_B) -> memory` and
+`plan(memory, state_B, key) -> (memory, ctrl_Bx8x3)` (ego frame of `state_B.obs`), called every
+`replan_dt`; memory is any pytree (a fused occupancy map, say; `()` for stateless planners). Planners
+that fly from onboard sensing read only `state_B.obs`; the privileged expert also reads the world.
+The controller tracks the latest plan at 100 Hz inside `envs.env.step`. Every world runs
 one episode (no auto-reset) until it ends or `max_steps` pass; finished worlds are frozen.
 
 `python -m envs.closed_loop` measures the privileged expert's success over a speed x sparsity grid.
@@ -14,6 +17,8 @@ import dataclasses
 import json
 import sys
 import time
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +31,17 @@ from fpjax import bernstein as bz
 from fpjax import statevec as sv
 
 
-def expert_planner(ecfg: expertlib.ExpertConfig):
+class Planner(NamedTuple):
+    init: Callable
+    plan: Callable
+
+
+def stateless(plan_fn) -> Planner:
+    """A Planner from `plan_fn(state_B, key) -> ctrl_Bx8x3`."""
+    return Planner(lambda state: (), lambda memory, state, key: (memory, plan_fn(state, key)))
+
+
+def expert_planner(ecfg: expertlib.ExpertConfig) -> Planner:
     """The privileged expert as a planner: reads the true state and the world."""
 
     def plan_fn(state: envlib.State, key):
@@ -43,7 +58,7 @@ def expert_planner(ecfg: expertlib.ExpertConfig):
         )  # fmt: skip
         return jax.vmap(sv.world_to_ego_points)(ctrl_w, qs.pos_x3, sv.yaw_of_quat(qs.quat_x4))
 
-    return plan_fn
+    return stateless(plan_fn)
 
 
 def reset_episodes(keys_B, speeds_B, cfg: envlib.EnvConfig) -> envlib.State:
@@ -57,19 +72,21 @@ def reset_episodes(keys_B, speeds_B, cfg: envlib.EnvConfig) -> envlib.State:
     return jax.vmap(one)(keys_B, speeds_B)
 
 
-def run(plan_fn, state_B: envlib.State, key, max_steps: int, record: bool = False):
-    """Fly until every world is done or `max_steps`; -> (final state, per-step trace or None)."""
+def run(planner: Planner, state_B: envlib.State, key, max_steps: int, record: bool = False):
+    """Fly `max_steps` replans (finished worlds stay frozen); -> (final state, per-step trace or None)."""
 
-    def body(state, k):
-        ctrl = plan_fn(state, k)
+    def body(carry, k):
+        memory, state = carry
+        memory, ctrl = planner.plan(memory, state, k)
         new = jax.vmap(envlib.step)(state, ctrl)
         out = None
         if record:
             qs = jax.vmap(quadrotor.read_state)(new.data)
             out = {"pos": qs.pos_x3, "vel": qs.vel_x3, "done": new.status.done, "ctrl_ego": ctrl}
-        return new, out
+        return (memory, new), out
 
-    return jax.lax.scan(body, state_B, jax.random.split(key, max_steps))
+    (_, final), trace = jax.lax.scan(body, (planner.init(state_B), state_B), jax.random.split(key, max_steps))
+    return final, trace
 
 
 def summarize(state_B: envlib.State, speeds_B) -> dict:
@@ -101,10 +118,10 @@ class ExpertEvalConfig:
 
 def main(cfg: ExpertEvalConfig) -> dict:
     results = {}
-    plan_fn = expert_planner(cfg.expert)
+    planner = expert_planner(cfg.expert)
     for s in cfg.sparsities:
         ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=s))
-        runner = jax.jit(lambda st, k, ecfg=ecfg: run(plan_fn, st, k, cfg.max_steps)[0])
+        runner = jax.jit(lambda st, k, ecfg=ecfg: run(planner, st, k, cfg.max_steps)[0])
         for v in cfg.speeds:
             t0 = time.perf_counter()
             keys = jax.random.split(jax.random.key(cfg.seed), cfg.trials)

@@ -79,8 +79,8 @@ def test_expert_flies_closed_loop():
     cfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=10.0))
     keys = jax.random.split(jax.random.key(5), 4)
     speeds = jnp.array([3.0, 5.0, 7.0, 8.0])
-    plan_fn = closed_loop.expert_planner(generate.GenerateConfig().expert)
-    final, trace = jax.jit(lambda s, k: closed_loop.run(plan_fn, s, k, 160, record=True))(
+    planner = closed_loop.expert_planner(generate.GenerateConfig().expert)
+    final, trace = jax.jit(lambda s, k: closed_loop.run(planner, s, k, 160, record=True))(
         closed_loop.reset_episodes(keys, speeds, cfg), jax.random.key(0)
     )
     summary = closed_loop.summarize(final, speeds)

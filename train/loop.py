@@ -172,6 +172,21 @@ def _to_host(metrics: dict) -> dict:
     return out
 
 
+def _truncate_log(path: str, step: int) -> None:
+    """Drop log lines past the checkpoint we resume from (a crashed run logged steps it then lost)."""
+    if not os.path.exists(path):
+        return
+    with open(path) as f:
+        lines = [line for line in f if line.strip()]
+    keep = [line for line in lines if json.loads(line).get("step", 0) <= step]
+    if len(keep) == len(lines):
+        return
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
+
+
 def run(
     run_dir: str,
     loop_cfg: LoopConfig,
@@ -206,6 +221,7 @@ def run(
     start = int(state.step)
     progress = _Progress(loop_cfg.steps, start, desc)
     log_path = os.path.join(run_dir, "metrics.jsonl")
+    _truncate_log(log_path, start)
     with open(log_path, "a") as log:
         for step in range(start, loop_cfg.steps):
             state, metrics = step_fn(state, shard_batch(batch_at(step), mesh))

@@ -1,0 +1,175 @@
+"""`python -m train.bench`: train-step throughput and MFU of the world-action model, and plan latency.
+
+Measured in one run on whatever device JAX has:
+  * ceiling: a large matmul in the compute dtype (the baseline every MFU ratio is also given against),
+  * train step: the real sharded step (train.loop.make_train_step over fpjax.flow.loss, Phase-2 losses,
+    full attention) on latents of the model's shapes, samples/s, step time, MFU = model FLOPs/s over
+    the datasheet peak (H100 SXM bf16 dense 989 TFLOP/s; none on CPU) and over the measured ceiling,
+  * plan: the jitted 3-step Euler sampler at batch 1 (median of `plan_runs`), and one model
+    evaluation for the ratio (3 steps should cost about 3 evaluations).
+Model FLOPs = 3 x forward (fpjax.model_cost), the usual fwd + bwd convention; XLA's own count of the
+compiled step is printed beside it. The VAE encoder is not in the step: the latents of a frozen VAE
+can be computed once per sample (train.common.encode_clip), as the paper's frozen Wan VAE.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fpjax import flow, model_cost, optim
+from fpjax import model as M
+from train import loop
+
+PEAK_TFLOPS = {"h100": {"bfloat16": 989.0, "float32": 494.0}, "h200": {"bfloat16": 989.0, "float32": 494.0}}
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    model: str = "base"
+    batch_size: int = 256
+    dtype: str = "bfloat16"
+    steps: int = 20
+    warmup: int = 3
+    plan_runs: int = 200
+    matmul_n: int = 8192
+    out: str = ""
+
+
+PRESETS = {
+    "default": BenchConfig(),
+    "cpu": BenchConfig(model="small", batch_size=16, dtype="float32", steps=5, plan_runs=20, matmul_n=1024),
+}
+
+
+def _peak(dtype: str) -> float | None:
+    kind = jax.devices()[0].device_kind.lower()
+    for name, table in PEAK_TFLOPS.items():
+        if name in kind:
+            return table.get(dtype)
+    return None
+
+
+def _time(fn, runs: int) -> np.ndarray:
+    out = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        out.append(time.perf_counter() - t0)
+    return np.array(out)
+
+
+def matmul_ceiling(n: int, dtype: str) -> float:
+    """Achieved TFLOP/s of an n x n x n matmul in `dtype` (median of 10, rotating inputs)."""
+    keys = jax.random.split(jax.random.key(0), 3)
+    xs = [jax.random.normal(k, (n, n), jnp.dtype(dtype)) for k in keys]
+    mm = jax.jit(lambda a, b: a @ b)
+    jax.block_until_ready(mm(xs[0], xs[1]))
+    it = iter(range(10**9))
+    t = _time(lambda: mm(xs[next(it) % 3], xs[1]), 10)
+    return 2 * n**3 / np.median(t) / 1e12
+
+
+def synthetic_batch(cfg: M.ModelConfig, batch: int, key) -> dict:
+    k = jax.random.split(key, 6)
+    h, w = cfg.latent_hw
+    sg = jax.random.normal(k[0], (batch, 25)).at[:, :3].set(0.0)
+    return {
+        "cond_latent": jax.random.normal(k[1], (batch, 1, h, w, cfg.latent_channels)),
+        "future_latent": jax.random.normal(k[2], (batch, cfg.future_frames, h, w, cfg.latent_channels)),
+        "state_goal": sg,
+        "speed_cmd": jax.random.uniform(k[3], (batch,), minval=3.0, maxval=8.0),
+        "prev_ctrl": jax.random.normal(k[4], (batch, 8, 3)),
+        "prev_valid": jnp.ones((batch,), bool),
+        "label_free": jax.random.normal(k[5], (batch, 5, 3)),
+    }
+
+
+def main(cfg: BenchConfig) -> dict:
+    mcfg = M.PRESETS[cfg.model]
+    dev = jax.devices()[0]
+    rows = {"device": f"{jax.device_count()} x {dev.device_kind}", "model": cfg.model}
+    rows["params_M"] = model_cost.param_count(mcfg) / 1e6
+    ceiling = matmul_ceiling(cfg.matmul_n, cfg.dtype)
+    rows["matmul_ceiling_tflops"] = ceiling
+
+    def loss_fn(params, batch, key):
+        return flow.loss(params, mcfg, key, batch, lam=1.0, mask_mode="full")
+
+    ocfg = optim.OptimConfig(lr=1e-4, warmup_steps=10, total_steps=1000)
+    mesh = loop.data_mesh()
+    step = loop.make_train_step(loss_fn, ocfg, cfg.dtype, mesh)
+    state = loop.replicate(loop.init_state(M.init(jax.random.key(0), mcfg), ocfg, 0), mesh)
+    batches = [
+        loop.shard_batch(jax.device_get(synthetic_batch(mcfg, cfg.batch_size, jax.random.key(i))), mesh)
+        for i in range(3)
+    ]
+    compiled = step.lower(state, batches[0]).compile()
+    xla = compiled.cost_analysis()
+    xla = xla[0] if isinstance(xla, list | tuple) else xla
+    rows["xla_step_gflop"] = float(xla.get("flops", float("nan"))) / 1e9 if xla else float("nan")
+    for i in range(cfg.warmup):
+        state, m = step(state, batches[i % 3])
+    jax.block_until_ready(m)
+    t = []
+    for i in range(cfg.steps):
+        t0 = time.perf_counter()
+        state, m = step(state, batches[i % 3])
+        jax.block_until_ready(m["loss"])
+        t.append(time.perf_counter() - t0)
+    step_s = float(np.median(t))
+    model_flops = 3 * model_cost.flops_per_step(mcfg, cfg.batch_size)
+    rows.update(
+        batch=cfg.batch_size,
+        dtype=cfg.dtype,
+        step_ms=step_s * 1e3,
+        samples_per_s=cfg.batch_size / step_s,
+        model_gflop_per_step=model_flops / 1e9,
+        achieved_tflops=model_flops / step_s / 1e12,
+    )
+    peak = _peak(cfg.dtype)
+    rows["mfu_vs_datasheet"] = rows["achieved_tflops"] / peak if peak else float("nan")
+    rows["mfu_vs_measured_matmul"] = rows["achieved_tflops"] / ceiling
+
+    params = jax.device_get(state.params)
+    one = synthetic_batch(mcfg, 1, jax.random.key(7))
+    cond = {k: one[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
+
+    @jax.jit
+    def plan(params, key, cond, prev_valid):
+        return flow.sample(params, mcfg, key, **cond, prev_valid=prev_valid, steps=3)["ctrl"]
+
+    @jax.jit
+    def evaluate_once(params, cond, prev_valid):
+        h, w = mcfg.latent_hw
+        z_v = jnp.zeros((1, mcfg.future_frames, h, w, mcfg.latent_channels))
+        return M.apply(params, mcfg, **cond, prev_use=prev_valid, noisy_video=z_v, t_video=jnp.ones(1),
+                       noisy_action=jnp.zeros((1, 5, 3)), t_action=jnp.ones(1))[1]  # fmt: skip
+
+    pv = one["prev_valid"]
+    jax.block_until_ready(plan(params, jax.random.key(0), cond, pv))
+    jax.block_until_ready(evaluate_once(params, cond, pv))
+    plan_t = _time(lambda: plan(params, jax.random.key(1), cond, pv), cfg.plan_runs)
+    eval_t = _time(lambda: evaluate_once(params, cond, pv), cfg.plan_runs)
+    rows["plan_3step_ms_median"] = float(np.median(plan_t)) * 1e3
+    rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
+    rows["one_eval_ms_median"] = float(np.median(eval_t)) * 1e3
+    rows["plan_over_3_evals"] = rows["plan_3step_ms_median"] / (3 * rows["one_eval_ms_median"])
+    print(f"{'quantity':<28} value")
+    for k, v in rows.items():
+        print(f"{k:<28} {v:.4g}" if isinstance(v, float) else f"{k:<28} {v}")
+    if cfg.out:
+        with open(cfg.out, "w") as f:
+            json.dump(rows, f, indent=1)
+    return rows
+
+
+if __name__ == "__main__":
+    from train.cli import parse
+
+    main(parse(BenchConfig, PRESETS, prog="train.bench"))

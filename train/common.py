@@ -1,0 +1,142 @@
+"""Pieces the training entry points share: the data section of their configs, the frozen VAE, and
+the latent preparation for the world-action model.
+
+Latent convention: the frozen VAE's posterior mean of the 9-frame clip (1 + 8 frames -> 3 latent
+frames), standardised per channel with statistics measured once after VAE training and stored
+beside its checkpoint (`latent_stats.json`). Latent frame 0 is V_c (it depends on the conditioning
+frame alone), frames 1..2 are V.
+
+Shapes: B batch, T depth frames, H x W pixels, Tz latent frames, h x w latent grid, C channels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fpjax import checkpoint, optim, vae
+from train import cli, data
+
+STATS_FILE = "latent_stats.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the depth pyramid comes from. Each entry is a directory, file or glob of MCAP."""
+
+    sim: tuple[str, ...] = ()  # level 0: our simulation shards (envs.generate)
+    photoreal: tuple[str, ...] = ()  # level 1: photorealistic renders, same shard format
+    real: tuple[str, ...] = ()  # level 2: real ROS 2 bags (depth + odometry topics)
+    depth_topic: str = "/camera/depth/image_rect_raw"
+    odom_topic: str = "/odom"
+    level_weights: tuple[float, ...] = (16 / 26, 8 / 26, 2 / 26)
+    cache_dir: str = "data/cache"
+    skip_bad: bool = False
+
+    @property
+    def empty(self) -> bool:
+        return not (self.sim or self.photoreal or self.real)
+
+
+def build_dataset(cfg: DataConfig, batch_size: int, seed: int) -> data.PyramidDataset:
+    if cfg.empty:
+        raise ValueError("DataConfig has no sources: pass --data.sim=DIR (and/or photoreal, real)")
+    bag = data.BagConfig(depth_topic=cfg.depth_topic, odom_topic=cfg.odom_topic)
+    sources = []
+    if cfg.sim:
+        sources.append(data.Source(cfg.sim, 0))
+    if cfg.photoreal:
+        sources.append(data.Source(cfg.photoreal, 1))
+    if cfg.real:
+        sources.append(data.Source(cfg.real, 2, kind="bag", bag=bag))
+    pcfg = data.PyramidConfig(
+        sources=tuple(sources),
+        level_weights=tuple(cfg.level_weights),
+        cache_dir=cfg.cache_dir,
+        seed=seed,
+        skip_bad=cfg.skip_bad,
+    )
+    return data.PyramidDataset(pcfg, batch_size, jax.process_index(), jax.process_count())
+
+
+def latest_params(run_dir: str, template_params, use_ema: bool = True):
+    """Parameters (EMA by default) of the newest checkpoint of a train.loop run, plus its config."""
+    from train.loop import TrainState
+
+    step = checkpoint.latest_step(run_dir)
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint in {run_dir}")
+    path = checkpoint.step_dir(run_dir, step)
+    template = TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=template_params,
+        opt=optim.init(template_params, optim.OptimConfig()),
+        key=jax.random.key_data(jax.random.key(0)),
+        nonfinite_streak=jnp.zeros((), jnp.int32),
+        skipped=jnp.zeros((), jnp.int32),
+    )
+    state = checkpoint.load(path, template)
+    params = optim.ema_params(state.opt) if use_ema else state.params
+    return params, checkpoint.load_meta(path).config
+
+
+def write_json_atomic(path: str, obj) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class FrozenVAE:
+    """The trained VAE of a `train.vae` run: EMA weights, config and latent statistics."""
+
+    def __init__(self, run_dir: str):
+        from train.vae import VAETrainConfig
+
+        step = checkpoint.latest_step(run_dir)
+        if step is None:
+            raise FileNotFoundError(f"{run_dir} holds no train.vae checkpoint")
+        saved = checkpoint.load_meta(checkpoint.step_dir(run_dir, step)).config
+        self.cfg: vae.VAEConfig = cli.from_dict(VAETrainConfig, saved).vae
+        template = jax.eval_shape(lambda: vae.init(jax.random.key(0), self.cfg))
+        template = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
+        self.params, _ = latest_params(run_dir, template)
+        stats_path = os.path.join(run_dir, STATS_FILE)
+        if not os.path.isfile(stats_path):
+            raise FileNotFoundError(f"{stats_path} missing: the VAE run did not finish")
+        with open(stats_path) as f:
+            stats = json.load(f)
+        self.mean_C = jnp.asarray(stats["mean"], jnp.float32)
+        self.std_C = jnp.asarray(stats["std"], jnp.float32)
+
+
+def encode_clip(params, cfg: vae.VAEConfig, mean_C, std_C, depth_BxTxHxW):
+    """Standardised posterior-mean latents of the clip -> (B, Tz, h, w, C), no gradient."""
+    mean, _ = vae.encode(params, cfg, depth_BxTxHxW)
+    return jax.lax.stop_gradient((mean - mean_C) / std_C)
+
+
+def latent_stats(params, cfg: vae.VAEConfig, batches) -> dict:
+    """Per-channel mean and std of the posterior means over `batches` of depth clips."""
+    enc = jax.jit(lambda d: vae.encode(params, cfg, d)[0])
+    s1 = s2 = 0.0
+    n = 0
+    for depth in batches:
+        z = np.asarray(enc(depth), np.float64)
+        z = z.reshape(-1, z.shape[-1])
+        s1 = s1 + z.sum(0)
+        s2 = s2 + (z**2).sum(0)
+        n += z.shape[0]
+    mean = s1 / n
+    std = np.sqrt(np.maximum(s2 / n - mean**2, 1e-8))
+    return {"mean": mean.tolist(), "std": std.tolist(), "count": n}

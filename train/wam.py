@@ -1,0 +1,153 @@
+"""Training of the world-action model, shared by Phase 1 and Phase 2 (paper Sec. III-F).
+
+Phase 1 (world-modelling pretraining): video loss only, the Phase-1 attention mask, pyramid data.
+Phase 2 (world-action alignment): initialised from a Phase-1 run, both losses, full joint attention,
+expert labels. Both encode the 9-frame depth clip with the frozen VAE inside the jitted step
+(train.common.encode_clip), so data augmentation or new data need no latent cache.
+
+After training, `plan_error` measures the 3-step sampler against the expert labels on held-out
+batches: mean distance in metres between the sampled and the expert trajectory over the horizon.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fpjax import bernstein, flow, optim
+from fpjax import model as M
+from fpjax import statevec as sv
+from train import common, loop
+
+
+@dataclasses.dataclass(frozen=True)
+class WAMTrainConfig:
+    run_dir: str = "runs/phase2"
+    phase: int = 2  # 1: video loss, Phase-1 mask; 2: both losses, full attention
+    data: common.DataConfig = common.DataConfig()
+    vae_run: str = ""  # a train.vae run directory (required)
+    init_from: str = ""  # Phase 2: a train.phase1 run directory (empty: from scratch)
+    model: M.ModelConfig = M.PRESETS["small"]
+    loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=32, ckpt_every=500)
+    optim: optim.OptimConfig = optim.OptimConfig(lr=3e-4, warmup_steps=100, total_steps=2000, ema_decay=0.995)
+    lam: float = 1.0  # weight of the video loss
+    p_drop_prev: float = flow.P_DROP_PREV
+    eval_batches: int = 2
+    sample_steps: int = 3
+
+    def __post_init__(self):
+        if self.phase not in (1, 2):
+            raise ValueError(f"WAMTrainConfig.phase={self.phase!r} must be 1 or 2")
+        if self.phase == 1 and not self.model.video:
+            raise ValueError(
+                "Phase 1 trains the video stream: the action-only model (model.video=False) has none"
+            )
+        if self.lam < 0:
+            raise ValueError(f"WAMTrainConfig.lam={self.lam!r} must be >= 0")
+
+
+def model_batch(frozen: common.FrozenVAE | None, vae_params, batch):
+    """Training sample (DESIGN.md) -> flow.loss inputs, latents from the frozen VAE."""
+    lat = common.encode_clip(vae_params, frozen.cfg, frozen.mean_C, frozen.std_C, batch["depth"])
+    out = {k: batch[k] for k in ("state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "label_free")}
+    out.update(cond_latent=lat[:, :1], future_latent=lat[:, 1:])
+    return out
+
+
+def make_loss(cfg: WAMTrainConfig, frozen: common.FrozenVAE):
+    phase1 = cfg.phase == 1
+    vae_params = frozen.params
+
+    def loss_fn(params, batch, key):
+        fb = model_batch(frozen, vae_params, batch)
+        return flow.loss(
+            params,
+            cfg.model,
+            key,
+            fb,
+            lam=cfg.lam,
+            mask_mode="phase1" if phase1 else "full",
+            action_loss=not phase1,
+            video_loss=True,
+            p_drop_prev=cfg.p_drop_prev,
+        )
+
+    return loss_fn
+
+
+def check_latents(cfg: WAMTrainConfig, frozen: common.FrozenVAE) -> None:
+    z = jax.eval_shape(lambda: common.encode_clip(frozen.params, frozen.cfg, frozen.mean_C, frozen.std_C,
+                                                  jnp.zeros((1, 9, 96, 160))))  # fmt: skip
+    want = (1, 1 + cfg.model.future_frames, *cfg.model.latent_hw, cfg.model.latent_channels)
+    if tuple(z.shape) != want:
+        raise ValueError(
+            f"the VAE in {cfg.vae_run} gives latents {tuple(z.shape)} but the model expects {want}: "
+            "set --model.latent_channels / latent_hw / future_frames to match"
+        )
+
+
+def initial_params(cfg: WAMTrainConfig):
+    fresh = M.init(jax.random.key(cfg.loop.seed), cfg.model)
+    if not cfg.init_from:
+        return fresh
+    params, _ = common.latest_params(cfg.init_from, fresh)
+    return params
+
+
+def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, key) -> dict:
+    """Mean |p_sampled(t) - p_expert(t)| over the horizon (m), full and depth-frozen sampling."""
+    t = np.linspace(0.0, cfg.model.horizon_s, 17)
+
+    @jax.jit
+    def err(batch, k):
+        fb = model_batch(frozen, frozen.params, batch)
+        sg = fb["state_goal"]
+        p0, v0, a0 = sg[:, sv.P0], sg[:, sv.V0], sg[:, sv.A0]
+        ref = bernstein.position(bernstein.full_points(p0, v0, a0, fb["label_free"]), t)
+        out = {}
+        for mode in ("full", "frozen"):
+            s = flow.sample(
+                params, cfg.model, k, cond_latent=fb["cond_latent"], state_goal=sg,
+                speed_cmd=fb["speed_cmd"], prev_ctrl=fb["prev_ctrl"], prev_valid=fb["prev_valid"],
+                steps=cfg.sample_steps, mode=mode,
+            )  # fmt: skip
+            out[mode] = jnp.mean(jnp.linalg.norm(bernstein.position(s["ctrl"], t) - ref, axis=-1))
+        return out
+
+    errs = [jax.device_get(err(b, jax.random.fold_in(key, i))) for i, b in enumerate(batches)]
+    return {f"plan_error_{m}_m": float(np.mean([e[m] for e in errs])) for m in ("full", "frozen")}
+
+
+def train(cfg: WAMTrainConfig, desc: str) -> dict:
+    loop.maybe_initialize_distributed()
+    if not cfg.vae_run:
+        raise ValueError("--vae_run=DIR is required: a train.vae run directory (the frozen VAE)")
+    frozen = common.FrozenVAE(cfg.vae_run)
+    check_latents(cfg, frozen)
+    ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
+    state = loop.run(
+        cfg.run_dir,
+        cfg.loop,
+        cfg.optim,
+        make_loss(cfg, frozen),
+        lambda: initial_params(cfg),
+        ds.batch_at,
+        dataclasses.asdict(cfg),
+        desc=desc,
+    )
+    params = jax.device_get(optim.ema_params(state.opt))
+    summary = {"steps": int(state.step), "params": M.count_params(params)}
+    log = os.path.join(cfg.run_dir, "metrics.jsonl")
+    with open(log) as f:
+        last = [json.loads(line) for line in f][-1]
+    summary.update({k: last[k] for k in ("loss", "loss_action", "loss_video") if k in last})
+    if cfg.phase == 2:
+        held_out = [ds.batch_at(10**9 + i) for i in range(cfg.eval_batches)]
+        summary.update(plan_error(params, cfg, frozen, held_out, jax.random.key(cfg.loop.seed + 1)))
+    common.write_json_atomic(os.path.join(cfg.run_dir, "summary.json"), summary)
+    return summary
