@@ -80,7 +80,7 @@ def synthetic_batch(cfg: M.ModelConfig, batch: int, key) -> dict:
     h, w = cfg.latent_hw
     sg = jax.random.normal(k[0], (batch, 25)).at[:, :3].set(0.0)
     return {
-        "cond_latent": jax.random.normal(k[1], (batch, 1, h, w, cfg.latent_channels)),
+        "cond_latent": jax.random.normal(k[1], (batch, h, w, cfg.latent_channels)),
         "future_latent": jax.random.normal(k[2], (batch, cfg.future_frames, h, w, cfg.latent_channels)),
         "state_goal": sg,
         "speed_cmd": jax.random.uniform(k[3], (batch,), minval=3.0, maxval=8.0),

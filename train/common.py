@@ -108,8 +108,7 @@ class FrozenVAE:
             raise FileNotFoundError(f"{run_dir} holds no train.vae checkpoint")
         saved = checkpoint.load_meta(checkpoint.step_dir(run_dir, step)).config
         self.cfg: vae.VAEConfig = cli.from_dict(VAETrainConfig, saved).vae
-        template = jax.eval_shape(lambda: vae.init(jax.random.key(0), self.cfg))
-        template = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
+        template = vae.init(jax.random.key(0), self.cfg)  # shapes only; overwritten by the load
         self.params, _ = latest_params(run_dir, template)
         stats_path = os.path.join(run_dir, STATS_FILE)
         if not os.path.isfile(stats_path):

@@ -55,7 +55,7 @@ def model_batch(frozen: common.FrozenVAE | None, vae_params, batch):
     """Training sample (DESIGN.md) -> flow.loss inputs, latents from the frozen VAE."""
     lat = common.encode_clip(vae_params, frozen.cfg, frozen.mean_C, frozen.std_C, batch["depth"])
     out = {k: batch[k] for k in ("state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "label_free")}
-    out.update(cond_latent=lat[:, :1], future_latent=lat[:, 1:])
+    out.update(cond_latent=lat[:, 0], future_latent=lat[:, 1:])
     return out
 
 

@@ -1,0 +1,127 @@
+"""`python -m train.distill`: the distilled conditioning-frame encoder (paper: 21 ms -> 1.5 ms).
+
+A small 2-D CNN (fpjax.distill) regresses the frozen VAE's posterior mean of the conditioning frame
+(`vae.encode_frame`), MSE in the standardised latent space the model sees. At the end it reports the
+held-out regression error and both encoders' latency at batch 1 on this device (median of 100 jitted
+calls), and writes run_dir/summary.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fpjax import checkpoint, distill, optim, vae
+from train import cli, common, loop
+
+
+@dataclasses.dataclass(frozen=True)
+class DistillTrainConfig:
+    run_dir: str = "runs/distill"
+    data: common.DataConfig = common.DataConfig()
+    vae_run: str = ""
+    encoder: distill.DistillConfig = distill.PRESETS["small"]
+    loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=32, ckpt_every=500)
+    optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, total_steps=2000, ema_decay=0.99)
+    eval_batches: int = 4
+
+
+PRESETS = {
+    "small": DistillTrainConfig(),
+    "quick": DistillTrainConfig(
+        run_dir="runs/quick/distill",
+        data=common.DataConfig(sim=("runs/quick/data",), cache_dir="runs/quick/cache"),
+        vae_run="runs/quick/vae",
+        encoder=distill.PRESETS["tiny"],
+        loop=loop.LoopConfig(steps=60, batch_size=8, log_every=10, ckpt_every=60, resume=True),
+        optim=optim.OptimConfig(lr=3e-3, warmup_steps=10, total_steps=60, ema_decay=0.9),
+        eval_batches=2,
+    ),
+    "base": DistillTrainConfig(
+        encoder=distill.PRESETS["base"],
+        loop=loop.LoopConfig(steps=20000, batch_size=128, ckpt_every=2000),
+        optim=optim.OptimConfig(lr=1e-3, warmup_steps=500, total_steps=20000),
+    ),
+}
+
+
+def _median_ms(fn, x, runs=100) -> float:
+    jax.block_until_ready(fn(x))
+    t = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(x))
+        t.append(time.perf_counter() - t0)
+    return float(np.median(t) * 1e3)
+
+
+def load_encoder(run_dir: str):
+    """(EMA params, DistillConfig) of the newest checkpoint of a train.distill run."""
+    step = checkpoint.latest_step(run_dir)
+    if step is None:
+        raise FileNotFoundError(f"{run_dir} holds no train.distill checkpoint")
+    saved = checkpoint.load_meta(checkpoint.step_dir(run_dir, step)).config
+    dcfg = cli.from_dict(DistillTrainConfig, saved).encoder
+    template = distill.init(jax.random.key(0), dcfg)  # shapes only; overwritten by the load
+    return common.latest_params(run_dir, template)[0], dcfg
+
+
+def main(cfg: DistillTrainConfig) -> dict:
+    loop.maybe_initialize_distributed()
+    if not cfg.vae_run:
+        raise ValueError("--vae_run=DIR is required: the frozen VAE whose latents are distilled")
+    frozen = common.FrozenVAE(cfg.vae_run)
+    if cfg.encoder.latent_channels != frozen.cfg.latent_channels:
+        raise ValueError(
+            f"encoder.latent_channels={cfg.encoder.latent_channels} but the VAE in {cfg.vae_run} has "
+            f"{frozen.cfg.latent_channels}"
+        )
+    ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
+
+    def target(depth_BxHxW):
+        z = vae.encode_frame(frozen.params, frozen.cfg, depth_BxHxW)
+        return jax.lax.stop_gradient((z - frozen.mean_C) / frozen.std_C)
+
+    def loss_fn(params, batch, key):
+        z = distill.apply(params, cfg.encoder, batch["frame"])
+        z = (z - frozen.mean_C) / frozen.std_C
+        mse = jnp.mean(jnp.square(z - target(batch["frame"])))
+        return mse, {"mse": mse}
+
+    # Distil on every frame of the clip: all of them are conditioning frames of some sample.
+    def batch_at(step):
+        d = ds.batch_at(step)["depth"]
+        rng = np.random.default_rng([cfg.loop.seed, step])
+        return {"frame": d[np.arange(len(d)), rng.integers(0, d.shape[1], len(d))]}
+
+    state = loop.run(
+        cfg.run_dir, cfg.loop, cfg.optim, loss_fn,
+        lambda: distill.init(jax.random.key(cfg.loop.seed), cfg.encoder),
+        batch_at, dataclasses.asdict(cfg), desc="distill",
+    )  # fmt: skip
+    params = jax.device_get(optim.ema_params(state.opt))
+    held = [batch_at(10**9 + i)["frame"] for i in range(cfg.eval_batches)]
+    mse = float(np.mean([float(loss_fn(params, {"frame": f}, None)[0]) for f in held]))
+    var = float(np.mean([float(jnp.var(target(f))) for f in held]))
+    one = held[0][:1]
+    summary = {
+        "steps": int(state.step),
+        "heldout_mse_standardised": mse,
+        "target_variance": var,
+        "vae_encoder_ms": _median_ms(jax.jit(lambda x: vae.encode_frame(frozen.params, frozen.cfg, x)), one),
+        "distilled_encoder_ms": _median_ms(jax.jit(lambda x: distill.apply(params, cfg.encoder, x)), one),
+        "device": jax.devices()[0].device_kind,
+    }
+    common.write_json_atomic(os.path.join(cfg.run_dir, "summary.json"), summary)
+    print("distill: " + json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main(cli.parse(DistillTrainConfig, PRESETS, prog="train.distill"))

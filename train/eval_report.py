@@ -1,0 +1,168 @@
+"""Tables and figures of train.evaluate: Markdown like the paper's Table I, Fig. 4, 5 and 6 as PNG."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import closed_loop, forest
+from envs import env as envlib
+
+_ROWS = [
+    ("success_rate", "Success rate", "{:.0%}"),
+    ("collision_rate", "Collision rate", "{:.0%}"),
+    ("timeout_rate", "Timeout rate", "{:.0%}"),
+    ("time", "Task time (s)", "{:.2f} ± {:.2f}"),
+    ("mean_speed", "Mean speed (m/s)", "{:.2f} ± {:.2f}"),
+    ("peak_speed", "Peak speed (m/s)", "{:.2f} ± {:.2f}"),
+    ("v_cmd_ratio", "v_cmd ratio", "{:.3f} ± {:.3f}"),
+    ("norm_jerk", "Normalized jerk", "{:.3g} ± {:.3g}"),
+]
+
+
+def _fmt(fmt: str, value) -> str:
+    return fmt.format(*value) if isinstance(value, list) else fmt.format(value)
+
+
+def _pooled_over_sparsity(results: dict, name: str) -> dict:
+    """Episode-weighted pooling of the per-sparsity pooled metrics (means only for the ± rows)."""
+    cells = list(results["grid"][name].values())
+    n = np.array([c["pooled"]["episodes"] for c in cells], float)
+    out = {}
+    for key, _, _ in _ROWS:
+        vals = [c["pooled"][key] for c in cells]
+        if isinstance(vals[0], list):
+            means = np.array([v[0] for v in vals])
+            stds = np.array([v[1] for v in vals])
+            ok = np.isfinite(means)
+            out[key] = [float(np.average(means[ok], weights=n[ok])) if ok.any() else float("nan"),
+                        float(np.average(stds[ok], weights=n[ok])) if ok.any() else float("nan")]  # fmt: skip
+        else:
+            out[key] = float(np.average(vals, weights=n))
+    return out
+
+
+def markdown(results: dict) -> str:
+    names = list(results["grid"])
+    lines = ["## Closed-loop results (all speeds and sparsities pooled)", ""]
+    lines.append("| Metric | " + " | ".join(names) + " |")
+    lines.append("|---|" + "---|" * len(names))
+    pooled = {n: _pooled_over_sparsity(results, n) for n in names}
+    for key, label, fmt in _ROWS:
+        lines.append(f"| {label} | " + " | ".join(_fmt(fmt, pooled[n][key]) for n in names) + " |")
+    lat = results.get("latency_ms", {})
+    lines.append(
+        "| Planning latency (ms) | " + " | ".join(f"{lat.get(n, float('nan')):.2f}" for n in names) + " |"
+    )
+    lines += ["", "## Success rate by sparsity and commanded speed", ""]
+    sparsities = list(next(iter(results["grid"].values())))
+    for s in sparsities:
+        speeds = list(results["grid"][names[0]][s]["by_speed"])
+        lines.append(f"Sparsity {s}:")
+        lines.append("")
+        lines.append("| Planner | " + " | ".join(f"{v} m/s" for v in speeds) + " |")
+        lines.append("|---|" + "---|" * len(speeds))
+        for n in names:
+            row = results["grid"][n][s]["by_speed"]
+            lines.append(f"| {n} | " + " | ".join(f"{row[v]['success_rate']:.0%}" for v in speeds) + " |")
+        lines.append("")
+    if "indoor" in results:
+        lines += ["## Zero-shot man-made layout (boxes and walls)", ""]
+        lines.append("| Planner | Success | Collision | Mean speed (m/s) |")
+        lines.append("|---|---|---|---|")
+        for n, r in results["indoor"].items():
+            lines.append(
+                f"| {n} | {r['success_rate']:.0%} | {r['collision_rate']:.0%} | {r['mean_speed'][0]:.2f} |"
+            )
+    lines.append("")
+    lines.append(f"Device: {results.get('device')}, wall time {results.get('wall_s', float('nan')):.1f} s.")
+    return "\n".join(lines) + "\n"
+
+
+def figures(results: dict, traces: dict, planners: dict, cfg) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results["grid"])
+    sparsities = list(results["grid"][names[0]])
+    fig, axes = plt.subplots(1, len(sparsities), figsize=(5 * len(sparsities), 3.6), squeeze=False)
+    for ax, s in zip(axes[0], sparsities, strict=True):
+        for n in names:
+            row = results["grid"][n][s]["by_speed"]
+            ax.plot([float(v) for v in row], [row[v]["success_rate"] for v in row], marker="o", label=n)
+        ax.set(
+            title=f"Sparsity {s}", xlabel="commanded speed (m/s)", ylabel="success rate", ylim=(-0.05, 1.05)
+        )
+        ax.grid(alpha=0.3)
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(cfg.out_dir, "success_vs_speed.png"), dpi=120)
+    plt.close(fig)
+
+    if traces:
+        (name, s), (world, trace, ep) = next(iter(traces.items()))
+        ok = np.nonzero(ep["success"])[0]
+        b = int(ok[0]) if ok.size else 0
+        done = np.asarray(trace["done"][:, b])
+        end = int(np.argmax(done)) + 1 if done.any() else done.size
+        pos, vel = np.asarray(trace["pos"][:end, b]), np.asarray(trace["vel"][:end, b])
+        fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(9, 6), gridspec_kw={"height_ratios": [2, 1]})
+        trees = world.trees_Nx3[b][world.tree_valid_N[b]]
+        for x, y, r in trees:
+            ax0.add_patch(plt.Circle((x, y), r, color="0.4"))
+        ax0.plot(pos[:, 0], pos[:, 1], "r-", lw=2, label=f"{name} (sparsity {s})")
+        ax0.plot(*world.start_x3[b][:2], "go")
+        ax0.plot(*world.goal_x3[b][:2], "b*", ms=12)
+        ax0.set(aspect="equal", xlabel="x (m)", ylabel="y (m)")
+        ax0.legend(loc="upper left", fontsize=8)
+        t = np.arange(end) * 0.1
+        ax1.plot(t, np.linalg.norm(vel, axis=-1))
+        ax1.axhline(ep["speed_cmd"][b], ls="--", c="k", lw=0.8, label="commanded")
+        ax1.set(xlabel="time (s)", ylabel="speed (m/s)")
+        ax1.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(cfg.out_dir, "flight.png"), dpi=120)
+        plt.close(fig)
+
+    if (
+        "flowpilot" in planners
+        and planners["flowpilot"][1] is not None
+        and planners["flowpilot"][1].cfg.video
+    ):
+        future_depth_strip(planners["flowpilot"][1], cfg, plt)
+
+
+def future_depth_strip(policy, cfg, plt, at_step: int = 6) -> None:
+    """Fig. 6: predicted (VAE-decoded) against observed future depth along one closed-loop flight."""
+    ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=cfg.sparsities[0]))
+    state = closed_loop.reset_episodes(jax.random.key(cfg.seed)[None], jnp.array([cfg.speeds[0]]), ecfg)
+    planner = policy.planner()
+    step = jax.jit(lambda s, k: jax.vmap(envlib.step)(s, planner.plan((), s, k)[1]))
+    frames, pred = [], None
+    for i in range(at_step + 17):
+        if i == at_step:
+            o = state.obs
+            out = policy.plan(jax.random.key(3), o.depth_HxW, o.state_goal_25, o.speed_cmd,
+                              o.prev_ctrl_8x3, o.prev_valid)  # fmt: skip
+            cond = policy.cond_latent(o.depth_HxW)
+            pred = np.asarray(policy.decode_future(cond, out["future_latent"])[0])
+        frames.append(np.asarray(state.obs.depth_HxW[0]))
+        state = step(state, jax.random.key(100 + i))
+    real = np.stack(frames[at_step : at_step + 17 : 2])
+    fig, axes = plt.subplots(2, 9, figsize=(18, 3.2))
+    for k in range(9):
+        for row, img, label in ((0, real[k], "observed"), (1, pred[k], "predicted")):
+            axes[row][k].imshow(img, vmin=0, vmax=6, cmap="turbo")
+            axes[row][k].set_xticks([])
+            axes[row][k].set_yticks([])
+            if k == 0:
+                axes[row][k].set_ylabel(label)
+        axes[0][k].set_title(f"t + {0.2 * k:.1f} s", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(cfg.out_dir, "future_depth.png"), dpi=110)
+    plt.close(fig)

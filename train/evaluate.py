@@ -1,0 +1,209 @@
+"""`python -m train.evaluate`: the paper's closed-loop grid (Sec. IV-B) in our simulator.
+
+Every planner flies the same scenes and start-goal pairs: for sparsity s, trial i and speed v the
+world key is fold_in(fold_in(seed, s), i) and the speed v, identical across planners. A planner
+replans every 0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
+
+  flowpilot       a train.phase2 run, full joint denoising (3 Euler steps)
+  depth_frozen    the same run, video latents held at noise, t_v = 1 (paper Table I ablation)
+  action_only     a train.phase2 run of ModelConfig(video=False)
+  expert          the privileged planner (upper bound; it sees every obstacle)
+  yopo            reactive motion primitives on the current depth image, in the style of YOPO
+  ego             local map fused from depth + odometry, gradient optimization, in the style of EGO-Planner
+
+Metrics (per cell and pooled; README defines them): success rate, collision rate, timeout rate, task
+time (successful episodes), mean speed (path length / flight time), peak speed, v_cmd ratio (mean speed
+over commanded speed), normalized jerk (integral |j_ref|^2 dt * T^5 / L^2, dimensionless, T flight time,
+L path length), planning latency (median jitted plan at batch 1 on this device).
+
+Outputs in out_dir: results.json, table.md (like the paper's Table I), and figures: success_vs_speed.png
+(Fig. 4), flight.png (Fig. 5), future_depth.png (Fig. 6), plus the zero-shot indoor run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import closed_loop, forest
+from envs import env as envlib
+from envs import expert as expertlib
+from train import common
+
+ALL_PLANNERS = ("flowpilot", "depth_frozen", "action_only", "expert", "yopo", "ego")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    flowpilot_run: str = "runs/quick/phase2"
+    action_only_run: str = ""  # empty: the action_only planner is skipped
+    distill_run: str = ""  # empty: V_c from the VAE encoder
+    planners: tuple[str, ...] = ALL_PLANNERS
+    speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
+    sparsities: tuple[float, ...] = (10.0, 15.0)
+    trials: int = 20
+    seed: int = 0
+    max_time_s: float = 30.0
+    indoor: bool = True
+    indoor_speed: float = 3.0
+    figures: bool = True
+    latency_runs: int = 50
+    out_dir: str = "runs/eval"
+
+    def __post_init__(self):
+        bad = [p for p in self.planners if p not in ALL_PLANNERS]
+        if bad:
+            raise ValueError(f"EvalConfig.planners: unknown {bad}; choose from {ALL_PLANNERS}")
+        if self.trials < 1 or not self.speeds or not self.sparsities:
+            raise ValueError("EvalConfig needs trials >= 1 and at least one speed and sparsity")
+
+
+PRESETS = {
+    "default": EvalConfig(),
+    "quick": EvalConfig(speeds=(3.0, 6.0), sparsities=(15.0,), trials=2, max_time_s=12.0, latency_runs=5),
+}
+
+
+def make_planners(cfg: EvalConfig) -> dict:
+    """name -> (closed_loop.Planner, policy or None); planners whose inputs are missing are skipped."""
+    from envs.baselines import ego, yopo
+    from train.policy import Policy
+
+    out = {}
+    for name in cfg.planners:
+        if name in ("flowpilot", "depth_frozen"):
+            if not cfg.flowpilot_run:
+                continue
+            pol = Policy(cfg.flowpilot_run, mode="full" if name == "flowpilot" else "frozen",
+                         distill_run=cfg.distill_run)  # fmt: skip
+            if name == "depth_frozen" and not pol.cfg.video:
+                continue
+            out[name] = (pol.planner(), pol)
+        elif name == "action_only":
+            if cfg.action_only_run:
+                pol = Policy(cfg.action_only_run, distill_run=cfg.distill_run)
+                out[name] = (pol.planner(), pol)
+        elif name == "expert":
+            out[name] = (closed_loop.expert_planner(expertlib.ExpertConfig()), None)
+        elif name == "yopo":
+            out[name] = (yopo.planner(), None)
+        elif name == "ego":
+            out[name] = (ego.planner(), None)
+    return out
+
+
+def scenes(cfg: EvalConfig, sparsity: float):
+    """Keys and speeds of every (trial, speed) episode of one sparsity: the same for every planner."""
+    base = jax.random.fold_in(jax.random.key(cfg.seed), int(round(sparsity * 100)))
+    trial_keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(cfg.trials))
+    keys = jnp.repeat(trial_keys, len(cfg.speeds), axis=0)
+    speeds = jnp.tile(jnp.asarray(cfg.speeds, jnp.float32), cfg.trials)
+    return keys, speeds
+
+
+def episode_metrics(final: envlib.State, speeds_B) -> dict:
+    """Per-episode arrays (numpy) of everything the tables need."""
+    st, m = jax.device_get(final.status), jax.device_get(final.metrics)
+    t = np.asarray(m.time, np.float64)
+    length = np.asarray(m.path_length, np.float64)
+    mean_speed = length / np.maximum(t, 1e-9)
+    return {
+        "success": np.asarray(st.success),
+        "collision": np.asarray(st.collision),
+        "timeout": ~np.asarray(st.success) & ~np.asarray(st.collision),
+        "time": t,
+        "mean_speed": mean_speed,
+        "peak_speed": np.asarray(m.max_speed, np.float64),
+        "v_cmd_ratio": mean_speed / np.asarray(speeds_B, np.float64),
+        "norm_jerk": np.asarray(m.jerk_sq, np.float64) * t**5 / np.maximum(length, 1e-9) ** 2,
+        "speed_cmd": np.asarray(speeds_B, np.float64),
+    }
+
+
+def pool(ep: dict) -> dict:
+    ok = ep["success"]
+    out = {"episodes": int(ok.size)}
+    for k in ("success", "collision", "timeout"):
+        out[f"{k}_rate"] = float(np.mean(ep[k]))
+    for k in ("time", "mean_speed", "peak_speed", "v_cmd_ratio", "norm_jerk"):
+        vals = ep[k][ok]
+        out[k] = [float(vals.mean()), float(vals.std())] if vals.size else [float("nan"), float("nan")]
+    return out
+
+
+def fly(planner, ecfg: envlib.EnvConfig, keys, speeds, cfg: EvalConfig, record: bool):
+    steps = int(round(cfg.max_time_s / ecfg.replan_dt))
+    runner = jax.jit(lambda s, k: closed_loop.run(planner, s, k, steps, record=record))
+    return runner(closed_loop.reset_episodes(keys, speeds, ecfg), jax.random.key(cfg.seed + 7))
+
+
+def plan_latency_ms(planner, ecfg: envlib.EnvConfig, runs: int) -> float:
+    """Median wall time of one jitted replan at batch 1 (observation already on the device)."""
+    state = closed_loop.reset_episodes(jax.random.key(0)[None], jnp.array([5.0]), ecfg)
+    memory = planner.init(state)
+    fn = jax.jit(planner.plan)
+    jax.block_until_ready(fn(memory, state, jax.random.key(1)))
+    t = []
+    for i in range(runs):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(memory, state, jax.random.key(i)))
+        t.append(time.perf_counter() - t0)
+    return float(np.median(t) * 1e3)
+
+
+def main(cfg: EvalConfig) -> dict:
+    from train import eval_report
+
+    os.makedirs(cfg.out_dir, exist_ok=True)
+    planners = make_planners(cfg)
+    results = {"config": dataclasses.asdict(cfg), "device": jax.devices()[0].device_kind, "grid": {}}
+    traces = {}
+    t_all = time.perf_counter()
+    for s in cfg.sparsities:
+        ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=s), max_time=cfg.max_time_s)
+        keys, speeds = scenes(cfg, s)
+        for name, (planner, _) in planners.items():
+            t0 = time.perf_counter()
+            record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
+            final, trace = fly(planner, ecfg, keys, speeds, cfg, record)
+            ep = episode_metrics(final, speeds)
+            cells = {}
+            for v in cfg.speeds:
+                sel = ep["speed_cmd"] == v
+                cells[f"{v:g}"] = pool({k: a[sel] for k, a in ep.items()})
+            results["grid"].setdefault(name, {})[f"{s:g}"] = {"pooled": pool(ep), "by_speed": cells}
+            if record and trace is not None:
+                traces[(name, s)] = (jax.device_get(final.world), jax.device_get(trace), ep)
+            print(f"evaluate: {name} sparsity {s:g}: success {pool(ep)['success_rate']:.2f} "
+                  f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
+    ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
+    results["latency_ms"] = {n: plan_latency_ms(p, ecfg, cfg.latency_runs) for n, (p, _) in planners.items()}
+    if cfg.indoor:
+        icfg = envlib.EnvConfig(world=forest.WorldConfig(layout="indoor"), max_time=cfg.max_time_s)
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(cfg.seed + 99), i))(
+            jnp.arange(cfg.trials)
+        )
+        speeds = jnp.full((cfg.trials,), cfg.indoor_speed)
+        for name, (planner, _) in planners.items():
+            final, _ = fly(planner, icfg, keys, speeds, cfg, False)
+            results.setdefault("indoor", {})[name] = pool(episode_metrics(final, speeds))
+    results["wall_s"] = time.perf_counter() - t_all
+    common.write_json_atomic(os.path.join(cfg.out_dir, "results.json"), results)
+    with open(os.path.join(cfg.out_dir, "table.md"), "w") as f:
+        f.write(eval_report.markdown(results))
+    if cfg.figures:
+        eval_report.figures(results, traces, planners, cfg)
+    print(eval_report.markdown(results))
+    return results
+
+
+if __name__ == "__main__":
+    from train.cli import parse
+
+    main(parse(EvalConfig, PRESETS, prog="train.evaluate"))
