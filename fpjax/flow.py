@@ -1,0 +1,191 @@
+"""Flow matching for both streams (paper Sec. III-E). The one statement of the convention:
+
+    z_sigma = (1 - sigma) z0 + sigma eps,   eps ~ N(0, I),   sigma = 0 is data, sigma = 1 is noise;
+    target  u = eps - z0 = d z_sigma / d sigma;  the model predicts v ~ u given z_sigma and sigma,
+    and its flow-time inputs are sigma itself: t_a = sigma_A, t_v = sigma_V.
+
+Training draws sigma = s r / (1 + (s - 1) r), r ~ U(0, 1), s = SHIFT = 5, which concentrates on high
+noise, independently for the action (sigma_A) and the video (sigma_V) of every sample, so all
+world-model / policy regimes are covered (UniDiffuser). The loss is L = L_action + lam * L_video with
+each term the mean squared error over its elements (the paper's squared norm divided by the element
+count, so ``lam`` weighs per-element errors). The action latent z0^A is the expert's free points in
+fpjax.bernstein's normalized space; z0^V the future-depth latents (V_c stays clean).
+
+Phase 1 (``action_loss=False``): no action labels; the action is pure noise at sigma_A = 1, the
+constant t_a the Phase-1 mask relies on (fpjax.model). The previous-plan token is dropped to the null
+embedding with probability ``p_drop_prev`` (0.2), classifier-free style.
+
+Sampling integrates d z / d sigma = v with Euler steps on a static grid from sigma = 1 to 0,
+z <- z + (sigma_next - sigma) v, default 3 steps on a uniform grid (``shift=1``: with 3 steps the
+training shift would leave one big final step from 0.71 that lands between modes). ``mode="full"``
+denoises action and future video jointly; ``mode="frozen"`` holds the video latents at their
+initial noise with t_v = 1 and integrates the action alone (the paper's depth-frozen ablation); its
+returned future latent is the one-step estimate eps - v_V of the last evaluation. The free points are
+denormalized and completed to all 8 control points through fpjax.bernstein.
+
+API:
+    loss(params, cfg, key, batch, *, lam, mask_mode, action_loss, video_loss, p_drop_prev)
+        -> (scalar, metrics); batch keys: cond_latent, future_latent, state_goal, speed_cmd,
+        prev_ctrl, prev_valid, label_free (label_free only with action_loss)
+    sample(params, cfg, key, *, cond_latent, state_goal, speed_cmd, prev_ctrl, prev_valid, steps,
+        mode, shift) -> {"free_norm", "free", "ctrl", "future_latent"}
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fpjax import bernstein, statevec
+from fpjax import model as M
+
+SHIFT = 5.0
+P_DROP_PREV = 0.2
+
+
+def shift_sigma(sigma, s: float = SHIFT):
+    """sigma' = s sigma / (1 + (s - 1) sigma); monotone, fixes 0 and 1, s = 1 is the identity."""
+    return s * sigma / (1.0 + (s - 1.0) * sigma)
+
+
+def sample_sigma(key, shape, s: float = SHIFT):
+    """Shifted-uniform noise levels."""
+    return shift_sigma(jax.random.uniform(key, shape), s)
+
+
+def _bcast(sigma_B, z):
+    return jnp.reshape(sigma_B, sigma_B.shape + (1,) * (z.ndim - sigma_B.ndim))
+
+
+def interpolate(z0, eps, sigma_B):
+    """z_sigma = (1 - sigma) z0 + sigma eps with a per-sample sigma."""
+    s = _bcast(sigma_B, z0)
+    return (1.0 - s) * z0 + s * eps
+
+
+def velocity_target(z0, eps):
+    return eps - z0
+
+
+def sigma_grid(steps: int, shift: float = 1.0) -> np.ndarray:
+    """The sampler's static grid sigma_0 = 1 > ... > sigma_steps = 0, optionally shifted."""
+    return shift_sigma(np.linspace(1.0, 0.0, steps + 1), shift)
+
+
+def _conditioning(batch):
+    return {k: batch[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
+
+
+def _ego_state(state_goal):
+    return state_goal[..., statevec.P0], state_goal[..., statevec.V0], state_goal[..., statevec.A0]
+
+
+def loss(
+    params,
+    cfg: M.ModelConfig,
+    key,
+    batch,
+    *,
+    lam: float = 1.0,
+    mask_mode: str = "full",
+    action_loss: bool = True,
+    video_loss: bool = True,
+    p_drop_prev: float = P_DROP_PREV,
+    apply_fn=None,
+):
+    """L_action + lam * L_video for one batch; flags and mask are static. Returns (loss, metrics)."""
+    apply_fn = M.apply if apply_fn is None else apply_fn
+    k_sa, k_sv, k_ea, k_ev, k_drop = jax.random.split(key, 5)
+    B = batch["state_goal"].shape[0]
+    eps_a = jax.random.normal(k_ea, (B, M.N_FREE, 3))
+    if action_loss:
+        p0, v0, a0 = _ego_state(batch["state_goal"])
+        z0_a = bernstein.normalize(batch["label_free"], p0, v0, a0, batch["speed_cmd"], cfg.horizon_s)
+        sigma_a = sample_sigma(k_sa, (B,))
+    else:
+        z0_a, sigma_a = jnp.zeros_like(eps_a), jnp.ones((B,))
+    keep_prev = jax.random.uniform(k_drop, (B,)) >= p_drop_prev
+    inputs = dict(
+        _conditioning(batch),
+        prev_use=jnp.logical_and(batch["prev_valid"], keep_prev),
+        noisy_action=interpolate(z0_a, eps_a, sigma_a),
+        t_action=sigma_a,
+        noisy_video=None,
+        t_video=None,
+    )
+    if cfg.video:
+        z0_v = batch["future_latent"]
+        eps_v = jax.random.normal(k_ev, z0_v.shape, z0_v.dtype)
+        sigma_v = sample_sigma(k_sv, (B,))
+        inputs.update(noisy_video=interpolate(z0_v, eps_v, sigma_v), t_video=sigma_v)
+    v_video, v_action = apply_fn(params, cfg, **inputs, mask_mode=mask_mode)
+
+    total, metrics = jnp.zeros((), jnp.float32), {}
+    if action_loss:
+        l_a = jnp.mean(jnp.square(v_action.astype(jnp.float32) - velocity_target(z0_a, eps_a)))
+        total, metrics["loss_action"] = total + l_a, l_a
+    if cfg.video and video_loss:
+        l_v = jnp.mean(jnp.square(v_video.astype(jnp.float32) - velocity_target(z0_v, eps_v)))
+        total, metrics["loss_video"] = total + lam * l_v, l_v
+    metrics["loss"] = total
+    return total, metrics
+
+
+def sample(
+    params,
+    cfg: M.ModelConfig,
+    key,
+    *,
+    cond_latent,
+    state_goal,
+    speed_cmd,
+    prev_ctrl,
+    prev_valid,
+    steps: int = 3,
+    mode: str = "full",
+    shift: float = 1.0,
+    apply_fn=None,
+):
+    """Euler sampler (static ``steps``, ``mode`` and ``shift``); see the module docstring."""
+    if mode not in ("full", "frozen"):
+        raise ValueError(f"unknown sampler mode {mode!r}")
+    apply_fn = M.apply if apply_fn is None else apply_fn
+    B = state_goal.shape[0]
+    k_a, k_v = jax.random.split(key)
+    z_a = jax.random.normal(k_a, (B, M.N_FREE, 3))
+    z_v = None
+    if cfg.video:
+        h, w = cfg.latent_hw
+        z_v = jax.random.normal(k_v, (B, cfg.future_frames, h, w, cfg.latent_channels))
+    eps_v = z_v
+    cond = dict(cond_latent=cond_latent, state_goal=state_goal, speed_cmd=speed_cmd, prev_ctrl=prev_ctrl)
+    grid = sigma_grid(steps, shift)
+    v_v = None
+    for i in range(steps):
+        sig, dsig = float(grid[i]), float(grid[i + 1] - grid[i])
+        t_v = jnp.full((B,), 1.0 if mode == "frozen" else sig)
+        v_v, v_a = apply_fn(
+            params,
+            cfg,
+            **cond,
+            prev_use=prev_valid,
+            noisy_video=z_v,
+            t_video=t_v,
+            noisy_action=z_a,
+            t_action=jnp.full((B,), sig),
+            mask_mode="full",
+        )
+        z_a = z_a + dsig * v_a
+        if cfg.video and mode == "full":
+            z_v = z_v + dsig * v_v
+    if cfg.video and mode == "frozen":
+        z_v = eps_v - v_v  # one-step clean estimate at sigma_V = 1, for diagnostics only
+    p0, v0, a0 = _ego_state(state_goal)
+    free = bernstein.denormalize(z_a, p0, v0, a0, speed_cmd, cfg.horizon_s)
+    return {
+        "free_norm": z_a,
+        "free": free,
+        "ctrl": bernstein.full_points(p0, v0, a0, free, cfg.horizon_s),
+        "future_latent": z_v,
+    }

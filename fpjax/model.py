@@ -1,0 +1,363 @@
+"""The dual-stream mixture-of-transformers of FlowPilot (paper Sec. III-B, Fig. 2).
+
+Tokens, in the joint attention order (static slices, see ``layout``):
+
+    video stream   V_c  conditioning-frame latent, clean, patchified     (gh * gw tokens, t = 0)
+                   V    future latents, noisy, patchified                (F * gh * gw tokens, t = 1..F)
+    action stream  P    state-goal vector s (25)                          1 token
+                   S    commanded speed c                                 1 token
+                   T_p  previous plan, 8 control points in the body frame 1 token, or the learned
+                        null embedding where ``prev_use`` is False (no plan, or the p = 0.2 training drop)
+                   A    the five noisy normalized free control points     5 tokens
+                   R    register tokens                                   n_registers
+
+Video tokens carry 3-D RoPE over (t, h, w) in patch units; action tokens sit at position 0 (identity
+rotation) and are told apart by their own embeddings. Each layer applies, per stream, AdaLN-Zero
+modulation by the stream's flow-time embedding (t_v for video, t_a for action), its own QKV and output
+projections and FFN; the two streams meet in one joint attention. The heads of both streams share the
+attention width n_heads * head_dim, while the stream widths d_video, d_action may differ.
+
+Attention masks (True = may attend):
+    "full"    all tokens attend to all (Phase 2, inference).
+    "phase1"  V_c, V and P attend only among themselves; S, T_p, A and R are invisible to them (Phase 1).
+              S, T_p, A, R rows stay unrestricted: their outputs are unused there. P is modulated by
+              t_a, so Phase 1 passes a constant t_a (the flow module uses 1: the action is pure noise).
+
+Variants: ``ModelConfig(video=False)`` is the paper's action-only model: no future-depth stream and no
+video weights; V_c tokens are embedded into and processed by the action stream; v_video is None.
+Depth-frozen inference is a sampler mode (fpjax.flow): V held at noise with t_v = 1.
+
+Conditioning comes in SI units, exactly as DESIGN.md's training sample, and is scaled here
+(``normalize_conditioning``), so the exported model carries it too. The state-goal vector uses fixed
+scales (STATE_SCALE: 10 m, 10 m/s, 10 m/s^2, 10 m/s^3; the goal position then clipped to norm GOAL_CLIP,
+so a far goal reads "far in that direction"), never the commanded speed: P is visible in Phase 1, where
+the speed must stay hidden from the world tokens. Speed is divided by SPEED_SCALE; the previous plan
+becomes its offset from the current constant-acceleration extrapolation over L = max(speed, 1 m/s) * T,
+like the action latent (fpjax.bernstein). Latents (V_c, V) are taken as given: standardise them per
+channel first (fpjax.vae.latent_stats, fpjax.vae.standardize).
+
+API:
+    init(key, cfg) -> params
+    apply(params, cfg, *, cond_latent, noisy_video, t_video, state_goal, speed_cmd, prev_ctrl,
+          prev_use, noisy_action, t_action, mask_mode="full") -> (v_video | None, v_action)
+    attention_mask(cfg, mode) -> bool (N, N) numpy, layout(cfg) -> {name: slice}
+Costs live in fpjax.model_cost; presets in PRESETS.
+
+Shape legend: B batch, F future latent frames, h, w latent grid, C latent channels, N joint tokens,
+D stream width, gh = h / ph, gw = w / pw patch grid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fpjax import attention as att
+from fpjax import bernstein, nn, statevec
+
+N_FREE = 5  # free Bernstein control points b3..b7
+N_PREV = 8  # control points of the previous plan
+STATE_DIM = statevec.DIM
+SPEED_SCALE = 10.0  # m/s
+STATE_SCALE = 10.0  # m, m/s, m/s^2, m/s^3 for the state-goal entries
+GOAL_CLIP = 4.0  # goal distance cap after scaling (40 m)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    d_video: int = 64
+    d_action: int = 64
+    n_layers: int = 2
+    n_heads: int = 2
+    head_dim: int = 32
+    mlp_ratio: float = 4.0
+    ffn: str = "swiglu"  # or "gelu"
+    qk_norm: bool = True
+    latent_channels: int = 16
+    latent_hw: tuple[int, int] = (6, 10)
+    future_frames: int = 2
+    patch: tuple[int, int] = (2, 2)
+    n_registers: int = 4
+    time_freq_dim: int = 256
+    rope_theta: float = 10000.0
+    horizon_s: float = bernstein.HORIZON_S
+    video: bool = True  # False: the action-only variant
+
+    def __post_init__(self):
+        (h, w), (ph, pw) = self.latent_hw, self.patch
+        if h % ph or w % pw:
+            raise ValueError(f"latent grid {self.latent_hw} not divisible by patch {self.patch}")
+        if self.ffn not in ("swiglu", "gelu"):
+            raise ValueError(f"unknown ffn {self.ffn!r}")
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self.latent_hw[0] // self.patch[0], self.latent_hw[1] // self.patch[1]
+
+    @property
+    def patch_dim(self) -> int:
+        return self.patch[0] * self.patch[1] * self.latent_channels
+
+    @property
+    def n_cond(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    @property
+    def n_future(self) -> int:
+        return self.future_frames * self.n_cond if self.video else 0
+
+    @property
+    def n_action(self) -> int:
+        return 3 + N_FREE + self.n_registers
+
+    def hidden(self, d: int) -> int:
+        if self.ffn == "swiglu":
+            return nn.swiglu_hidden(d, self.mlp_ratio)
+        return int(self.mlp_ratio * d)
+
+
+PRESETS = {
+    # CI: seconds on a CPU.
+    "tiny": ModelConfig(
+        d_video=32, d_action=32, n_layers=2, n_heads=2, head_dim=16, n_registers=2, time_freq_dim=32
+    ),
+    # Minutes on a CPU.
+    "small": ModelConfig(d_video=128, d_action=96, n_layers=4, n_heads=4, head_dim=32, time_freq_dim=128),
+    # GPU / Jetson Orin NX: 62.3 M parameters, 2.76 GFLOP per denoising step, about 10 ms for the
+    # 3-step plan plus the distilled encoder on an Orin NX (estimate: fpjax.model_cost.summary).
+    "base": ModelConfig(d_video=512, d_action=384, n_layers=8, n_heads=8, head_dim=64),
+}
+
+
+def streams(cfg: ModelConfig) -> tuple[str, ...]:
+    return ("video", "action") if cfg.video else ("action",)
+
+
+def stream_sizes(cfg: ModelConfig) -> dict[str, int]:
+    if cfg.video:
+        return {"video": cfg.n_cond + cfg.n_future, "action": cfg.n_action}
+    return {"action": cfg.n_cond + cfg.n_action}
+
+
+def layout(cfg: ModelConfig) -> dict[str, slice]:
+    """Static slices of every token group in the joint sequence (video stream first)."""
+    sizes = [
+        ("V_c", cfg.n_cond),
+        ("V", cfg.n_future),
+        ("P", 1),
+        ("S", 1),
+        ("T_p", 1),
+        ("A", N_FREE),
+        ("R", cfg.n_registers),
+    ]
+    out, start = {}, 0
+    for name, n in sizes:
+        out[name] = slice(start, start + n)
+        start += n
+    return out
+
+
+def n_tokens(cfg: ModelConfig) -> int:
+    return sum(stream_sizes(cfg).values())
+
+
+def attention_mask(cfg: ModelConfig, mode: str) -> np.ndarray:
+    """Boolean (N, N) mask, rows are queries; see the module docstring for the modes."""
+    N = n_tokens(cfg)
+    mask = np.ones((N, N), bool)
+    if mode == "full":
+        return mask
+    if mode != "phase1":
+        raise ValueError(f"unknown mask mode {mode!r}")
+    if not cfg.video:
+        raise ValueError("the phase-1 mask needs the video stream")
+    lay = layout(cfg)
+    world = np.zeros(N, bool)
+    for name in ("V_c", "V", "P"):
+        world[lay[name]] = True
+    mask[world] = world  # world queries see world keys only
+    return mask
+
+
+def positions(cfg: ModelConfig) -> np.ndarray:
+    """(N, 3) RoPE positions (t, h, w): video patches on their grid, action tokens at 0."""
+    gh, gw = cfg.grid
+    t, i, j = np.meshgrid(np.arange(1 + cfg.future_frames), np.arange(gh), np.arange(gw), indexing="ij")
+    grid = np.stack([t, i, j], -1).reshape(-1, 3)
+    pos = np.zeros((n_tokens(cfg), 3), np.float32)
+    pos[layout(cfg)["V_c"]] = grid[: cfg.n_cond]
+    pos[layout(cfg)["V"]] = grid[cfg.n_cond : cfg.n_cond + cfg.n_future]
+    return pos
+
+
+def patchify(cfg: ModelConfig, z_BxTxhxwxC):
+    """(B, T, h, w, C) -> (B, T * gh * gw, ph * pw * C), tokens t-major then h, w."""
+    B, T, h, w, C = z_BxTxhxwxC.shape
+    (ph, pw), (gh, gw) = cfg.patch, cfg.grid
+    z = z_BxTxhxwxC.reshape(B, T, gh, ph, gw, pw, C).transpose(0, 1, 2, 4, 3, 5, 6)
+    return z.reshape(B, T * gh * gw, ph * pw * C)
+
+
+def unpatchify(cfg: ModelConfig, x_BxNxP, n_frames: int):
+    """Inverse of ``patchify``."""
+    B = x_BxNxP.shape[0]
+    (ph, pw), (gh, gw) = cfg.patch, cfg.grid
+    z = x_BxNxP.reshape(B, n_frames, gh, gw, ph, pw, cfg.latent_channels)
+    return z.transpose(0, 1, 2, 4, 3, 5, 6).reshape(B, n_frames, gh * ph, gw * pw, -1)
+
+
+def normalize_conditioning(cfg: ModelConfig, state_goal, speed_cmd, prev_ctrl):
+    """SI conditioning -> scaled model inputs: state (B, 25), speed (B, 1), previous plan (B, 24)."""
+    f = statevec.split(state_goal)
+    goal = f["pg"] / STATE_SCALE
+    goal = goal / jnp.maximum(1.0, jnp.linalg.norm(goal, axis=-1, keepdims=True) / GOAL_CLIP)
+    parts = [f["p0"], f["v0"], f["a0"], f["j0"]]
+    parts = [x / STATE_SCALE for x in parts] + [f["q"], goal]
+    parts += [f["vg"] / STATE_SCALE, f["ag"] / STATE_SCALE]
+    state = jnp.concatenate(parts, axis=-1)
+    T = cfg.horizon_s
+    base = bernstein.extrapolation_points(f["p0"], f["v0"], f["a0"], T)
+    prev = (prev_ctrl - base) / bernstein.length_scale(speed_cmd, T)
+    return state, (speed_cmd / SPEED_SCALE)[:, None], prev.reshape(prev_ctrl.shape[0], 3 * N_PREV)
+
+
+def _block_init(key, cfg: ModelConfig, d: int):
+    ka, km, kf = jax.random.split(key, 3)
+    return {
+        "adaln": nn.adaln_init(ka, d, d, 6),
+        "attn": att.mha_init(km, d, cfg.n_heads, cfg.head_dim, qk_norm=cfg.qk_norm),
+        "mlp": nn.mlp_init(kf, d, cfg.hidden(d), kind=cfg.ffn),
+    }
+
+
+def _head_init(key, d: int, d_out: int):
+    """DiT's final layer: LayerNorm without affine, AdaLN (shift, scale), zero-initialised linear."""
+    return {"adaln": nn.adaln_init(key, d, d, 2), "linear": nn.linear_init(key, d, d_out, zero=True)}
+
+
+def init(key, cfg: ModelConfig):
+    keys = iter(jax.random.split(key, 16 + 2 * cfg.n_layers))
+    da = cfg.d_action
+    p = {
+        "t_embed_action": nn.time_embed_init(next(keys), da, cfg.time_freq_dim),
+        "state_in": nn.linear_init(next(keys), STATE_DIM, da),
+        "speed_in": nn.linear_init(next(keys), 1, da),
+        "prev_in": nn.linear_init(next(keys), 3 * N_PREV, da),
+        "prev_null": nn.normal(next(keys), (da,), 0.02),
+        "action_in": nn.linear_init(next(keys), 3, da),
+        "action_pos": nn.normal(next(keys), (N_FREE, da), 0.02),
+        "registers": nn.normal(next(keys), (cfg.n_registers, da), 0.02),
+        "action_out": _head_init(next(keys), da, 3),
+    }
+    if cfg.video:
+        dv = cfg.d_video
+        p["video_in"] = nn.linear_init(next(keys), cfg.patch_dim, dv)
+        p["video_type"] = nn.normal(next(keys), (2, dv), 0.02)  # 0: clean V_c, 1: noisy V
+        p["t_embed_video"] = nn.time_embed_init(next(keys), dv, cfg.time_freq_dim)
+        p["video_out"] = _head_init(next(keys), dv, cfg.patch_dim)
+    else:
+        p["cond_in"] = nn.linear_init(next(keys), cfg.patch_dim, da)
+    dims = {"video": cfg.d_video, "action": da}
+    p["blocks"] = {
+        str(i): {s: _block_init(next(keys), cfg, dims[s]) for s in streams(cfg)} for i in range(cfg.n_layers)
+    }
+    return p
+
+
+def _block(p, cfg: ModelConfig, xs, cs, ang_NxK2, mask):
+    """One MoT layer: per-stream modulation and projections around one joint attention."""
+    mods, qs, ks, vs = {}, [], [], []
+    for s in streams(cfg):
+        mods[s] = nn.adaln(p[s]["adaln"], cs[s], 6)
+        shift, scale = mods[s][0], mods[s][1]
+        q, k, v = att.project_qkv(
+            p[s]["attn"], nn.modulate(nn.layernorm({}, xs[s]), shift, scale), cfg.n_heads
+        )
+        qs.append(q)
+        ks.append(k)
+        vs.append(v)
+    q, k, v = (jnp.concatenate(t, axis=1) for t in (qs, ks, vs))
+    o = att.attend(att.apply_rope(q, ang_NxK2), att.apply_rope(k, ang_NxK2), v, mask)
+    out, start = {}, 0
+    for s, n in stream_sizes(cfg).items():
+        _, _, gate1, shift2, scale2, gate2 = mods[s]
+        x = xs[s] + gate1[:, None] * att.project_out(p[s]["attn"], o[:, start : start + n])
+        h = nn.modulate(nn.layernorm({}, x), shift2, scale2)
+        out[s] = x + gate2[:, None] * nn.mlp(p[s]["mlp"], h)
+        start += n
+    return out
+
+
+def _head(p, x_BxTxD, c_BxD):
+    shift, scale = nn.adaln(p["adaln"], c_BxD, 2)
+    return nn.linear(p["linear"], nn.modulate(nn.layernorm({}, x_BxTxD), shift, scale))
+
+
+def apply(
+    params,
+    cfg: ModelConfig,
+    *,
+    cond_latent,
+    noisy_video,
+    t_video,
+    state_goal,
+    speed_cmd,
+    prev_ctrl,
+    prev_use,
+    noisy_action,
+    t_action,
+    mask_mode: str = "full",
+):
+    """Velocity predictions (v_video (B, F, h, w, C) or None, v_action (B, 5, 3)).
+
+    cond_latent (B, h, w, C) clean V_c; noisy_video (B, F, h, w, C) and t_video (B,) (ignored when
+    cfg.video is False); state_goal (B, 25) SI, body frame; speed_cmd (B,) m/s; prev_ctrl (B, 8, 3)
+    metres; prev_use (B,) bool; noisy_action (B, 5, 3) normalized; t_action (B,). mask_mode is
+    static: "full" or "phase1". The compute dtype is the parameters' (cast the tree for bf16).
+    """
+    dt = params["action_in"]["weight"].dtype
+    B = state_goal.shape[0]
+    state, speed, prev = normalize_conditioning(cfg, state_goal, speed_cmd, prev_ctrl)
+    prev = nn.linear(params["prev_in"], prev.astype(dt))
+    prev = jnp.where(prev_use[:, None], prev, params["prev_null"].astype(prev.dtype))
+    x_a = jnp.concatenate(
+        [
+            nn.linear(params["state_in"], state.astype(dt))[:, None],
+            nn.linear(params["speed_in"], speed.astype(dt))[:, None],
+            prev[:, None],
+            nn.linear(params["action_in"], noisy_action.astype(dt)) + params["action_pos"],
+            jnp.broadcast_to(params["registers"], (B, *params["registers"].shape)).astype(dt),
+        ],
+        axis=1,
+    )
+    cond_tokens = patchify(cfg, cond_latent[:, None].astype(dt))
+    xs = {"action": x_a}
+    cs = {"action": nn.time_embed(params["t_embed_action"], t_action)}
+    if cfg.video:
+        vtype = params["video_type"]
+        v_c = nn.linear(params["video_in"], cond_tokens) + vtype[0]
+        v = nn.linear(params["video_in"], patchify(cfg, noisy_video.astype(dt))) + vtype[1]
+        xs["video"] = jnp.concatenate([v_c, v], axis=1)
+        cs["video"] = nn.time_embed(params["t_embed_video"], t_video)
+    else:
+        xs["action"] = jnp.concatenate([nn.linear(params["cond_in"], cond_tokens), x_a], axis=1)
+
+    ang = att.rope_angles(jnp.asarray(positions(cfg)), cfg.head_dim, cfg.rope_theta)
+    mask = None if mask_mode == "full" else jnp.asarray(attention_mask(cfg, mask_mode))
+    for i in range(cfg.n_layers):
+        xs = _block(params["blocks"][str(i)], cfg, xs, cs, ang, mask)
+
+    a0 = 3 + (0 if cfg.video else cfg.n_cond)  # A follows P, S, T_p in the action stream
+    v_action = _head(params["action_out"], xs["action"][:, a0 : a0 + N_FREE], cs["action"])
+    if not cfg.video:
+        return None, v_action
+    v_tokens = _head(params["video_out"], xs["video"][:, cfg.n_cond :], cs["video"])
+    return unpatchify(cfg, v_tokens, cfg.future_frames), v_action
+
+
+def count_params(params) -> int:
+    return int(sum(math.prod(x.shape) for x in jax.tree.leaves(params)))
