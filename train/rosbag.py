@@ -35,7 +35,6 @@ import os
 import zlib
 from dataclasses import dataclass, field
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,6 +82,8 @@ class BagConfig:
 
 
 def _fill_small_holes(depth_HxW: np.ndarray, max_hole_px: int) -> np.ndarray:
+    import cv2  # imported where used: training on sim shards needs no opencv
+
     invalid = (depth_HxW <= 0).astype(np.uint8)
     _, labels, stats, _ = cv2.connectedComponentsWithStats(invalid, connectivity=4)
     small = (invalid > 0) & (stats[labels, cv2.CC_STAT_AREA] <= max_hole_px)
@@ -98,6 +99,7 @@ def _fill_small_holes(depth_HxW: np.ndarray, max_hole_px: int) -> np.ndarray:
 
 def preprocess_depth(raw_HxW: np.ndarray, scale_m: float = 0.001, cfg: DepthConfig = DepthConfig()):
     """Raw depth image (counts or metres) -> (96, 160) float32 metres, 0 = invalid (module doc)."""
+    import cv2
     d64 = np.asarray(raw_HxW, np.float64) * scale_m  # float64 so 6000 mm is exactly 6 m
     valid = np.isfinite(d64) & (d64 > 0) & (d64 >= cfg.min_range_m) & (d64 <= cfg.max_range_m)
     d = np.where(valid, d64, 0.0).astype(np.float32)

@@ -1,0 +1,122 @@
+"""train.vae -> train.phase1 -> train.phase2 -> train.policy on tiny configs and a tiny shard set."""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from envs import mcap_shards
+from fpjax import bernstein as bz
+from fpjax import model as M
+from fpjax import optim
+from fpjax import statevec as sv
+from train import cli, common, loop, phase1, phase2, vae
+from train.policy import Policy
+from train.wam import WAMTrainConfig, initial_params
+
+
+def _write_shards(out_dir, n=24, seed=0):
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.5, 6.0, size=(n, 9, 96, 160)).astype(np.float32)
+    depth[:, :, :10] = 0.0  # invalid rows, as the sky reads
+    sg = np.zeros((n, 25), np.float32)
+    sg[:, sv.V0] = rng.normal(size=(n, 3)) * [3, 0.5, 0.2]
+    sg[:, sv.Q] = [1, 0, 0, 0]
+    sg[:, sv.PG] = [30, 0, 0]
+    batch = {
+        "depth": depth,
+        "state_goal": sg,
+        "speed_cmd": rng.uniform(3, 8, n).astype(np.float32),
+        "prev_ctrl": rng.normal(size=(n, 8, 3)).astype(np.float32),
+        "prev_valid": rng.uniform(size=n) > 0.3,
+        "label_free": rng.normal(size=(n, 5, 3)).astype(np.float32),
+        "episode_id": np.arange(n, dtype=np.int64),
+        "world_id": np.arange(n, dtype=np.int64),
+        "level": np.zeros(n, np.int8),
+    }
+    with mcap_shards.ShardWriter(str(out_dir), n, {"config": {}, "seed": seed, "level": 0}) as w:
+        w.add(batch)
+    return batch
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    _write_shards(root / "data")
+    data = common.DataConfig(
+        sim=(str(root / "data"),), cache_dir=str(root / "cache"), level_weights=(1, 0, 0)
+    )
+    tiny_loop = loop.LoopConfig(steps=3, batch_size=4, log_every=1, ckpt_every=3)
+    opt = optim.OptimConfig(lr=1e-3, warmup_steps=1, total_steps=3)
+    vae_cfg = dataclasses.replace(vae.PRESETS["tiny"], run_dir=str(root / "vae"), data=data, loop=tiny_loop)
+    vae_summary = vae.main(vae_cfg)
+    model = M.PRESETS["tiny"]
+    p1 = WAMTrainConfig(run_dir=str(root / "p1"), phase=1, data=data, vae_run=str(root / "vae"),
+                        model=model, loop=tiny_loop, optim=opt)  # fmt: skip
+    phase1.main(p1)
+    p2 = phase2.Phase2Config(
+        wam=dataclasses.replace(p1, run_dir=str(root / "p2"), phase=2, init_from=str(root / "p1"))
+    )
+    p2_summary = phase2.main(p2)
+    return root, vae_summary, p2_summary, p1
+
+
+def test_vae_summary_and_stats(runs):
+    root, vae_summary, _, _ = runs
+    assert {"vae_future_l1_m", "copy_last_frame_l1_m"} <= set(vae_summary)
+    stats = json.load(open(root / "vae" / common.STATS_FILE))
+    assert len(stats["mean"]) == vae.PRESETS["tiny"].vae.latent_channels
+    assert all(s > 0 for s in stats["std"])
+
+
+def test_phase2_starts_from_phase1_and_trains_both_losses(runs):
+    root, _, p2_summary, p1 = runs
+    assert (
+        p2_summary["steps"] == 3
+        and np.isfinite(p2_summary["loss_action"])
+        and np.isfinite(p2_summary["loss_video"])
+    )
+    logs = [json.loads(x) for x in open(root / "p1" / "metrics.jsonl")]
+    assert "loss_action" not in logs[-1] and "loss_video" in logs[-1]
+    # Phase 2's initial parameters are Phase 1's EMA weights: check one video-stream leaf that
+    # both runs saved, through the config the checkpoint carries.
+    params1, cfg1 = common.latest_params(str(root / "p1"), M.init(jax.random.key(0), p1.model))
+    assert cli.from_dict(WAMTrainConfig, cfg1).phase == 1
+    fresh = M.init(jax.random.key(p1.loop.seed), p1.model)
+    init2 = initial_params(dataclasses.replace(p1, phase=2, init_from=str(root / "p1")))
+    for a, b in zip(jax.tree.leaves(init2), jax.tree.leaves(params1), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert any(not np.array_equal(np.asarray(b), np.asarray(c)) for b, c in
+               zip(jax.tree.leaves(params1), jax.tree.leaves(fresh), strict=True))  # fmt: skip
+
+
+@pytest.mark.parametrize("mode", ["full", "frozen"])
+def test_policy_plans_from_a_checkpoint(runs, mode):
+    root = runs[0]
+    pol = Policy(str(root / "p2"), mode=mode)
+    rng = np.random.default_rng(1)
+    B = 3
+    sg = np.zeros((B, 25), np.float32)
+    sg[:, sv.V0] = rng.normal(size=(B, 3))
+    sg[:, sv.A0] = rng.normal(size=(B, 3))
+    sg[:, sv.Q] = [1, 0, 0, 0]
+    depth = rng.uniform(0, 6, (B, 96, 160)).astype(np.float32)
+    speed, prev = np.full(B, 5.0, np.float32), np.zeros((B, 8, 3), np.float32)
+    out = pol.plan(jax.random.key(0), depth, sg, speed, prev, np.zeros(B, bool))
+    ctrl = np.asarray(out["ctrl"])
+    assert ctrl.shape == (B, 8, 3) and np.all(np.isfinite(ctrl))
+    np.testing.assert_allclose(np.asarray(bz.velocity(ctrl, 0.0)), sg[:, sv.V0], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(bz.acceleration(ctrl, 0.0)), sg[:, sv.A0], atol=1e-3)
+    frames = np.asarray(
+        pol.decode_future(pol.cond_latent(np.ones((1, 96, 160), np.float32)), out["future_latent"][:1])
+    )
+    assert frames.shape == (1, 9, 96, 160)
+
+
+def test_missing_vae_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="vae_run"):
+        phase1.main(WAMTrainConfig(run_dir=str(tmp_path / "x"), phase=1))
+    with pytest.raises(ValueError, match="phase"):
+        WAMTrainConfig(phase=3)
