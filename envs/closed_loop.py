@@ -117,20 +117,25 @@ class ExpertEvalConfig:
 
 
 def main(cfg: ExpertEvalConfig) -> dict:
+    """Every speed of one sparsity flies in one batch: trials x speeds worlds, one compile."""
     results = {}
     planner = expert_planner(cfg.expert)
     for s in cfg.sparsities:
         ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=s))
-        runner = jax.jit(lambda st, k, ecfg=ecfg: run(planner, st, k, cfg.max_steps)[0])
+        t0 = time.perf_counter()
+        trial_keys = jax.random.split(jax.random.key(cfg.seed), cfg.trials)
+        keys = jnp.repeat(trial_keys, len(cfg.speeds), axis=0)
+        speeds = jnp.tile(jnp.asarray(cfg.speeds, jnp.float32), cfg.trials)
+        runner = jax.jit(lambda st, k: run(planner, st, k, cfg.max_steps)[0])
+        final = runner(reset_episodes(keys, speeds, ecfg), jax.random.key(cfg.seed + 1))
+        jax.block_until_ready(final.status)
+        wall = time.perf_counter() - t0
         for v in cfg.speeds:
-            t0 = time.perf_counter()
-            keys = jax.random.split(jax.random.key(cfg.seed), cfg.trials)
-            speeds = jnp.full((cfg.trials,), v)
-            final = runner(reset_episodes(keys, speeds, ecfg), jax.random.key(cfg.seed + 1))
-            r = summarize(final, speeds)
-            r["wall_s"] = time.perf_counter() - t0
+            sel = np.asarray(speeds) == v
+            r = summarize(jax.tree.map(lambda x, sel=sel: x[sel], final), speeds[sel])
             results[f"sparsity={s:g},speed={v:g}"] = r
             print(f"sparsity {s:g} speed {v:g}: " + json.dumps(r), file=sys.stderr, flush=True)
+        print(f"sparsity {s:g}: {keys.shape[0]} episodes in {wall:.1f} s", file=sys.stderr, flush=True)
     if cfg.out:
         with open(cfg.out, "w") as f:
             json.dump(results, f, indent=1)
