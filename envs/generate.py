@@ -183,6 +183,14 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
     return counts
 
 
+def _steady(marks: dict, steps: int, dt: float) -> float:
+    """Flight hours per wall minute after the first chunk (excludes compilation)."""
+    if "first" not in marks or steps <= marks["first"][1]:
+        return float("nan")
+    t1, s1 = marks["first"]
+    return (steps - s1) * dt / 3600 / max((time.perf_counter() - t1) / 60, 1e-9)
+
+
 def main(cfg: GenerateConfig) -> dict:
     from train.loop import data_mesh, maybe_initialize_distributed
 
@@ -207,6 +215,7 @@ def main(cfg: GenerateConfig) -> dict:
 
     total = {"episodes": 0, "success": 0, "collision": 0, "steps": 0, "samples": 0}
     t0 = time.perf_counter()
+    marks: dict = {}
     meta = {
         "config": json.dumps(dataclasses.asdict(cfg), sort_keys=True),
         "seed": cfg.seed,
@@ -221,6 +230,8 @@ def main(cfg: GenerateConfig) -> dict:
 
         def progress(c, segment=segment):
             steps = total["steps"] + c["steps"]
+            if "first" not in marks:  # after the first chunk: compilation is behind us
+                marks["first"] = (time.perf_counter(), steps)
             rate = steps / max(time.perf_counter() - t0, 1e-9)
             frac = (segment - first + c["steps"] / (cfg.worlds * cfg.segment_steps)) / max(
                 cfg.segments - first, 1
@@ -258,6 +269,7 @@ def main(cfg: GenerateConfig) -> dict:
         "expert_collision_rate": total["collision"] / max(total["episodes"], 1),
         "wall_s": wall,
         "flight_hours_per_minute": hours / max(wall / 60, 1e-9),
+        "steady_flight_hours_per_minute": _steady(marks, total["steps"], cfg.env.replan_dt),
         "out_dir": cfg.out_dir,
     }
     print("generate: " + json.dumps(summary))
