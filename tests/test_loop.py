@@ -109,6 +109,26 @@ SHARDED_SCRIPT = textwrap.dedent(
     np.testing.assert_allclose(out[1][0], out[8][0], rtol=1e-6, atol=1e-6)
     for a, b in zip(out[1][1], out[8][1]):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    # The FlowPilot step itself (tiny preset, Phase-2 losses) on the same global batch.
+    from fpjax import flow, model as M, optim
+    from train.bench import synthetic_batch
+    mcfg = M.PRESETS["tiny"]
+    ocfg = optim.OptimConfig(lr=1e-3, warmup_steps=1, total_steps=10)
+    loss = lambda p, b, k: flow.loss(p, mcfg, k, b, lam=1.0, mask_mode="full")
+    batch = jax.device_get(synthetic_batch(mcfg, 8, jax.random.key(3)))
+    res = {}
+    for n in (1, 8):
+        mesh = loop.data_mesh(jax.devices()[:n])
+        step = loop.make_train_step(loss, ocfg, mesh=mesh)
+        state = loop.replicate(loop.init_state(M.init(jax.random.key(0), mcfg), ocfg, 0), mesh)
+        losses = []
+        for i in range(2):
+            state, m = step(state, loop.shard_batch(batch, mesh))
+            losses.append(float(m["loss"]))
+        res[n] = (losses, [np.asarray(x) for x in jax.tree.leaves(state.params)])
+    np.testing.assert_allclose(res[1][0], res[8][0], rtol=1e-6, atol=1e-6)
+    for a, b in zip(res[1][1], res[8][1]):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
     print("SHARDED_OK")
     """
 )
