@@ -1,0 +1,229 @@
+"""envs.baselines: YOPO-style depth-image collision scoring and EGO-style map fusion, distance field
+and closed loop, each against an independent float64 numpy or scipy reference."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from envs import closed_loop, depth, forest
+from envs import env as envlib
+from envs.baselines import ego, yopo
+from fpjax import statevec as sv
+
+CAM = depth.CameraConfig()
+YCFG = yopo.YopoConfig()
+ECFG = ego.EgoConfig()
+LEVEL = jnp.array([1.0, 0.0, 0.0, 0.0])  # level attitude: ego frame = world frame shifted to the drone
+_render = jax.jit(lambda w, p, q: depth.render_body(w, p, q, CAM))
+
+
+def _cam_rays():
+    """Pixel-centre rays (forward component 1) in the camera frame from the intrinsics alone, float64."""
+    f = 0.5 * CAM.width / math.tan(math.radians(CAM.hfov_deg) / 2)
+    u = (np.arange(CAM.width) + 0.5 - CAM.width / 2) / f
+    v = (np.arange(CAM.height) + 0.5 - CAM.height / 2) / f
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([np.ones_like(uu), -uu, -vv], -1).reshape(-1, 3)
+
+
+def _classify(img, pts, radius):
+    table = yopo.min_table(jnp.asarray(img, jnp.float32), YCFG.max_window)
+    cam_pos, cam_r = yopo.camera_in_ego(LEVEL, CAM)
+    out = jax.jit(lambda t, p: yopo.classify(t, p, cam_pos, cam_r, radius, YCFG, CAM))(
+        table, jnp.asarray(pts, jnp.float32)
+    )
+    return tuple(np.asarray(x) for x in out)
+
+
+def _in_image(pts):
+    c = pts - np.asarray(CAM.mount_pos)
+    f = CAM.focal
+    col, row = -c[:, 1] / c[:, 0] * f + CAM.width / 2, -c[:, 2] / c[:, 0] * f + CAM.height / 2
+    return (c[:, 0] > 0) & (col >= 0) & (col < CAM.width) & (row >= 0) & (row < CAM.height)
+
+
+def _carve_hit(img, p, radius):
+    """Exact: some pixel ray passes through the sphere and its observed surface lies before the ray
+    leaves the sphere (the sphere reaches space behind what the camera saw)."""
+    rays = _cam_rays()
+    n = np.linalg.norm(rays, axis=1)
+    rel = p - np.asarray(CAM.mount_pos)
+    s = rays @ rel / n
+    perp2 = rel @ rel - s * s
+    t_far = (s + np.sqrt(np.maximum(radius**2 - perp2, 0.0))) / n  # in z-depth units
+    d = img.reshape(-1).astype(np.float64)
+    return bool(np.any((perp2 < radius**2) & (d > 0) & (d < t_far)))
+
+
+def test_min_table_window_matches_bruteforce():
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0.3, 6.0, (CAM.height, CAM.width)) * (rng.uniform(size=(CAM.height, CAM.width)) > 0.1)
+    table = yopo.min_table(jnp.asarray(img, jnp.float32), YCFG.max_window)
+    row, col = rng.integers(0, CAM.height, 300), rng.integers(0, CAM.width, 300)
+    k = rng.integers(0, YCFG.max_window + 1, 300)
+    got = np.asarray(
+        yopo.window_min(table, jnp.asarray(row), jnp.asarray(col), jnp.asarray(k), YCFG.max_window)
+    )
+    padded = np.pad(np.where(img > 0, img, yopo.FREE), YCFG.max_window, constant_values=yopo.FREE)
+    m = YCFG.max_window
+    ref = [
+        padded[r - q + m : r + q + m + 1, c - q + m : c + q + m + 1].min()
+        for r, c, q in zip(row, col, k, strict=True)
+    ]
+    np.testing.assert_array_equal(got, np.asarray(ref, np.float32))
+
+
+def test_yopo_wall_matches_plane_geometry():
+    # A wall across the view 3.9 m ahead (face at x = 3.9), much wider and taller than the footprints.
+    wall = ([[4.0, 0.0, 1.5]], [[0.1, 8.0, 3.0]], [0.0])
+    world = forest.from_arrays([0, 0, 1.5], [40, 0, 1.5], boxes=wall)
+    img = np.asarray(_render(world, jnp.array([0.0, 0.0, 1.5]), LEVEL))
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([0.8, -2.0, -0.5], [5.0, 2.0, 0.8], (3000, 3))
+    r = 0.3
+    hit, unknown = _classify(img, pts, r)
+    gap = 3.9 - pts[:, 0]  # distance to the wall plane
+    clear = np.abs(gap - r) > 1e-3
+    keep = _in_image(pts) & clear
+    np.testing.assert_array_equal(hit[keep], (gap < r)[keep])
+    assert not unknown[keep].any()
+
+
+def test_yopo_cylinder_matches_exact_carving():
+    trunk = np.array([3.0, 0.4, 0.25])  # drone at the origin, 1.5 m up
+    world = forest.from_arrays([0, 0, 1.5], [40, 0, 1.5], trees_Nx3=[trunk])
+    img = np.asarray(_render(world, jnp.array([0.0, 0.0, 1.5]), LEVEL))
+    rng = np.random.default_rng(2)
+    pts = rng.uniform([1.0, -2.5, -1.0], [5.5, 2.5, 1.0], (1500, 3))
+    pts = pts[_in_image(pts)]
+    r = 0.3
+    hit, _ = _classify(img, pts, r)
+    exact = np.array([_carve_hit(img, p, r) for p in pts])
+    # Sound: every sphere that truly reaches behind the observed surface is flagged ...
+    assert exact.sum() > 50 and not (exact & ~hit).any()
+    # ... and every sphere touching the trunk (true geometry, float64) is among them.
+    touching = np.hypot(pts[:, 0] - trunk[0], pts[:, 1] - trunk[1]) - trunk[2] < r
+    assert touching.sum() > 20 and not (touching & ~hit).any()
+    # Conservative within a bounded radius: the square window reaches sqrt(2) k off centre with k up to
+    # rho + 1.5 px, and every ray in it is held to depth z + r, so r' = r sqrt(1 + 2 (k / rho)^2) < 2.5 r
+    # for rho >= 4 px (every point here).
+    loose = np.array([_carve_hit(img, p, 2.5 * r) for p in pts[hit]])
+    assert loose.all()
+
+
+def test_yopo_unknown_outside_view_and_range():
+    img = np.zeros((CAM.height, CAM.width), np.float32)  # nothing within range
+    pts = np.array([[2.0, 0.0, 0.0], [2.0, 3.0, 0.0], [7.0, 0.0, 0.0], [0.2, 0.5, 0.0], [-1.0, 0.0, 0.0]])
+    hit, unknown = _classify(img, pts, 0.3)
+    assert not hit.any()
+    np.testing.assert_array_equal(unknown, [False, True, True, False, False])  # the last two: too near
+
+
+SCENE = forest.from_arrays(
+    [0, 0, 1.5],
+    [40, 0, 1.5],
+    trees_Nx3=[[8.0, 1.0, 0.25], [9.5, -1.2, 0.2], [7.0, -0.3, 0.15], [11.0, 0.5, 0.3]],
+    boxes=([[10.0, 2.8, 1.0], [8.5, -2.5, 0.1]], [[0.3, 0.6, 1.0], [0.4, 0.4, 0.1]], [0.3, 0.0]),
+)  # the second box lies below the altitude band: never marked
+
+
+def _ref_cells(img, pos, yaw, origin):
+    """Grid cells holding a return in the altitude band: float64 back-projection from the intrinsics."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # level body: camera = body axes
+    cam = np.asarray(pos, np.float64) + rot @ np.asarray(CAM.mount_pos)
+    d = img.reshape(-1).astype(np.float64)
+    pts = cam + (d[:, None] * _cam_rays()) @ rot.T
+    lo, hi = ECFG.band
+    keep = (d > 0) & (pts[:, 2] >= lo) & (pts[:, 2] <= hi)
+    idx = np.floor(pts[keep, :2] / ECFG.cell).astype(int) - origin
+    idx = idx[np.all((idx >= 0) & (idx < ECFG.cells), 1)]
+    return {tuple(i) for i in idx}
+
+
+def test_ego_fusion_marks_the_obstacles_seen():
+    poses = [(np.array([4.0, 0.3, 1.5]), 0.15), (np.array([5.3, -0.4, 1.6]), -0.25)]
+    m = ego.empty_map(jnp.asarray(poses[0][0], jnp.float32), ECFG)
+    ref, prev_origin = set(), None
+    fuse = jax.jit(lambda m, img, p, q: ego.fuse(m, img, p, q, CAM, ECFG))
+    for pos, yaw in poses:
+        p, q = jnp.asarray(pos, jnp.float32), sv.yaw_quat(jnp.float32(yaw))
+        img = _render(SCENE, p, q)
+        m = fuse(m, img, p, q)
+        origin = np.floor(pos[:2] / ECFG.cell).astype(int) - ECFG.cells // 2
+        np.testing.assert_array_equal(np.asarray(m.origin_x2), origin)
+        # Earlier cells move with the re-centred grid: re-index the reference the same way.
+        shift = origin - (origin if prev_origin is None else prev_origin)
+        ref = {(i - shift[0], j - shift[1]) for i, j in ref} | _ref_cells(np.asarray(img), pos, yaw, origin)
+        ref = {c for c in ref if 0 <= c[0] < ECFG.cells and 0 <= c[1] < ECFG.cells}
+        prev_origin = origin
+    occ = np.asarray(ego.occupied(m, ECFG))
+    got = {tuple(i) for i in np.argwhere(occ)}
+    # float32 vs float64 back-projection may put a return on the other side of a cell edge.
+    assert len(got ^ ref) <= max(1, 0.02 * len(ref)) and len(ref) > 15
+    # Geometry: every marked cell centre lies within half a cell diagonal of a trunk or box surface.
+    centers = (np.argwhere(occ) + origin + 0.5) * ECFG.cell
+    clear = jax.vmap(lambda xy: forest.clearance(SCENE, jnp.array([xy[0], xy[1], 1.5])))(jnp.asarray(centers))
+    assert np.all(np.asarray(clear) <= ECFG.cell * math.sqrt(0.5) + 1e-3)
+    # Every trunk in view has its front cell marked; the low box never is.
+    for x, y, r in [(8.0, 1.0, 0.25), (9.5, -1.2, 0.2), (7.0, -0.3, 0.15)]:
+        front = np.floor(np.array([x - r + 0.02, y]) / ECFG.cell).astype(int) - origin
+        assert occ[front[0], front[1]]
+    low = np.floor(np.array([8.5, -2.5]) / ECFG.cell).astype(int) - origin
+    assert not occ[low[0], low[1]]
+
+
+def test_distance_field_matches_scipy():
+    rng = np.random.default_rng(3)
+    occ = rng.uniform(size=(ECFG.cells, ECFG.cells)) < 0.03
+    occ[40:48, 50:53] = True  # a solid block, so the inside distances exceed one cell
+    got = np.asarray(ego.distance_field(jnp.asarray(occ), ECFG))
+    ref = (ndimage.distance_transform_edt(~occ) - ndimage.distance_transform_edt(occ)) * ECFG.cell
+    np.testing.assert_allclose(got, ref, atol=1e-4)
+    empty = np.asarray(ego.distance_field(jnp.zeros((ECFG.cells, ECFG.cells), bool), ECFG))
+    np.testing.assert_allclose(empty, ECFG.cells * ECFG.cell)
+
+
+def test_sample_field_is_bilinear():
+    n = ECFG.cells
+    origin = jnp.array([-50, 7], jnp.int32)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    cx, cy = (i + origin[0] + 0.5) * ECFG.cell, (j + origin[1] + 0.5) * ECFG.cell
+    field = 0.3 * cx - 0.7 * cy + 0.1 * cx * cy  # bilinear in x, y: interpolation is exact
+    rng = np.random.default_rng(4)
+    xy = rng.uniform([cx.min(), cy.min()], [cx.max(), cy.max()], (200, 2))
+    got = np.asarray(ego.sample_field(jnp.asarray(field, jnp.float32), origin, jnp.asarray(xy), ECFG))
+    np.testing.assert_allclose(got, 0.3 * xy[:, 0] - 0.7 * xy[:, 1] + 0.1 * xy[:, 0] * xy[:, 1], atol=1e-3)
+
+
+def _blind(state, odometry: bool):
+    """The state with the world (and, unless odometry, the vehicle's physics state) set to NaN."""
+
+    def nan(x):
+        return jnp.full_like(x, jnp.nan) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+    state = dataclasses.replace(state, world=jax.tree.map(nan, state.world))
+    return state if odometry else dataclasses.replace(state, data=jax.tree.map(nan, state.data))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["yopo", "ego"])
+def test_closed_loop_progress_from_onboard_sensing(name):
+    p = yopo.planner() if name == "yopo" else ego.planner()
+    odo = name == "ego"
+    blind = closed_loop.Planner(
+        lambda s: p.init(_blind(s, odo)), lambda m, s, k: p.plan(m, _blind(s, odo), k)
+    )  # a planner that touched the world (or YOPO the physics state) would output NaN
+    cfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=15.0))
+    state = closed_loop.reset_episodes(jax.random.split(jax.random.key(5), 2), jnp.full((2,), 4.0), cfg)
+    final, trace = jax.jit(lambda s, k: closed_loop.run(blind, s, k, 40, record=True))(
+        state, jax.random.key(0)
+    )
+    assert np.isfinite(np.asarray(trace["ctrl_ego"])).all()
+    assert not np.asarray(final.status.collision).any()
+    assert np.all(np.asarray(final.metrics.progress) > 0.3)  # 40 replans = 4 s at up to 4 m/s of 40 m
