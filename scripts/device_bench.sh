@@ -12,12 +12,12 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for p in "${parts[@]}"; do
   echo "=== $p $(date +%T)"
   case $p in
-    train)  timeout 170 python -m train.bench --out="$OUT/train_bench.json" 2>&1 | grep -v warp | tee "$OUT/train_bench.txt" ;;
-    gen)    timeout 150 python -m envs.generate --preset=base --write=false --segments=1 --segment_steps=200 \
+    train)  timeout 140 python -m train.bench --out="$OUT/train_bench.json" 2>&1 | grep -v warp | tee "$OUT/train_bench.txt" ;;
+    gen)    timeout 110 python -m envs.generate --preset=base --write=false --segments=1 --segment_steps=200 \
               --chunk_steps=50 --worlds=4096 2>&1 | grep -v warp | tr '\r' '\n' | tail -3 | tee "$OUT/gen.txt" ;;
-    expert) timeout 200 python -m envs.closed_loop --trials=100 --out="$OUT/expert_grid.json" 2>&1 \
+    expert) timeout 170 python -m envs.closed_loop --trials=100 --out="$OUT/expert_grid.json" 2>&1 \
               | grep -v warp | tee "$OUT/expert.txt" ;;
-    env)    timeout 150 python -m envs.bench 2>&1 | grep -v warp | tee "$OUT/env_bench.txt" ;;
+    env)    timeout 110 python -m envs.bench 2>&1 | grep -v warp | tee "$OUT/env_bench.txt" ;;
     export) timeout 120 python -m export.bench --runs=1000 2>&1 | grep -v warp | tee "$OUT/export_bench.txt" ;;
   esac
 done

@@ -136,8 +136,8 @@ def main(cfg: BenchConfig) -> dict:
     rows["mfu_vs_datasheet"] = rows["achieved_tflops"] / peak if peak else float("nan")
     rows["mfu_vs_measured_matmul"] = rows["achieved_tflops"] / ceiling
 
-    params = jax.device_get(state.params)
-    one = synthetic_batch(mcfg, 1, jax.random.key(7))
+    params = state.params  # stays on the device: a host copy would be re-sent every call
+    one = synthetic_batch(mcfg, 1, jax.random.key(7))  # device arrays
     cond = {k: one[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
 
     @jax.jit

@@ -1,0 +1,225 @@
+"""`python -m export.bench`: per-stage latency of the deployment path, as the paper's Table II.
+
+    python -m export.bench [--model flowpilot.pt | --preset base] [--runs 1000] [--warmup 20]
+        [--device all|cpu|cuda] [--threads N] [--json FILE]
+
+Stages, batch 1: depth preprocessing (host, opencv: a raw 848x480 16UC1 frame -> 160x96 metres,
+export.runtime's path), the distilled depth encoder with latent standardisation, the 3-step flow
+denoising, and the total inference latency: one call from the preprocessed depth to the five free
+points, their copy to the host and the host's Bernstein completion to 8 control points (the paper's
+"total" also excludes preprocessing). Backends: torch eager and onnxruntime on the CPU always; on
+CUDA torch eager, torch with CUDA graphs, and onnxruntime where it has a CUDA provider. Each cell is
+mean, std and max over ``--runs`` timed calls after ``--warmup``; CUDA calls are synchronised.
+A ``--preset`` model has random weights: latency does not depend on their values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import tempfile
+import time
+
+import numpy as np
+import torch
+from torch import nn
+
+from export import onnx as export_onnx
+from export import runtime, spec
+from export import torch as export_torch
+
+STAGES = (
+    "Depth preprocessing",
+    "Distilled depth encoder",
+    "Flow denoising, 3 steps",
+    "Total inference latency",
+)
+
+
+def d455_frame(seed: int = 0, hw=(480, 848)) -> np.ndarray:
+    """A synthetic D455 16UC1 frame (mm): ground, a few trunks, sky beyond range, 3 % dropouts."""
+    rng = np.random.default_rng(seed)
+    H, W = hw
+    rows = np.arange(H, dtype=np.float64)[:, None]
+    depth = np.where(rows > H / 2, 1500.0 * H / 2 / np.maximum(rows - H / 2, 1.0), 0.0) + np.zeros((1, W))
+    for c, r, d in zip(
+        rng.integers(0, W, 6), rng.integers(15, 60, 6), rng.uniform(1500, 5500, 6), strict=True
+    ):
+        depth[:, max(c - r, 0) : c + r] = d
+    depth[rng.random(depth.shape) < 0.03] = 0.0
+    return np.clip(depth, 0, 65535).astype(np.uint16)
+
+
+def _stats(fn, runs: int, warmup: int, sync=None) -> dict:
+    for _ in range(warmup):
+        fn()
+    sync and sync()
+    ms = np.empty(runs)
+    for i in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        sync and sync()
+        ms[i] = 1e3 * (time.perf_counter() - t0)
+    return {"mean": float(ms.mean()), "std": float(ms.std()), "max": float(ms.max())}
+
+
+def _complete(state_goal, free) -> np.ndarray:
+    s = state_goal[0]
+    return runtime.full_points(s[0:3], s[3:6], s[6:9], np.asarray(free)[0])
+
+
+class _Encode(nn.Module):
+    def __init__(self, planner):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, depth):
+        return self.planner.encode(depth)
+
+
+class _Denoise(_Encode):
+    def forward(self, cond_latent, *conditioning):
+        return self.planner.denoise(cond_latent, *conditioning)[0]
+
+
+def bench_torch(planner, x: dict, device: str, runs: int, warmup: int, cuda_graph: bool = False) -> dict:
+    planner = planner.to(device).eval()
+    names = export_onnx.input_names(planner.model_cfg)
+    t = [torch.from_numpy(x[k]).to(device) for k in names]
+    sync = torch.cuda.synchronize if device.startswith("cuda") else None
+    with torch.inference_mode():
+        z = planner.encode(t[0])
+    enc, den, tot = (lambda d: planner.encode(d)), (lambda *a: planner.denoise(*a)[0]), planner
+    if cuda_graph:
+        from export.tensorrt import CudaGraphRunner
+
+        enc, den, tot = (
+            CudaGraphRunner(enc, t[:1]),
+            CudaGraphRunner(den, [z, *t[1:]]),
+            CudaGraphRunner(tot, t),
+        )
+    with torch.inference_mode():
+        return {
+            STAGES[1]: _stats(lambda: enc(t[0]), runs, warmup, sync),
+            STAGES[2]: _stats(lambda: den(z, *t[1:]), runs, warmup, sync),
+            STAGES[3]: _stats(lambda: _complete(x["state_goal"], tot(*t).cpu().numpy()), runs, warmup),
+        }
+
+
+def bench_ort(planner, x: dict, runs: int, warmup: int, providers, threads: int | None) -> dict:
+    import onnxruntime as ort
+
+    names = export_onnx.input_names(planner.model_cfg)
+    t = [torch.from_numpy(x[k]) for k in names]
+    with torch.no_grad():
+        z = planner.encode(t[0]).numpy()
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = threads
+    with tempfile.TemporaryDirectory() as d:
+        graphs = {
+            "enc": (_Encode(planner), t[:1], ["depth"], {"depth": x["depth"]}),
+            "den": (_Denoise(planner), [torch.from_numpy(z), *t[1:]], ["cond_latent", *names[1:]],
+                    {"cond_latent": z, **{k: x[k] for k in names[1:]}}),
+            "tot": (planner, t, names, x),
+        }  # fmt: skip
+        sess, feeds = {}, {}
+        for key, (module, args, inames, feed) in graphs.items():
+            path = export_onnx.export_module(
+                module, tuple(args), os.path.join(d, key + ".onnx"), inames, ["out"]
+            )
+            sess[key], feeds[key] = ort.InferenceSession(path, opts, providers=providers), feed
+    run = {k: (lambda k=k: sess[k].run(None, feeds[k])) for k in sess}
+    return {
+        STAGES[1]: _stats(run["enc"], runs, warmup),
+        STAGES[2]: _stats(run["den"], runs, warmup),
+        STAGES[3]: _stats(lambda: _complete(x["state_goal"], run["tot"]()[0]), runs, warmup),
+    }
+
+
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
+def table(results: dict, header: str) -> str:
+    lines = [header, f"{'stage':<26} {'backend':<22} {'mean ms':>9} {'std ms':>9} {'max ms':>9}"]
+    for stage in STAGES:
+        for backend, res in results.items():
+            if stage in res:
+                r = res[stage]
+                lines.append(f"{stage:<26} {backend:<22} {r['mean']:9.3f} {r['std']:9.3f} {r['max']:9.3f}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="export.bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", default=None, help="file of python -m export.torch (default: --preset)")
+    ap.add_argument("--preset", default="base", help="fpjax.model / fpjax.distill preset, random weights")
+    ap.add_argument("--runs", type=int, default=1000)
+    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--device", default="all", choices=["all", "cpu", "cuda"])
+    ap.add_argument("--threads", type=int, default=None, help="CPU threads for torch and onnxruntime")
+    ap.add_argument("--json", default=None, help="also write the results here")
+    a = ap.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    if a.model:
+        bundle, what = torch.load(a.model, map_location="cpu", weights_only=True), a.model
+    else:
+        from fpjax import distill
+        from fpjax import model as M
+
+        mcfg = spec.from_dict(spec.MoTConfig, dataclasses.asdict(M.PRESETS[a.preset]), a.preset)
+        ecfg = spec.from_dict(spec.EncoderConfig, dataclasses.asdict(distill.PRESETS[a.preset]), a.preset)
+        bundle, what = export_torch.random_bundle(mcfg, ecfg), f"preset {a.preset} (random weights)"
+    planner = export_torch.build(bundle)
+    x = export_onnx.example_inputs(planner.model_cfg, 1)
+    n_mot = sum(p.numel() for p in planner.model.parameters())
+    n_enc = sum(p.numel() for p in planner.encoder.parameters())
+
+    onboard = runtime.OnboardPlanner(runtime.TorchBackend(planner))
+    raw = d455_frame()
+    pre = {STAGES[0]: _stats(lambda: onboard.preprocess(raw), a.runs, a.warmup)}
+    results = {"host (opencv)": pre}
+    if a.device in ("all", "cpu"):
+        results["torch eager, cpu"] = bench_torch(planner, x, "cpu", a.runs, a.warmup)
+        results["onnxruntime, cpu"] = bench_ort(
+            planner, x, a.runs, a.warmup, ["CPUExecutionProvider"], a.threads
+        )
+    cuda = a.device in ("all", "cuda") and torch.cuda.is_available()
+    if a.device == "cuda" and not cuda:
+        raise SystemExit("export.bench: --device cuda but torch sees no CUDA device")
+    if cuda:
+        results["torch eager, cuda"] = bench_torch(planner, x, "cuda", a.runs, a.warmup)
+        results["torch+cudagraph, cuda"] = bench_torch(planner, x, "cuda", a.runs, a.warmup, cuda_graph=True)
+        import onnxruntime as ort
+
+        if "CUDAExecutionProvider" in ort.get_available_providers():
+            p = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+            results["onnxruntime, cuda"] = bench_ort(planner.cpu(), x, a.runs, a.warmup, p, a.threads)
+    devices = [f"cpu: {cpu_name()}, {os.cpu_count()} cores, torch {torch.get_num_threads()} threads"]
+    if cuda:
+        devices.append(f"cuda: {torch.cuda.get_device_name()}")
+    header = (
+        f"FlowPilot deployment latency, {what}: MoT {n_mot / 1e6:.2f} M + encoder "
+        f"{n_enc / 1e6:.3f} M params, batch 1, {a.runs} runs; {'; '.join(devices)}"
+    )
+    print(table(results, header))
+    if cuda and "onnxruntime, cuda" not in results:
+        print("(onnxruntime here has no CUDAExecutionProvider: its CUDA row is absent)")
+    out = {"header": header, "results": results}
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,189 @@
+"""`python -m export.onnx`: the deployment path as a fixed-shape ONNX graph, checked with onnxruntime.
+
+    python -m export.onnx --model flowpilot.pt --out flowpilot.onnx [--future] [--fp16] [--mode frozen]
+        [--batch 1] [--opset 17]
+
+Graph inputs (fixed shapes, batch B): ``depth`` (B, 96, 160) float32 metres (0 = invalid, after host
+preprocessing), ``state_goal`` (B, 25), ``speed_cmd`` (B,), ``prev_ctrl`` (B, 8, 3) metres in the
+current ego frame, ``prev_valid`` (B,) bool, ``noise_action`` (B, 5, 3) and, for the video model,
+``noise_video`` (B, F, h, w, C), standard normal. Outputs: ``free`` (B, 5, 3), the control points b3..b7
+in metres, and with ``--future`` the ``future_latent`` (B, F, h, w, C). Inside: the distilled encoder,
+latent standardisation, the MoT and the unrolled Euler sampler; b0..b2 and the curve are the host's.
+
+Checks after export: onnxruntime against the torch module on random inputs (max |diff| <= 1e-4), no
+non-finite constant anywhere in the graph (the attention mask value is finite), opset >= 17. With
+``--fp16`` a second graph FILE_fp16.onnx holds fp16 weights and compute, with the Euler state, the
+conditioning arithmetic, norms, RoPE and softmax in float32 (explicit casts, for TensorRT's strongly
+typed mode, export/tensorrt.py); its torch twin must reach cosine >= 0.999 against float32.
+The model config travels in the graph's metadata ("flowpilot_config"), for export/runtime.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import warnings
+
+import numpy as np
+import onnx
+import torch
+from onnx import numpy_helper
+
+from export import spec
+from export import torch as export_torch
+from export.torch_model import Planner
+
+MIN_OPSET = 17
+INPUTS = ("depth", "state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "noise_action", "noise_video")
+ORT_ATOL, FP16_MIN_COSINE = 1e-4, 0.999
+
+
+def input_names(cfg: spec.MoTConfig) -> list[str]:
+    return list(INPUTS if cfg.video else INPUTS[:-1])
+
+
+def example_inputs(cfg: spec.MoTConfig, batch: int = 1, seed: int = 0) -> dict[str, np.ndarray]:
+    """Plausible random inputs: depth with dropouts, a tilted drone flying towards a goal ahead."""
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(0.3, 6.0, (batch, *spec.DEPTH_HW)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    s = np.zeros((batch, spec.STATE_DIM), np.float32)
+    s[:, 3:12] = rng.normal(0, [2, 1, 0.5, 1, 1, 1, 2, 2, 2], (batch, 9))
+    q = np.concatenate([np.ones((batch, 1)), rng.normal(0, 0.1, (batch, 3))], -1)
+    s[:, 12:16] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    s[:, 16:19] = rng.normal([15, 0, 0], [10, 3, 1], (batch, 3))
+    x = {
+        "depth": depth,
+        "state_goal": s,
+        "speed_cmd": rng.uniform(1.0, 6.0, batch).astype(np.float32),
+        "prev_ctrl": rng.normal(0, 2, (batch, spec.N_PREV, 3)).astype(np.float32),
+        "prev_valid": (np.arange(batch) % 2 == 0),
+        "noise_action": rng.standard_normal((batch, spec.N_FREE, 3)).astype(np.float32),
+    }
+    if cfg.video:
+        x["noise_video"] = rng.standard_normal((batch, *cfg.video_noise_shape)).astype(np.float32)
+    return x
+
+
+def run_torch(planner: Planner, inputs: dict) -> list[np.ndarray]:
+    with torch.no_grad():
+        out = planner(*(torch.from_numpy(np.array(inputs[k])) for k in input_names(planner.model_cfg)))
+    return [o.float().numpy() for o in (out if isinstance(out, tuple) else (out,))]
+
+
+def export_module(module, args: tuple, path: str, input_names, output_names, opset: int = MIN_OPSET) -> str:
+    """Traces ``module(*args)`` (the args fix every shape) into an ONNX file; checks the graph."""
+    if opset < MIN_OPSET:
+        raise ValueError(f"opset must be >= {MIN_OPSET}, got {opset}")
+    with warnings.catch_warnings():
+        # torch 2.13's dynamo exporter needs onnxscript; the TorchScript one covers this graph fully.
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module.eval(), args, path, input_names=list(input_names), output_names=list(output_names),
+            opset_version=opset, dynamo=False, do_constant_folding=True,
+        )  # fmt: skip
+    check_graph(path)
+    return path
+
+
+def export(planner: Planner, path: str, inputs: dict, opset: int = MIN_OPSET) -> str:
+    """The Planner as ONNX at ``path``, shapes fixed by ``inputs``, the configs in its metadata."""
+    names = input_names(planner.model_cfg)
+    outputs = ["free", "future_latent"] if planner.return_future else ["free"]
+    args = tuple(torch.from_numpy(np.asarray(inputs[k])) for k in names)
+    export_module(planner, args, path, names, outputs, opset)
+    model = onnx.load(path)
+    meta = {
+        "model_config": dataclasses.asdict(planner.model_cfg),
+        "encoder_config": dataclasses.asdict(planner.enc_cfg),
+        "sampler": {"steps": planner.steps, "shift": planner.shift, "mode": planner.mode},
+        "batch": int(args[0].shape[0]),
+    }
+    model.metadata_props.add(key="flowpilot_config", value=json.dumps(meta))
+    onnx.checker.check_model(model)
+    onnx.save(model, path)
+    return path
+
+
+def check_graph(path: str) -> None:
+    """Opset >= 17 and every constant finite (a -inf mask would turn an fp16 softmax into NaN)."""
+    model = onnx.load(path)
+    opset = max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
+    if opset < MIN_OPSET:
+        raise ValueError(f"{path}: opset {opset} < {MIN_OPSET}")
+    tensors = [(t.name, t) for t in model.graph.initializer]
+    for node in model.graph.node:
+        tensors += [
+            (f"{node.name}.{a.name}", a.t) for a in node.attribute if a.type == onnx.AttributeProto.TENSOR
+        ]
+    for name, t in tensors:
+        arr = numpy_helper.to_array(t)
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            raise ValueError(f"{path}: constant {name} holds non-finite values")
+
+
+def ort_session(path: str, providers=None):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(path, opts, providers=providers or ["CPUExecutionProvider"])
+
+
+def run_ort(session, inputs: dict) -> list[np.ndarray]:
+    feed = {i.name: np.asarray(inputs[i.name]) for i in session.get_inputs()}
+    return session.run(None, feed)
+
+
+def validate(path: str, planner: Planner, inputs: dict, atol: float = ORT_ATOL) -> float:
+    """Max |onnxruntime - torch| over all outputs; raises above ``atol``."""
+    got, want = run_ort(ort_session(path), inputs), run_torch(planner, inputs)
+    err = max(float(np.max(np.abs(g - w))) for g, w in zip(got, want, strict=True))
+    if not err <= atol:
+        raise AssertionError(f"{path}: onnxruntime differs from torch by {err:.3g} > {atol}")
+    return err
+
+
+def cosine(a, b) -> float:
+    a, b = np.ravel(a).astype(np.float64), np.ravel(b).astype(np.float64)
+    return float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-30))
+
+
+def fp16_cosine(bundle: dict, inputs: dict, **build_kw) -> float:
+    """Cosine between the fp16 network's free points (fp32 Euler state) and the float32 ones."""
+    p32 = export_torch.build(bundle, **build_kw)
+    p16 = export_torch.build(bundle, dtype=torch.float16, **build_kw)
+    return cosine(run_torch(p16, inputs)[0], run_torch(p32, inputs)[0])
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="export.onnx", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", required=True, help="file written by python -m export.torch")
+    ap.add_argument("--out", required=True, help="output .onnx file")
+    ap.add_argument("--future", action="store_true", help="also output the future latent")
+    ap.add_argument("--fp16", action="store_true", help="also write and check FILE_fp16.onnx")
+    ap.add_argument("--mode", default=None, choices=["full", "frozen"], help="default: the file's")
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--opset", type=int, default=MIN_OPSET)
+    a = ap.parse_args(argv)
+    bundle = torch.load(a.model, map_location="cpu", weights_only=True)
+    kw = dict(mode=a.mode, return_future=a.future)
+    planner = export_torch.build(bundle, **kw)
+    inputs = example_inputs(planner.model_cfg, a.batch)
+    export(planner, a.out, inputs, a.opset)
+    report = {"onnx": a.out, "ort_max_abs_diff": validate(a.out, planner, inputs)}
+    if a.fp16:
+        path16 = os.path.splitext(a.out)[0] + "_fp16.onnx"
+        export(export_torch.build(bundle, dtype=torch.float16, **kw), path16, inputs, a.opset)
+        report["onnx_fp16"] = path16
+        report["fp16_cosine"] = cos = fp16_cosine(bundle, inputs, **kw)
+        if cos < FP16_MIN_COSINE:
+            raise SystemExit(f"export.onnx: fp16 cosine {cos:.5f} < {FP16_MIN_COSINE}")
+    print("export.onnx: " + json.dumps(report))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,170 @@
+"""`python -m export.torch`: fpjax checkpoints -> one PyTorch file holding the deployment path.
+
+    python -m export.torch --ckpt runs/phase2 --distill runs/distill --out flowpilot.pt \\
+        [--vae runs/vae] [--weights ema|raw] [--mode full|frozen] [--steps N] [--preset base]
+
+``--ckpt`` is a train.phase2 (or phase1) run directory or one of its step directories, ``--distill``
+a train.distill run (or step) directory, ``--vae`` the train.vae run whose latent_stats.json
+standardises the latents (default: the run's own ``vae_run``). The EMA weights are exported unless
+``--weights raw``. A checkpoint is refused, with the reason, when its config has fields this
+exporter does not know or lacks some, its arrays do not fit its config, the encoder does not produce
+the model's latent, the two runs name different VAEs, or ``--preset`` differs.
+
+The file (torch.save of plain containers, ``torch.load(weights_only=True)`` safe) holds the two
+configs, the sampler settings and the Planner state dict; ``load(path)`` rebuilds the Planner
+with ``load_state_dict(strict=True)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+
+import numpy as np
+import torch
+
+from export import names, spec
+from export.torch_model import Planner
+
+FORMAT, VERSION = "flowpilot-torch", 1
+
+
+def _vae_run(run_cfg: dict):
+    return run_cfg.get("vae_run") or run_cfg.get("wam", {}).get("vae_run") or None
+
+
+def _check_preset(model_cfg: spec.MoTConfig, preset: str, what: str) -> None:
+    from fpjax import model as M  # only here: the rest of the exporter runs without JAX
+
+    if preset not in M.PRESETS:
+        raise spec.ConfigMismatchError(f"unknown preset {preset!r}; known: {sorted(M.PRESETS)}")
+    want, got = dataclasses.asdict(M.PRESETS[preset]), dataclasses.asdict(model_cfg)
+    diff = {k: (got[k], want[k]) for k in want if got.get(k) != want[k]}
+    if diff:
+        shown = ", ".join(f"{k}={g!r} (preset {w!r})" for k, (g, w) in diff.items())
+        raise spec.ConfigMismatchError(f"{what} is not the {preset!r} preset: {shown}")
+
+
+def convert(ckpt, distill, *, vae=None, weights="ema", preset=None, steps=None, shift=1.0, mode="full"):
+    """Reads, checks and maps both checkpoints -> the export bundle (a dict, see the module docstring)."""
+    if weights not in names.WEIGHTS:
+        raise ValueError(f"weights must be one of {sorted(names.WEIGHTS)}, got {weights!r}")
+    mot_dir, enc_dir = names.resolve_step_dir(ckpt), names.resolve_step_dir(distill)
+    mot_run, enc_run = names.read_config(mot_dir), names.read_config(enc_dir)
+    model_cfg = names.model_config(mot_run, f"checkpoint {mot_dir}")
+    enc_cfg = names.encoder_config(enc_run, f"encoder checkpoint {enc_dir}")
+    if preset:
+        _check_preset(model_cfg, preset, f"checkpoint {mot_dir}")
+    mot = names.read_arrays(mot_dir, names.WEIGHTS[weights])
+    names.check_shapes(mot, names.mot_shapes(model_cfg), f"checkpoint {mot_dir}", model_cfg)
+    enc = names.read_arrays(enc_dir, names.WEIGHTS[weights])
+    names.check_shapes(enc, names.encoder_shapes(enc_cfg), f"encoder checkpoint {enc_dir}", enc_cfg)
+    vae = vae or _vae_run(mot_run)
+    if not vae:
+        raise spec.ConfigMismatchError(
+            f"{mot_dir} names no vae_run: pass --vae=DIR for the latent statistics"
+        )
+    teacher = _vae_run(enc_run)
+    if teacher and os.path.realpath(teacher) != os.path.realpath(vae):
+        raise spec.ConfigMismatchError(
+            f"the encoder in {enc_dir} was distilled from the VAE {teacher}, "
+            f"but the model's latents come from {vae}"
+        )
+    mean, std = names.read_latent_stats(vae)
+    spec.check_compatible(model_cfg, enc_cfg, mean, std)
+    arrays = {"model": mot, "encoder": enc}
+    state = {e.torch_key: torch.from_numpy(np.array(arrays[e.source][e.jax_key])) for e in
+             names.name_map(model_cfg, enc_cfg)}  # fmt: skip
+    state |= {"latent_mean": torch.from_numpy(mean), "latent_std": torch.from_numpy(std)}
+    steps = int(steps or mot_run.get("sample_steps", 3))
+    bundle = {
+        "format": FORMAT,
+        "version": VERSION,
+        "model_config": dataclasses.asdict(model_cfg),
+        "encoder_config": dataclasses.asdict(enc_cfg),
+        "sampler": {"steps": steps, "shift": float(shift), "mode": mode},
+        "source": {"ckpt": str(mot_dir), "distill": str(enc_dir), "vae": str(vae), "weights": weights},
+        "state_dict": state,
+    }
+    build(bundle)  # the strict load, so a bad bundle is never written
+    return bundle
+
+
+def build(bundle: dict, *, mode=None, return_future=False, dtype=torch.float32) -> Planner:
+    """The Planner of a bundle, loaded with strict=True; ``mode`` overrides the sampler's."""
+    if bundle.get("format") != FORMAT or bundle.get("version") != VERSION:
+        raise spec.ConfigMismatchError(f"not a {FORMAT} v{VERSION} file (format {bundle.get('format')!r})")
+    model_cfg = spec.from_dict(spec.MoTConfig, bundle["model_config"], "exported model config")
+    enc_cfg = spec.from_dict(spec.EncoderConfig, bundle["encoder_config"], "exported encoder config")
+    s = bundle["sampler"]
+    planner = Planner(
+        model_cfg,
+        enc_cfg,
+        steps=s["steps"],
+        shift=s["shift"],
+        mode=mode or s["mode"],
+        return_future=return_future,
+    )
+    planner.load_state_dict(bundle["state_dict"], strict=True)
+    return planner.set_compute_dtype(dtype).eval()
+
+
+def save(bundle: dict, path) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    torch.save(bundle, tmp)
+    os.replace(tmp, path)  # never a half-written model file under the real name
+
+
+def load(path, **kw) -> Planner:
+    return build(torch.load(path, map_location="cpu", weights_only=True), **kw)
+
+
+def random_bundle(model_cfg: spec.MoTConfig, enc_cfg: spec.EncoderConfig, seed: int = 0, steps: int = 3):
+    """A bundle with torch's random init, for latency measurements where weights do not matter."""
+    torch.manual_seed(seed)
+    planner = Planner(model_cfg, enc_cfg, steps=steps)
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "model_config": dataclasses.asdict(model_cfg),
+        "encoder_config": dataclasses.asdict(enc_cfg),
+        "sampler": {"steps": steps, "shift": 1.0, "mode": "full"},
+        "source": {"random_init_seed": seed},
+        "state_dict": planner.state_dict(),
+    }
+
+
+def main(argv=None) -> str:
+    ap = argparse.ArgumentParser(prog="export.torch", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", required=True, help="train.phase2 run or step directory")
+    ap.add_argument("--distill", required=True, help="distilled-encoder run or step directory")
+    ap.add_argument("--out", required=True, help="output file (.pt)")
+    ap.add_argument("--vae", default=None, help="train.vae run with latent_stats.json (default: the run's)")
+    ap.add_argument("--weights", default="ema", choices=sorted(names.WEIGHTS))
+    ap.add_argument("--mode", default="full", choices=["full", "frozen"])
+    ap.add_argument("--steps", type=int, default=None, help="Euler steps (default: the run's sample_steps)")
+    ap.add_argument("--preset", default=None, help="refuse unless the model config equals this preset")
+    a = ap.parse_args(argv)
+    try:
+        bundle = convert(
+            a.ckpt, a.distill, vae=a.vae, weights=a.weights, preset=a.preset, steps=a.steps, mode=a.mode
+        )
+    except (spec.ConfigMismatchError, FileNotFoundError) as err:
+        sys.exit(f"export.torch: refused: {err}")
+    save(bundle, a.out)
+    n = {
+        k: sum(v.numel() for key, v in bundle["state_dict"].items() if key.startswith(k))
+        for k in ("model", "encoder")
+    }
+    print(
+        f"export.torch: wrote {a.out} (MoT {n['model']:,} + encoder {n['encoder']:,} parameters, "
+        f"{bundle['sampler']['steps']}-step {a.mode} sampler, {a.weights} weights of "
+        f"{bundle['source']['ckpt']})"
+    )
+    return a.out
+
+
+if __name__ == "__main__":
+    main()
