@@ -38,10 +38,11 @@ from export.torch_layers import (
 )
 
 
-def extrapolation_points(p0, v0, a0, T: float):
-    """Control points c_0..c_7 of p0 + v0 t + a0 t^2 / 2 elevated to degree 7 -> (B, 8, 3)."""
+def reference_points(p0, v0, a0, T: float):
+    """fpjax.bernstein.reference_points: the constrained start, then v0 held -> (B, 8, 3)."""
     k = torch.arange(spec.N_POINTS, dtype=p0.dtype, device=p0.device)[:, None]
-    return p0[:, None] + (k / 7.0) * T * v0[:, None] + (k * (k - 1.0) / 84.0) * T * T * a0[:, None]
+    m = torch.clamp(k, max=2.0)
+    return p0[:, None] + (k / 7.0) * T * v0[:, None] + (m * (m - 1.0) / 84.0) * T * T * a0[:, None]
 
 
 def length_scale(speed_B, T: float):
@@ -51,7 +52,7 @@ def length_scale(speed_B, T: float):
 def denormalize(z_Bx5x3, state_goal, speed_B, T: float):
     """Normalized action latent -> free points b3..b7 in metres (fpjax.bernstein.denormalize)."""
     p0, v0, a0 = state_goal[:, 0:3], state_goal[:, 3:6], state_goal[:, 6:9]
-    return extrapolation_points(p0, v0, a0, T)[:, 3:] + length_scale(speed_B, T) * z_Bx5x3
+    return reference_points(p0, v0, a0, T)[:, 3:] + length_scale(speed_B, T) * z_Bx5x3
 
 
 def normalize_conditioning(state_goal, speed_B, prev_ctrl, T: float):
@@ -61,7 +62,7 @@ def normalize_conditioning(state_goal, speed_B, prev_ctrl, T: float):
     norm = torch.sqrt(torch.sum(goal * goal, -1, keepdim=True))
     goal = goal / torch.clamp(norm / spec.GOAL_CLIP, min=1.0)
     state = torch.cat([s[:, 0:12] / spec.STATE_SCALE, s[:, 12:16], goal, s[:, 19:25] / spec.STATE_SCALE], -1)
-    base = extrapolation_points(s[:, 0:3], s[:, 3:6], s[:, 6:9], T)
+    base = reference_points(s[:, 0:3], s[:, 3:6], s[:, 6:9], T)
     prev = (prev_ctrl.float() - base) / length_scale(speed_B.float(), T)
     return state, (speed_B.float() / spec.SPEED_SCALE)[:, None], prev.reshape(-1, 3 * spec.N_PREV)
 

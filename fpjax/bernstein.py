@@ -8,18 +8,20 @@ The first three are fixed by the state at t = 0 (paper eq. 4):
 and the model predicts the five free points b3..b7. Derivatives are Bernstein polynomials of the
 differenced control points, so velocity, acceleration and jerk are closed form.
 
-Normalized Bernstein space (the model's action latent z^A, 5x3). Let c_k be the control points of the
-constant-acceleration extrapolation p0 + v0 t + a0 t^2 / 2 elevated to degree 7,
+Normalized Bernstein space (the model's action latent z^A, 5x3). The reference curve c keeps the
+constrained start (c_0..c_2 = b0..b2, so it begins with p0, v0, a0) and then holds the current velocity:
 
-    c_k = p0 + (k/7) T v0 + (k (k-1) / 84) T^2 a0 ,   k = 0..7,
+    c_k = p0 + (k/7) T v0 + (m (m-1) / 84) T^2 a0 ,   m = min(k, 2),   k = 0..7,
 
-(c_0..c_2 equal the constrained points b0..b2 exactly). With the length scale L = max(speed, 1 m/s) * T
-(the distance flown at the commanded speed over the horizon),
+so its acceleration returns to zero and it ends at velocity v0. With the length scale
+L = max(speed, 1 m/s) * T (the distance flown at the commanded speed over the horizon),
 
     normalize:    z_k = (b_k - c_k) / L          k = 3..7
     denormalize:  b_k = c_k + L z_k ,
 
-an affine bijection for every state, so z = 0 means "keep the current acceleration".
+an affine bijection for every state. z = 0 means "absorb the current acceleration and hold the current
+velocity": a neutral prediction never feeds back into ever larger accelerations across replans (an
+offset from the constant-acceleration extrapolation would, since its z = 0 keeps accelerating).
 
 Shapes: leading batch dims `...` are free everywhere; `_x3` is a 3-vector, `ctrl_8x3` all control points,
 `free_5x3` the free points b3..b7, `t_N` sample times in seconds.
@@ -110,12 +112,14 @@ def jerk(ctrl_8x3, t, horizon_s=HORIZON_S):
     return derivative(ctrl_8x3, t, 3, horizon_s)
 
 
-def extrapolation_points(p0_x3, v0_x3, a0_x3, horizon_s=HORIZON_S):
-    """Control points c_0..c_7 of the constant-acceleration extrapolation -> (..., 8, 3)."""
-    k = jnp.arange(NUM_POINTS, dtype=jnp.result_type(p0_x3, float))[:, None]
+def reference_points(p0_x3, v0_x3, a0_x3, horizon_s=HORIZON_S):
+    """Control points c_0..c_7 of the normalization's reference curve (module docstring) -> (..., 8, 3)."""
+    dtype = jnp.result_type(p0_x3, float)
+    k = jnp.arange(NUM_POINTS, dtype=dtype)[:, None]
+    m = jnp.minimum(k, 2.0)
     T = horizon_s
     p0, v0, a0 = (jnp.asarray(x)[..., None, :] for x in (p0_x3, v0_x3, a0_x3))
-    return p0 + (k / 7.0) * T * v0 + (k * (k - 1.0) / 84.0) * T * T * a0
+    return p0 + (k / 7.0) * T * v0 + (m * (m - 1.0) / 84.0) * T * T * a0
 
 
 def length_scale(speed, horizon_s=HORIZON_S):
@@ -126,13 +130,13 @@ def length_scale(speed, horizon_s=HORIZON_S):
 
 def normalize(free_5x3, p0_x3, v0_x3, a0_x3, speed, horizon_s=HORIZON_S):
     """Free points b3..b7 (metres) -> normalized latent z (see module docstring)."""
-    c_5x3 = extrapolation_points(p0_x3, v0_x3, a0_x3, horizon_s)[..., NUM_FIXED:, :]
+    c_5x3 = reference_points(p0_x3, v0_x3, a0_x3, horizon_s)[..., NUM_FIXED:, :]
     return (jnp.asarray(free_5x3) - c_5x3) / length_scale(speed, horizon_s)
 
 
 def denormalize(z_5x3, p0_x3, v0_x3, a0_x3, speed, horizon_s=HORIZON_S):
     """Normalized latent z -> free points b3..b7 in metres; exact inverse of `normalize`."""
-    c_5x3 = extrapolation_points(p0_x3, v0_x3, a0_x3, horizon_s)[..., NUM_FIXED:, :]
+    c_5x3 = reference_points(p0_x3, v0_x3, a0_x3, horizon_s)[..., NUM_FIXED:, :]
     return c_5x3 + length_scale(speed, horizon_s) * jnp.asarray(z_5x3)
 
 

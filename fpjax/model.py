@@ -32,7 +32,7 @@ Conditioning comes in SI units, exactly as DESIGN.md's training sample, and is s
 scales (STATE_SCALE: 10 m, 10 m/s, 10 m/s^2, 10 m/s^3; the goal position then clipped to norm GOAL_CLIP,
 so a far goal reads "far in that direction"), never the commanded speed: P is visible in Phase 1, where
 the speed must stay hidden from the world tokens. Speed is divided by SPEED_SCALE; the previous plan
-becomes its offset from the current constant-acceleration extrapolation over L = max(speed, 1 m/s) * T,
+becomes its offset from the current state's reference curve over L = max(speed, 1 m/s) * T,
 like the action latent (fpjax.bernstein). Latents (V_c, V) are taken as given: standardise them per
 channel first (fpjax.vae.latent_stats, fpjax.vae.standardize).
 
@@ -220,7 +220,7 @@ def normalize_conditioning(cfg: ModelConfig, state_goal, speed_cmd, prev_ctrl):
     parts += [f["vg"] / STATE_SCALE, f["ag"] / STATE_SCALE]
     state = jnp.concatenate(parts, axis=-1)
     T = cfg.horizon_s
-    base = bernstein.extrapolation_points(f["p0"], f["v0"], f["a0"], T)
+    base = bernstein.reference_points(f["p0"], f["v0"], f["a0"], T)
     prev = (prev_ctrl - base) / bernstein.length_scale(speed_cmd, T)
     return state, (speed_cmd / SPEED_SCALE)[:, None], prev.reshape(prev_ctrl.shape[0], 3 * N_PREV)
 

@@ -60,14 +60,21 @@ def test_initial_constraints_hold_at_t0():
     np.testing.assert_allclose(np.asarray(ctrl[3:]), free)
 
 
-def test_extrapolation_points_reproduce_constant_acceleration():
+def test_reference_curve_starts_with_the_state_and_holds_velocity():
     rng = np.random.default_rng(2)
     p0, v0, a0 = rng.normal(size=(3, 3))
-    c = bz.extrapolation_points(p0, v0, a0)
-    t = np.linspace(0, T, 17)
-    ref = p0 + v0 * t[:, None] + 0.5 * a0 * t[:, None] ** 2
-    np.testing.assert_allclose(np.asarray(bz.position(c, t)), ref, atol=1e-12)
-    np.testing.assert_allclose(np.asarray(c[:3]), np.asarray(bz.constrained_points(p0, v0, a0)))
+    c = np.asarray(bz.reference_points(p0, v0, a0))
+    np.testing.assert_allclose(c[:3], np.asarray(bz.constrained_points(p0, v0, a0)), atol=1e-14)
+    # Against scipy: p, v, a at t = 0 are the state; at t = T velocity v0 and zero acceleration.
+    poly = BPoly(c[:, None, :], [0.0, T])
+    np.testing.assert_allclose(poly(0.0), p0, atol=1e-12)
+    np.testing.assert_allclose(poly.derivative(1)(0.0), v0, atol=1e-12)
+    np.testing.assert_allclose(poly.derivative(2)(0.0), a0, atol=1e-10)
+    np.testing.assert_allclose(poly.derivative(1)(T), v0, atol=1e-12)
+    np.testing.assert_allclose(poly.derivative(2)(T), 0.0, atol=1e-10)
+    # Closed form of the points from b2 on: the constant-velocity line shifted by T^2/42 a0.
+    k = np.arange(2, 8)[:, None]
+    np.testing.assert_allclose(c[2:], p0 + k / 7 * T * v0 + T**2 / 42 * a0, atol=1e-12)
 
 
 def test_c2_continuity_across_replans():
@@ -87,7 +94,7 @@ def test_c2_continuity_across_replans():
         np.testing.assert_allclose(left, right, atol=1e-4)
 
 
-def test_normalize_round_trip_and_zero_means_extrapolation():
+def test_normalize_round_trip_and_zero_means_reference():
     rng = np.random.default_rng(4)
     B = (6,)
     p0, v0, a0 = rng.normal(size=(3,) + B + (3,))
@@ -95,16 +102,14 @@ def test_normalize_round_trip_and_zero_means_extrapolation():
     free = rng.normal(size=B + (5, 3)) * 3
     z = bz.normalize(free, p0, v0, a0, speed)
     np.testing.assert_allclose(np.asarray(bz.denormalize(z, p0, v0, a0, speed)), free, atol=1e-12)
-    back = bz.denormalize(np.zeros(B + (5, 3)), p0, v0, a0, speed)
-    ctrl = bz.full_points(p0, v0, a0, back)
-    t = np.linspace(0, T, 9)
-    ref = p0[:, None] + v0[:, None] * t[:, None] + 0.5 * a0[:, None] * t[:, None] ** 2
-    np.testing.assert_allclose(np.asarray(bz.position(ctrl, t)), ref, atol=1e-12)
+    ctrl = bz.full_points(p0, v0, a0, bz.denormalize(np.zeros(B + (5, 3)), p0, v0, a0, speed))
+    # z = 0: the curve ends at the current velocity with zero acceleration (no runaway).
+    np.testing.assert_allclose(np.asarray(bz.velocity(ctrl, T)), v0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(bz.acceleration(ctrl, T)), 0.0, atol=1e-10)
     L = np.maximum(speed, 1.0) * T
-    np.testing.assert_allclose(
-        np.asarray(z),
-        (free - np.asarray(bz.extrapolation_points(p0, v0, a0))[:, 3:]) / L[:, None, None],
-    )
+    k = np.arange(3, 8)[:, None]
+    ref = p0[:, None] + k / 7 * T * v0[:, None] + T**2 / 42 * a0[:, None]
+    np.testing.assert_allclose(np.asarray(z), (free - ref) / L[:, None, None], atol=1e-12)
 
 
 def test_transform_points_maps_the_curve():

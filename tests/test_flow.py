@@ -94,7 +94,7 @@ def test_sampler_is_exact_on_straight_paths(steps):
     np.testing.assert_allclose(out["ctrl"][:, 1], b1, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(out["ctrl"][:, 2], 2 * b1 - p0 + T**2 / 42 * a0, rtol=1e-5, atol=1e-5)
     k = np.arange(3, 8)[None, :, None]
-    c_k = p0[:, None] + k / 7 * T * v0[:, None] + k * (k - 1) / 84 * T**2 * a0[:, None]
+    c_k = p0[:, None] + k / 7 * T * v0[:, None] + T**2 / 42 * a0[:, None]  # velocity-holding reference
     L = np.maximum(np.asarray(cond["speed_cmd"], np.float64), 1.0)[:, None, None] * T
     np.testing.assert_allclose(out["ctrl"][:, 3:], c_k + L * np.asarray(c_a), rtol=1e-5, atol=1e-4)
     np.testing.assert_array_equal(out["free"], out["ctrl"][:, 3:])

@@ -66,7 +66,7 @@ class EvalConfig:
 
 PRESETS = {
     "default": EvalConfig(),
-    "quick": EvalConfig(speeds=(3.0, 6.0), sparsities=(15.0,), trials=2, max_time_s=12.0, latency_runs=5),
+    "quick": EvalConfig(speeds=(5.0, 8.0), sparsities=(15.0,), trials=2, max_time_s=12.0, latency_runs=5),
 }
 
 
