@@ -1,0 +1,154 @@
+"""Throughput benchmark: ``python -m envs.bench [--worlds 1 64 1024 8192] [--quick]``.
+
+For each world count B it times, on the device JAX has:
+- depth frames/s of envs.depth (B different forests, one camera each, random poses along the route);
+- physics steps/s: mjx.step under the 100 Hz controller, 50 steps (one replan interval) per call;
+- env steps/s: a full envs.env step (control, physics, collision, render, state vector);
+- the brute-force baseline: every pixel ray-cast with `mjx.ray` against every geom of an MjModel of the
+  same scene with capsule trunks (mjx.ray has no cylinders), and our renderer on that identical
+  scene, giving the speed-up ratio. The baseline's world count is capped (``--baseline-max``): its
+  memory grows as B x pixels x geoms.
+
+``--quick`` runs 1 and 8 worlds with one timed repetition: seconds on a CPU.
+
+Shape legend: B worlds, P pixels, G geoms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from envs import controller, depth, env, forest, quadrotor
+from fpjax import bernstein as bz
+from fpjax import statevec as sv
+
+
+def _time(fn, *args, reps: int):
+    """Seconds per call after one warm-up (compile) call."""
+    jax.block_until_ready(fn(*args))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / reps
+
+
+def _poses(key, worlds: forest.World, cfg: forest.WorldConfig):
+    """Random camera poses along each route: x along it, y, z, yaw, small roll and pitch."""
+    b = worlds.start_x3.shape[0]
+    k = jax.random.split(key, 4)
+    x = worlds.start_x3[:, 0] + jax.random.uniform(k[0], (b,), maxval=cfg.route_length)
+    y = jax.random.uniform(k[1], (b,), minval=-3.0, maxval=3.0)
+    z = jax.random.uniform(k[2], (b,), minval=1.0, maxval=2.5)
+    yaw, roll, pitch = jax.random.uniform(k[3], (3, b), minval=-0.4, maxval=0.4)
+    half = 0.5 * jnp.stack([roll, pitch, yaw], 0)
+    qx = jnp.stack([jnp.cos(half[0]), jnp.sin(half[0]), 0 * x, 0 * x], -1)
+    qy = jnp.stack([jnp.cos(half[1]), 0 * x, jnp.sin(half[1]), 0 * x], -1)
+    qz = jnp.stack([jnp.cos(half[2]), 0 * x, 0 * x, jnp.sin(half[2])], -1)
+    return jnp.stack([x, y, z], -1), sv.quat_mul(qz, sv.quat_mul(qy, qx))
+
+
+def baseline_renderer(world0: forest.World, cam: depth.CameraConfig):
+    """Brute-force depth of one fixed scene: mjx.ray per pixel against every capsule and the ground."""
+    model = mujoco.MjModel.from_xml_string(forest.to_mjcf(world0, trunk="capsule", material=True))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)  # static scene: MJX cannot scan a model without dofs
+    mx, dx = mjx.put_model(model), mjx.put_data(model, data)
+    dirs_cam = jnp.asarray(depth.pixel_dirs(cam).reshape(-1, 3))
+
+    def one(geom_xpos, geom_xmat, pos_x3, quat_x4):
+        cam_pos, cam_r = depth.camera_pose(pos_x3, quat_x4, cam)
+        d = dx.replace(geom_xpos=geom_xpos, geom_xmat=geom_xmat)
+        dist_P, _ = jax.vmap(lambda v: mjx.ray(mx, d, cam_pos, v))(dirs_cam @ cam_r.T)
+        hit = (dist_P >= 0) & (dist_P <= cam.max_range)
+        return jnp.where(hit, dist_P, 0.0).reshape(cam.height, cam.width)
+
+    # Geom poses are arguments, not constants: XLA would otherwise constant-fold the scene for ages.
+    fn = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
+    return (lambda pos_Bx3, quat_Bx4: fn(dx.geom_xpos, dx.geom_xmat, pos_Bx3, quat_Bx4)), model.ngeom
+
+
+def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=None, depth_only=False):
+    wcfg = forest.WorldConfig(sparsity=sparsity)
+    cam = depth.CameraConfig()
+    ecfg = env.EnvConfig(world=wcfg, camera=cam)
+    qcfg, ccfg = ecfg.quad, ecfg.control
+    mx = quadrotor.put_model(qcfg)
+    render_b = jax.jit(jax.vmap(lambda w, p, q: depth.render_body(w, p, q, cam)))
+    gen_b = jax.jit(jax.vmap(lambda k: forest.generate(k, wcfg)))
+    hold = jnp.zeros((bz.NUM_POINTS, 3))
+
+    def physics(d_b, pos_b):
+        def one(d, p):
+            return controller.track(mx, d, hold + p, 0.0, 0.0, ecfg.ticks, qcfg, ccfg)[0]
+
+        return jax.vmap(one)(d_b, pos_b)
+
+    physics_b = jax.jit(physics)
+    rows = []
+    for b in world_counts:
+        keys = jax.random.split(jax.random.PRNGKey(b), b)
+        worlds = gen_b(keys)
+        pos, quat = _poses(jax.random.PRNGKey(b + 1), worlds, wcfg)
+        t_render = _time(render_b, worlds, pos, quat, reps=reps)
+        row = {"worlds": b, "depth_fps": b / t_render, "phys_sps": float("nan"), "env_sps": float("nan")}
+        if not depth_only:
+            d_b = jax.vmap(lambda p: quadrotor.init_data(mx, p))(pos)
+            t_phys = _time(physics_b, d_b, pos, reps=reps)
+            st = env.reset_batch(keys, ecfg)
+            t_env = _time(env.step_batch, st, jnp.zeros((b, bz.NUM_POINTS, 3)), reps=reps)
+            row["phys_sps"] = b * ecfg.ticks * round(ccfg.ctrl_dt / qcfg.dt) / t_phys
+            row["env_sps"] = b / t_env
+        nb = min(b, baseline_max)
+        base_fn, n_geom = baseline_renderer(jax.tree.map(lambda x: x[0], worlds), cam)
+        same = jax.tree.map(lambda x, n=nb: jnp.broadcast_to(x[:1], (n,) + x.shape[1:]), worlds)
+        t_ours_same = _time(render_b, same, pos[:nb], quat[:nb], reps=reps)
+        t_base = _time(base_fn, pos[:nb], quat[:nb], reps=reps)
+        row.update(base_worlds=nb, base_fps=nb / t_base, ratio=t_base / t_ours_same, geoms=n_geom)
+        rows.append(row)
+        if progress:
+            progress(row)
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--worlds", type=int, nargs="+", default=[1, 64, 1024, 8192])
+    ap.add_argument("--quick", action="store_true", help="1 and 8 worlds, one repetition (CPU)")
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--baseline-max", type=int, default=64)
+    ap.add_argument("--sparsity", type=float, default=10.0)
+    ap.add_argument("--depth-only", action="store_true", help="skip the physics and env columns")
+    args = ap.parse_args(argv)
+    worlds, reps, base_max = args.worlds, args.reps, args.baseline_max
+    if args.quick:
+        worlds, reps, base_max = [1, 8], 1, min(base_max, 8)
+    cam = depth.CameraConfig()
+    print(
+        f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); depth {cam.width}x"
+        f"{cam.height}, sparsity {args.sparsity}; baseline: mjx.ray per pixel over every geom "
+        "(capsule trunks + ground) of the batch's first world"
+    )
+    head = f"{'worlds':>7} {'depth fr/s':>12} {'physics st/s':>13} {'env st/s':>10} "
+    head += f"{'base worlds':>11} {'base fr/s':>10} {'speed-up':>9}"
+    print(head, flush=True)
+
+    def show(r):
+        print(
+            f"{r['worlds']:>7} {r['depth_fps']:>12.4g} {r['phys_sps']:>13.4g} {r['env_sps']:>10.4g} "
+            f"{r['base_worlds']:>11} {r['base_fps']:>10.4g} {r['ratio']:>8.1f}x",
+            flush=True,
+        )
+
+    rows = run(worlds, reps, base_max, args.sparsity, progress=show, depth_only=args.depth_only)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

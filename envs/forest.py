@@ -1,0 +1,289 @@
+"""The world: procedural forests of vertical cylinders, or man-made box-and-wall layouts, on flat ground.
+
+A world is data (padded arrays), not MuJoCo geoms: the depth renderer (envs.depth) and the collision
+check below read it directly, so thousands of different worlds batch in one program. Padding slots
+sit far away with zero size and ``valid`` False. `to_mjcf` builds the same scene as MuJoCo geoms, for
+reference ray casting and viewing.
+
+Trees are placed by parallel Matern type-II thinning: candidates drawn uniformly, a candidate survives
+if no earlier (lower index) eligible candidate is closer than the two radii plus ``min_gap``; the first
+``n_target = area / sparsity`` survivors are kept. No sequential loop, so a reset costs O(C^2) vector
+work and jit/vmaps cleanly (auto-reset in envs.env relies on that).
+
+Shape legend: N trees (max_trees), M boxes (max_boxes), C candidates; ``trees_Nx3`` is (x, y, radius);
+``box_center_Mx3``, ``box_half_Mx3`` half extents in the box frame, ``box_yaw_M`` rotation about z.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+FAR = 1.0e4  # where padding slots live: beyond any culling range
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldConfig:
+    """Layout parameters. Sparsity s means one tree per s square metres (the paper uses 10 and 15)."""
+
+    layout: str = "forest"  # "forest" (cylinders) or "indoor" (boxes and walls)
+    sparsity: float = 10.0  # m^2 per tree
+    radius_min: float = 0.15  # m, trunk radius ~ U(radius_min, radius_max)
+    radius_max: float = 0.30
+    min_gap: float = 0.5  # m, free space between neighbouring trunk surfaces
+    tree_height: float = 8.0  # m
+    length: float = 50.0  # m, world extent along x (the route direction)
+    width: float = 20.0  # m, world extent along y, centred on the route
+    route_length: float = 40.0  # m, start to goal along x
+    altitude: float = 1.5  # m, start and goal height
+    clearance: float = 1.5  # m, obstacle-free radius around start and goal
+    max_trees: int | None = None  # padding size; default: the target count
+    # indoor layout
+    box_sparsity: float = 10.0  # m^2 per clutter box; boxes are wider than trunks: denser clutter
+    box_size: tuple[float, float] = (0.3, 1.2)  # m, clutter box side ~ U(a, b)
+    box_height: float = 2.5  # m, clutter, partition and side-wall height
+    wall_spacing: float = 8.0  # m between partition walls across the route
+    door_width: float = 1.6  # m, one gap per partition wall
+    wall_thickness: float = 0.2  # m
+
+    def __post_init__(self):
+        positive = ("sparsity", "length", "width", "route_length", "tree_height", "box_sparsity")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"WorldConfig.{name}={getattr(self, name)!r} must be > 0")
+        for name in ("radius_min", "min_gap", "altitude", "clearance"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"WorldConfig.{name}={getattr(self, name)!r} must be >= 0")
+        if self.layout not in ("forest", "indoor"):
+            raise ValueError(f"WorldConfig.layout={self.layout!r} must be 'forest' or 'indoor'")
+        if self.radius_max < self.radius_min:
+            raise ValueError(f"WorldConfig.radius_max={self.radius_max!r} is below radius_min")
+        if self.route_length > self.length:
+            raise ValueError(
+                f"WorldConfig.route_length={self.route_length!r} is longer than the world "
+                f"(length={self.length!r})"
+            )
+        if self.max_trees is not None and self.max_trees < 1:
+            raise ValueError(f"WorldConfig.max_trees={self.max_trees!r} must be >= 1")
+        if not 0 < self.door_width < self.width:
+            raise ValueError(f"WorldConfig.door_width={self.door_width!r} must be in (0, width)")
+
+    @property
+    def n_target(self) -> int:
+        """Trees (forest) or clutter boxes (indoor) asked for."""
+        per = self.sparsity if self.layout == "forest" else self.box_sparsity
+        return max(1, round(self.length * self.width / per))
+
+    @property
+    def n_walls(self) -> int:
+        """Partition walls across the route (indoor)."""
+        free = self.route_length - 2 * self.clearance
+        return max(0, math.floor(free / self.wall_spacing)) if self.layout == "indoor" else 0
+
+    @property
+    def n_trees(self) -> int:
+        if self.layout != "forest":
+            return 1  # one padding slot keeps shapes non-empty
+        return self.max_trees or self.n_target
+
+    @property
+    def n_boxes(self) -> int:
+        return 1 if self.layout == "forest" else 2 + 2 * self.n_walls + self.n_target
+
+
+class World(NamedTuple):
+    trees_Nx3: jnp.ndarray  # (x, y, radius), m
+    tree_valid_N: jnp.ndarray  # bool
+    tree_h: jnp.ndarray  # () trunk height, m
+    box_center_Mx3: jnp.ndarray
+    box_half_Mx3: jnp.ndarray
+    box_yaw_M: jnp.ndarray
+    box_valid_M: jnp.ndarray
+    start_x3: jnp.ndarray
+    goal_x3: jnp.ndarray
+
+
+def _endpoints(cfg: WorldConfig):
+    x0 = 0.5 * (cfg.length - cfg.route_length)
+    start = jnp.array([x0, 0.0, cfg.altitude])
+    goal = jnp.array([x0 + cfg.route_length, 0.0, cfg.altitude])
+    return start, goal
+
+
+def _thin(key, n_cand, n_keep, n_slots, cfg, radius_lo, radius_hi, banned_fn):
+    """Matern-II thinning: (xy_Sx2, radius_S, valid_S) of up to n_keep survivors padded to n_slots."""
+    kx, ky, kr = jax.random.split(key, 3)
+    x = jax.random.uniform(kx, (n_cand,), minval=0.0, maxval=cfg.length)
+    y = jax.random.uniform(ky, (n_cand,), minval=-cfg.width / 2, maxval=cfg.width / 2)
+    r = jax.random.uniform(kr, (n_cand,), minval=radius_lo, maxval=radius_hi)
+    xy = jnp.stack([x, y], -1)
+    eligible = ~banned_fn(xy, r)
+    dist_CxC = jnp.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    earlier_CxC = jnp.tril(jnp.ones((n_cand, n_cand), bool), k=-1)
+    conflict = earlier_CxC & eligible[None] & (dist_CxC < r[:, None] + r[None] + cfg.min_gap)
+    keep = eligible & ~conflict.any(axis=1)
+    keep &= jnp.cumsum(keep) <= n_keep
+    order = jnp.argsort(~keep, stable=True)[:n_slots]  # survivors first, in index order
+    valid = keep[order]
+    xy = jnp.where(valid[:, None], xy[order], FAR)
+    return xy, jnp.where(valid, r[order], 0.0), valid
+
+
+def _near_endpoints(cfg):
+    start, goal = _endpoints(cfg)
+
+    def banned(xy_Cx2, r_C):
+        d_s = jnp.linalg.norm(xy_Cx2 - start[:2], axis=-1)
+        d_g = jnp.linalg.norm(xy_Cx2 - goal[:2], axis=-1)
+        return jnp.minimum(d_s, d_g) < cfg.clearance + r_C
+
+    return banned
+
+
+def _forest(key, cfg: WorldConfig) -> World:
+    n = cfg.n_target
+    xy, r, valid = _thin(
+        key, 3 * n, n, cfg.n_trees, cfg, cfg.radius_min, cfg.radius_max, _near_endpoints(cfg)
+    )
+    start, goal = _endpoints(cfg)
+    return World(
+        jnp.concatenate([xy, r[:, None]], -1),
+        valid,
+        jnp.asarray(cfg.tree_height, jnp.float32),
+        jnp.full((1, 3), FAR),
+        jnp.zeros((1, 3)),
+        jnp.zeros(1),
+        jnp.zeros(1, bool),
+        start,
+        goal,
+    )
+
+
+def _indoor(key, cfg: WorldConfig) -> World:
+    start, goal = _endpoints(cfg)
+    k_door, k_clutter, k_yaw, k_h = jax.random.split(key, 4)
+    hh, t, w = cfg.box_height / 2, cfg.wall_thickness / 2, cfg.width / 2
+    centers, halves = [], []
+    for side in (-1.0, 1.0):  # side walls bounding the corridor
+        centers.append(jnp.array([[cfg.length / 2, side * (w + t), hh]]))
+        halves.append(jnp.array([[cfg.length / 2, t, hh]]))
+    walls_x = start[0] + cfg.clearance + cfg.wall_spacing * (jnp.arange(cfg.n_walls) + 0.5)
+    door_lo, door_hi = -w + 0.5, w - 0.5 - cfg.door_width
+    door_y = jax.random.uniform(k_door, (cfg.n_walls,), minval=door_lo, maxval=door_hi)
+    for lo, hi in ((jnp.full_like(door_y, -w), door_y), (door_y + cfg.door_width, jnp.full_like(door_y, w))):
+        centers.append(jnp.stack([walls_x, 0.5 * (lo + hi), jnp.full_like(lo, hh)], -1))
+        halves.append(jnp.stack([jnp.full_like(lo, t), 0.5 * (hi - lo), jnp.full_like(lo, hh)], -1))
+    near_end = _near_endpoints(cfg)
+
+    def banned(xy_Cx2, r_C):  # keep doorways passable: no clutter within reach of a partition wall
+        d_wall = jnp.min(jnp.abs(xy_Cx2[:, :1] - walls_x[None]), axis=1, initial=jnp.inf)
+        return near_end(xy_Cx2, r_C) | (d_wall < r_C + cfg.min_gap + t)
+
+    n = cfg.n_target
+    lo, hi = cfg.box_size
+    # A box of side a has bounding radius a / sqrt(2): thin on that, then inscribe the box.
+    xy, r, valid = _thin(k_clutter, 4 * n, n, n, cfg, lo / math.sqrt(2), hi / math.sqrt(2), banned)
+    side = r * math.sqrt(0.5)
+    height = jax.random.uniform(k_h, (n,), minval=0.5, maxval=cfg.box_height)
+    centers.append(jnp.concatenate([xy, jnp.where(valid, height / 2, FAR)[:, None]], -1))
+    halves.append(jnp.stack([side, side, jnp.where(valid, height / 2, 0.0)], -1))
+    center, half = jnp.concatenate(centers), jnp.concatenate(halves)
+    yaw = jnp.zeros(center.shape[0]).at[-n:].set(jax.random.uniform(k_yaw, (n,), maxval=np.pi))
+    box_valid = jnp.concatenate([jnp.ones(center.shape[0] - n, bool), valid])
+    return World(
+        jnp.full((1, 3), FAR).at[:, 2].set(0.0),
+        jnp.zeros(1, bool),
+        jnp.asarray(cfg.box_height, jnp.float32),
+        center,
+        half,
+        yaw,
+        box_valid,
+        start,
+        goal,
+    )
+
+
+def from_arrays(start_x3, goal_x3, trees_Nx3=None, boxes=None, tree_h=8.0) -> World:
+    """A hand-made world: trees (x, y, r) rows and boxes (center_Mx3, half_Mx3, yaw_M); None = none."""
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    if trees_Nx3 is None:
+        trees, tree_valid = jnp.array([[FAR, FAR, 0.0]]), jnp.zeros(1, bool)
+    else:
+        trees = f32(trees_Nx3)
+        tree_valid = jnp.ones(trees.shape[0], bool)
+    if boxes is None:
+        center, half, yaw, box_valid = (
+            jnp.full((1, 3), FAR),
+            jnp.zeros((1, 3)),
+            jnp.zeros(1),
+            jnp.zeros(1, bool),
+        )
+    else:
+        center, half, yaw = (f32(b) for b in boxes)
+        box_valid = jnp.ones(center.shape[0], bool)
+    return World(trees, tree_valid, f32(tree_h), center, half, yaw, box_valid, f32(start_x3), f32(goal_x3))
+
+
+def generate(key, cfg: WorldConfig) -> World:
+    """One world from a PRNG key (jit/vmap over keys for a batch of worlds)."""
+    return _forest(key, cfg) if cfg.layout == "forest" else _indoor(key, cfg)
+
+
+def _box_local(world: World, p_x3):
+    """Points in each box's frame, Mx3."""
+    d = p_x3 - world.box_center_Mx3
+    c, s = jnp.cos(world.box_yaw_M), jnp.sin(world.box_yaw_M)
+    return jnp.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], -1)
+
+
+def clearance(world: World, p_x3):
+    """Signed distance from a point to the nearest trunk axis surface or box (not the ground), m."""
+    dxy = jnp.linalg.norm(world.trees_Nx3[:, :2] - p_x3[:2], axis=-1) - world.trees_Nx3[:, 2]
+    above = jnp.maximum(p_x3[2] - world.tree_h, 0.0)
+    d_tree = jnp.where(world.tree_valid_N, jnp.hypot(jnp.maximum(dxy, 0.0), above), jnp.inf)
+    q = jnp.abs(_box_local(world, p_x3)) - world.box_half_Mx3
+    outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
+    d_box = outside + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+    d_box = jnp.where(world.box_valid_M, d_box, jnp.inf)
+    return jnp.minimum(jnp.min(d_tree), jnp.min(d_box))
+
+
+def collides(world: World, p_x3, radius):
+    """The drone centre within trunk radius + radius of a trunk axis, within radius of a box, or
+    within radius of the ground."""
+    return (clearance(world, p_x3) < radius) | (p_x3[2] < radius)
+
+
+def to_mjcf(world: World, trunk: str = "cylinder", material: bool = False) -> str:
+    """MJCF of one (unbatched) world as static geoms with a ground plane. ``trunk='capsule'`` gives the
+    brute-force mjx.ray baseline (mjx.ray ignores cylinders); ``material`` adds the material mjx.ray
+    needs. Padding slots are omitted."""
+    w = jax.tree.map(np.asarray, world)
+    h = float(w.tree_h)
+    mat = ' material="m"' if material else ""
+    geoms = [f'<geom name="ground" type="plane" size="0 0 1"{mat}/>']
+    for i in np.flatnonzero(w.tree_valid_N):
+        x, y, r = w.trees_Nx3[i]
+        if trunk == "capsule":  # same axis and radius; the hemispherical top is the only difference
+            geoms.append(f'<geom type="capsule" size="{r}" fromto="{x} {y} 0 {x} {y} {h}"{mat}/>')
+        else:
+            geoms.append(f'<geom type="cylinder" size="{r} {h / 2}" pos="{x} {y} {h / 2}"{mat}/>')
+    for i in np.flatnonzero(w.box_valid_M):
+        (cx, cy, cz), (hx, hy, hz), yaw = w.box_center_Mx3[i], w.box_half_Mx3[i], w.box_yaw_M[i]
+        geoms.append(f'<geom type="box" size="{hx} {hy} {hz}" pos="{cx} {cy} {cz}" euler="0 0 {yaw}"{mat}/>')
+    assets = '<asset><material name="m"/></asset>' if material else ""
+    body = "\n    ".join(geoms)
+    return f"""<mujoco model="world">
+  <compiler angle="radian"/>
+  {assets}
+  <worldbody>
+    {body}
+  </worldbody>
+</mujoco>
+"""

@@ -1,0 +1,156 @@
+"""Depth renderer against MuJoCo's C ray caster, closed-form geometry and its own culling."""
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from envs import bench, depth, forest
+
+CAM = depth.CameraConfig()
+SMALL = depth.CameraConfig(width=40, height=24)  # the same angular tiles at a sixteenth of the pixels
+_render1 = jax.jit(depth.render, static_argnums=3)
+
+
+@functools.cache
+def _renderer(cfg: depth.CameraConfig):
+    return jax.jit(jax.vmap(lambda w, p, r: depth.render_with_stats(w, p, r, cfg), (None, 0, 0)))
+
+
+def _poses(rng, world, n, tilt, z=(0.3, 4.0)):
+    """Collision-free camera poses: any yaw, roll and pitch within +-tilt (rad)."""
+    pos, rot = [], []
+    while len(pos) < n:
+        p = np.array([rng.uniform(3, 47), rng.uniform(-8, 8), rng.uniform(*z)])
+        if float(forest.clearance(world, jnp.asarray(p))) < 0.3:
+            continue
+        eul = [rng.uniform(-np.pi, np.pi), rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt)]
+        pos.append(p)
+        rot.append(Rotation.from_euler("ZYX", eul).as_matrix())
+    return np.asarray(pos, np.float32), np.asarray(rot, np.float32)
+
+
+def _mj_depth(model, data, p, r, cfg):
+    """Reference z-depth from mj_multiRay: rays have forward component 1, so distance = z-depth."""
+    dirs = depth.pixel_dirs(cfg).reshape(-1, 3).astype(np.float64) @ r.astype(np.float64).T
+    n = dirs.shape[0]
+    gid, dist = np.zeros(n, np.int32), np.zeros(n)
+    mujoco.mj_multiRay(model, data, p.astype(np.float64), dirs.ravel(), None, 1, -1, gid, dist, None, n, 1e6)
+    hit = (dist >= 0) & (dist <= cfg.max_range)
+    return np.where(hit, dist, 0.0).reshape(cfg.height, cfg.width), gid.reshape(cfg.height, cfg.width)
+
+
+def _compare(world, pos, rot, cfg=CAM):
+    model = mujoco.MjModel.from_xml_string(forest.to_mjcf(world))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    ours = np.asarray(_renderer(cfg)(world, jnp.asarray(pos), jnp.asarray(rot))[0])
+    refs, gids = zip(*(_mj_depth(model, data, p, r, cfg) for p, r in zip(pos, rot, strict=True)), strict=True)
+    ref, gid = np.stack(refs), np.stack(gids)
+    agree = np.mean((ours > 0) == (ref > 0))
+    both = (ours > 0) & (ref > 0)
+    return agree, np.abs(ours - ref)[both].max(), ref, gid
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"sparsity": 10.0}, {"sparsity": 15.0}, {"layout": "indoor"}], ids=["s10", "s15", "indoor"]
+)
+def test_matches_mujoco_ray_caster(kwargs):
+    world = forest.generate(jax.random.PRNGKey(7), forest.WorldConfig(**kwargs))
+    pos, rot = _poses(np.random.default_rng(0), world, 8, tilt=0.5)
+    agree, err, ref, gid = _compare(world, pos, rot)
+    assert agree >= 0.999
+    assert err < 1e-3
+    obstacle_px = (ref > 0) & (gid > 0)  # geom 0 is the ground: the scenes really contain obstacles
+    assert obstacle_px.mean() > 0.05 and (ref == 0).mean() > 0.05
+
+
+def test_tree_tops_from_above_match_mujoco():
+    world = forest.generate(jax.random.PRNGKey(3), forest.WorldConfig(tree_height=3.0))
+    rng = np.random.default_rng(1)
+    pos = np.column_stack([rng.uniform(10, 40, 6), rng.uniform(-5, 5, 6), np.full(6, 5.0)])
+    rot = [Rotation.from_euler("ZYX", [rng.uniform(-3, 3), 1.1, 0.0]).as_matrix() for _ in range(6)]
+    agree, err, ref, gid = _compare(world, pos.astype(np.float32), np.asarray(rot, np.float32))
+    assert agree >= 0.999 and err < 1e-3
+    assert ((gid > 0) & (ref > 0)).any()  # caps seen
+
+
+def test_planar_z_depth_and_range_limit():
+    # A wall 4 m ahead: every wall pixel reads 4 m (z-depth), though the ray lengths differ by 30%.
+    wall = forest.from_arrays([0, 0, 1.5], [1, 0, 1.5], boxes=([[4.5, 0.0, 3.0]], [[0.5, 20.0, 3.0]], [0.0]))
+    cam_pos = jnp.array([0.0, 0.0, 1.5])
+    img = np.asarray(_render1(wall, cam_pos, jnp.eye(3), CAM))
+    on_wall = img[: CAM.height // 2]  # upper half: the wall (6 m high, the camera at 1.5 m)
+    np.testing.assert_allclose(on_wall, 4.0, atol=1e-5)
+    # Open ground: a row reads ground iff its ground hit is within max_range, else 0.0.
+    empty = forest.from_arrays([0, 0, 1.5], [1, 0, 1.5])
+    img = np.asarray(_render1(empty, cam_pos, jnp.eye(3), CAM))
+    dz = depth.pixel_dirs(CAM)[:, 0, 2]
+    expect = np.where(dz < 0, 1.5 / np.where(dz < 0, -dz, 1), np.inf)
+    expect = np.where(expect <= CAM.max_range, expect, 0.0)
+    np.testing.assert_allclose(img, np.broadcast_to(expect[:, None], img.shape), rtol=1e-5)
+    assert (img == 0).any() and (img > 0).any()
+
+
+def test_intrinsics_and_bad_config():
+    assert CAM.width == 160 and CAM.height == 96
+    d = depth.pixel_dirs(CAM)
+    edge = math.degrees(math.atan(CAM.width / 2 / CAM.focal))
+    assert edge == pytest.approx(43.5)
+    assert 55 < CAM.vfov_deg < 62
+    assert np.all(d[..., 0] == 1) and d[0, 0, 1] > 0 and d[0, 0, 2] > 0  # top-left looks left and up
+    for kwargs, msg in [
+        ({"width": 0}, "width=0"),
+        ({"height": 0}, "height=0"),
+        ({"tiles": (1, 7)}, r"tiles=\(1, 7\)"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            depth.CameraConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"sparsity": 10.0}, {"sparsity": 15.0}, {"layout": "indoor"}], ids=["s10", "s15", "indoor"]
+)
+def test_k_nearest_cover_every_tile_at_flight_attitudes(kwargs):
+    cfg = SMALL  # culling is per tile, and SMALL has the default camera's tiles
+    wcfg = forest.WorldConfig(**kwargs)
+    rng = np.random.default_rng(2)
+    worst_t, worst_b = 0, 0
+    for seed in range(4):
+        world = forest.generate(jax.random.PRNGKey(seed), wcfg)
+        pos, rot = _poses(rng, world, 64, tilt=0.45)
+        _, n_t, n_b = _renderer(cfg)(world, jnp.asarray(pos), jnp.asarray(rot))
+        worst_t, worst_b = max(worst_t, int(n_t.max())), max(worst_b, int(n_b.max()))
+    assert worst_t <= cfg.k_trees and worst_b <= cfg.k_boxes
+    assert worst_t + worst_b > 3  # the scenes are not trivially empty
+
+
+def test_fallback_chunks_reproduce_uncapped_render():
+    world = forest.generate(jax.random.PRNGKey(5), forest.WorldConfig(sparsity=5.0))
+    pos, rot = _poses(np.random.default_rng(3), world, 8, tilt=0.7)
+    small = depth.CameraConfig(width=40, height=24, k_trees=2)
+    full = depth.CameraConfig(width=40, height=24, k_trees=world.trees_Nx3.shape[0])
+    img_s, n_t, _ = _renderer(small)(world, jnp.asarray(pos), jnp.asarray(rot))
+    img_f, _, _ = _renderer(full)(world, jnp.asarray(pos), jnp.asarray(rot))
+    assert int(n_t.max()) > 3 * small.k_trees  # several extra chunks were needed
+    np.testing.assert_array_equal(np.asarray(img_s), np.asarray(img_f))
+
+
+@pytest.mark.slow
+def test_bench_baseline_is_a_valid_renderer():
+    """The brute-force mjx.ray baseline (capsules) sees the same scene where capsule tops are out of view."""
+    cfg = SMALL
+    world = forest.generate(jax.random.PRNGKey(1), forest.WorldConfig())
+    base, _ = bench.baseline_renderer(world, cfg)
+    pos = jnp.array([[12.0, 0.5, 1.5], [25.0, -1.0, 1.2]])
+    quat = jnp.array([[1.0, 0, 0, 0], [0.9801, 0.0, 0.0, 0.1987]])
+    ours = jax.vmap(lambda p, q: depth.render_body(world, p, q, cfg))(pos, quat)
+    ref = np.asarray(base(pos, quat))
+    assert np.mean((np.asarray(ours) > 0) == (ref > 0)) >= 0.999
+    both = (np.asarray(ours) > 0) & (ref > 0)
+    assert np.abs(np.asarray(ours) - ref)[both].max() < 1e-3
