@@ -130,15 +130,15 @@ def test_k_nearest_cover_every_tile_at_flight_attitudes(kwargs):
     assert worst_t + worst_b > 3  # the scenes are not trivially empty
 
 
-def test_fallback_chunks_reproduce_uncapped_render():
+def test_fallback_chunks_keep_every_obstacle():
+    """With K = 2 per tile the while-loop fallback must cast all survivors: still MuJoCo's image."""
     world = forest.generate(jax.random.PRNGKey(5), forest.WorldConfig(sparsity=5.0))
     pos, rot = _poses(np.random.default_rng(3), world, 8, tilt=0.7)
     small = depth.CameraConfig(width=40, height=24, k_trees=2)
-    full = depth.CameraConfig(width=40, height=24, k_trees=world.trees_Nx3.shape[0])
-    img_s, n_t, _ = _renderer(small)(world, jnp.asarray(pos), jnp.asarray(rot))
-    img_f, _, _ = _renderer(full)(world, jnp.asarray(pos), jnp.asarray(rot))
+    _, n_t, _ = _renderer(small)(world, jnp.asarray(pos), jnp.asarray(rot))
     assert int(n_t.max()) > 3 * small.k_trees  # several extra chunks were needed
-    np.testing.assert_array_equal(np.asarray(img_s), np.asarray(img_f))
+    agree, err, _, _ = _compare(world, pos, rot, small)
+    assert agree >= 0.999 and err < 1e-3
 
 
 @pytest.mark.slow

@@ -46,7 +46,8 @@ def test_reset_observation_layout_and_batch():
     assert not np.any(obs.prev_valid) and not np.any(states.status.done)
     assert not np.allclose(states.world.trees_Nx3[0], states.world.trees_Nx3[1])
     w0 = jax.tree.map(lambda x: x[0], states.world)
-    img = depth.render_body(w0, w0.start_x3, jnp.array([1.0, 0, 0, 0]), CFG.camera)
+    render = jax.jit(depth.render_body, static_argnums=3)
+    img = render(w0, w0.start_x3, jnp.array([1.0, 0, 0, 0]), CFG.camera)
     np.testing.assert_allclose(np.asarray(obs.depth_HxW[0]), np.asarray(img), atol=1e-5)
     assert (np.asarray(img) > 0).mean() > 0.3  # ground and trunks in view
 
