@@ -41,24 +41,26 @@ def stateless(plan_fn) -> Planner:
     return Planner(lambda state: (), lambda memory, state, key: (memory, plan_fn(state, key)))
 
 
+def expert_plan_batch(state: envlib.State, key, ecfg: expertlib.ExpertConfig):
+    """The privileged expert for every world of a batch -> (ctrl_Bx8x3 in the ego frame, info)."""
+    cfg = state.cfg
+    qs = jax.vmap(quadrotor.read_state)(state.data)
+    # a0 of the plan being executed at the replan instant, as in the observation (DESIGN.md).
+    a0 = jnp.where(
+        state.plan_valid[:, None], bz.acceleration(state.plan_8x3, cfg.replan_dt, cfg.horizon_s), 0.0
+    )
+    keys = jax.random.split(key, qs.pos_x3.shape[0])
+    plan = jax.vmap(expertlib.plan, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
+    ctrl_w, info = plan(
+        state.world, qs.pos_x3, qs.vel_x3, a0, state.world.goal_x3, state.speed_cmd,
+        state.plan_8x3, state.plan_valid, keys, ecfg,
+    )  # fmt: skip
+    return jax.vmap(sv.world_to_ego_points)(ctrl_w, qs.pos_x3, sv.yaw_of_quat(qs.quat_x4)), info
+
+
 def expert_planner(ecfg: expertlib.ExpertConfig) -> Planner:
     """The privileged expert as a planner: reads the true state and the world."""
-
-    def plan_fn(state: envlib.State, key):
-        cfg = state.cfg
-        qs = jax.vmap(quadrotor.read_state)(state.data)
-        a0 = jnp.where(
-            state.plan_valid[:, None], bz.acceleration(state.plan_8x3, cfg.replan_dt, cfg.horizon_s), 0.0
-        )
-        keys = jax.random.split(key, qs.pos_x3.shape[0])
-        plan = jax.vmap(expertlib.plan, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
-        ctrl_w, _ = plan(
-            state.world, qs.pos_x3, qs.vel_x3, a0, state.world.goal_x3, state.speed_cmd,
-            state.plan_8x3, state.plan_valid, keys, ecfg,
-        )  # fmt: skip
-        return jax.vmap(sv.world_to_ego_points)(ctrl_w, qs.pos_x3, sv.yaw_of_quat(qs.quat_x4))
-
-    return stateless(plan_fn)
+    return stateless(lambda state, key: expert_plan_batch(state, key, ecfg)[0])
 
 
 def reset_episodes(keys_B, speeds_B, cfg: envlib.EnvConfig) -> envlib.State:

@@ -24,16 +24,14 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from envs import closed_loop, mcap_shards
 from envs import env as envlib
 from envs import expert as expertlib
-from envs import mcap_shards, quadrotor
 from fpjax import bernstein as bz
-from fpjax import statevec as sv
 
 FUTURE = 8
 
@@ -79,19 +77,7 @@ PRESETS = {
 
 def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig):
     """Plan with the expert for every world and advance; -> (new_state, record of the pre-step obs)."""
-    cfg = state.cfg
-    qs = jax.vmap(quadrotor.read_state)(state.data)
-    a0 = jnp.where(
-        state.plan_valid[:, None], bz.acceleration(state.plan_8x3, cfg.replan_dt, cfg.horizon_s), 0.0
-    )
-    keys = jax.random.split(key, qs.pos_x3.shape[0])
-    plan = jax.vmap(expertlib.plan, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
-    ctrl_w, info = plan(
-        state.world, qs.pos_x3, qs.vel_x3, a0, state.world.goal_x3, state.speed_cmd,
-        state.plan_8x3, state.plan_valid, keys, ecfg,
-    )  # fmt: skip
-    yaw = sv.yaw_of_quat(qs.quat_x4)
-    ctrl_ego = jax.vmap(sv.world_to_ego_points)(ctrl_w, qs.pos_x3, yaw)
+    ctrl_ego, info = closed_loop.expert_plan_batch(state, key, ecfg)
     obs = state.obs
     rec = {
         "depth": obs.depth_HxW,
