@@ -101,6 +101,7 @@ def summarize(state_B: envlib.State, speeds_B) -> dict:
         "success_rate": float(ok.mean()),
         "collision_rate": float(np.asarray(st.collision).mean()),
         "timeout_rate": float(np.mean(~np.asarray(st.done))) + float(np.asarray(st.timeout).mean()),
+        "out_of_bounds_rate": float(np.asarray(st.out_of_bounds).mean()),
         "task_time_s": float(t[ok].mean()) if ok.any() else float("nan"),
         "mean_speed": float(mean_speed[ok].mean()) if ok.any() else float("nan"),
         "v_cmd_ratio": float((mean_speed / np.asarray(speeds_B))[ok].mean()) if ok.any() else float("nan"),

@@ -45,6 +45,7 @@ class EnvConfig:
     speed_range: tuple[float, float] = (3.0, 8.0)  # m/s, commanded cruise speed ~ U per episode
     drone_radius: float = 0.2  # m
     goal_radius: float = 1.0  # m
+    bounds_margin: float = 5.0  # m beyond the world's extent (and above its obstacles) ends the episode
     max_time: float = 30.0  # s, then timeout
     auto_reset: bool = False
 
@@ -80,6 +81,7 @@ class Status(NamedTuple):
     success: jnp.ndarray
     timeout: jnp.ndarray
     done: jnp.ndarray
+    out_of_bounds: jnp.ndarray  # left the world (a failure that is not a collision)
 
 
 class Metrics(NamedTuple):
@@ -139,7 +141,7 @@ def _observe(world, data, plan_8x3, plan_valid, speed_cmd, cfg: EnvConfig) -> Ob
 
 def _zero_status():
     f = jnp.array(False)
-    return Status(f, f, f, f)
+    return Status(f, f, f, f, f)
 
 
 def _zero_metrics(clear):
@@ -193,7 +195,12 @@ def _advance(state: State, ctrl_8x3) -> State:
     success = state.status.success | jnp.any(at_goal_T & ~hit_so_far_T)
     m = state.metrics
     t = m.time + cfg.replan_dt
-    timeout = (t >= cfg.max_time - 1e-6) & ~collision & ~success
+    w, mb = cfg.world, cfg.bounds_margin
+    p = pos_Tx3[-1]
+    outside = (p[0] < -mb) | (p[0] > w.length + mb) | (jnp.abs(p[1]) > 0.5 * w.width + mb)
+    outside = outside | (p[2] > max(w.tree_height, w.box_height) + mb)
+    out_of_bounds = state.status.out_of_bounds | (outside & ~collision & ~success)
+    timeout = (t >= cfg.max_time - 1e-6) & ~collision & ~success & ~out_of_bounds
     steps_Tx3 = jnp.diff(jnp.concatenate([qs.pos_x3[None], pos_Tx3]), axis=0)
     tick_t = jnp.arange(cfg.ticks) * cfg.control.ctrl_dt
     jerk_Tx3 = bz.jerk(plan, tick_t, cfg.horizon_s)
@@ -206,7 +213,7 @@ def _advance(state: State, ctrl_8x3) -> State:
         jnp.maximum(m.max_speed, jnp.max(trace.speed_T)),
         m.jerk_sq + jnp.sum(jerk_Tx3**2) * cfg.control.ctrl_dt,
     )
-    status = Status(collision, success, timeout, collision | success | timeout)
+    status = Status(collision, success, timeout, collision | success | timeout | out_of_bounds, out_of_bounds)
     return dataclasses.replace(
         state,
         data=data,

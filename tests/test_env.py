@@ -88,6 +88,18 @@ def test_trunk_collision_flags_and_freezes_the_world():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_leaving_the_world_ends_the_episode_as_a_failure():
+    # The goal lies 20 m behind the world's x = 0 edge: flying to it crosses the 5 m margin first.
+    state = RESET(jax.random.PRNGKey(4), CFG, world=_world([-20.0, 0.0, 1.5]))
+    for _ in range(60):
+        state = STEP(state, _goto(state.obs, speed=5.0))
+        if bool(state.status.done):
+            break
+    st = state.status
+    assert bool(st.out_of_bounds) and bool(st.done) and not bool(st.success | st.collision | st.timeout)
+    assert float(state.data.qpos[0]) < -CFG.bounds_margin
+
+
 def test_receding_horizon_tracking_at_5ms():
     """Closed loop through env.step: a fresh plan every 0.1 s, fitted to a 5 m/s S-curve."""
     state = RESET(jax.random.PRNGKey(3), CFG, world=_world([40.0, 0.0, 1.5]))

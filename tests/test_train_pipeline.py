@@ -12,7 +12,7 @@ from fpjax import bernstein as bz
 from fpjax import model as M
 from fpjax import optim
 from fpjax import statevec as sv
-from train import cli, common, loop, phase1, phase2, vae
+from train import cli, common, distill, loop, phase1, phase2, vae
 from train.policy import Policy
 from train.wam import WAMTrainConfig, initial_params
 
@@ -113,6 +113,22 @@ def test_policy_plans_from_a_checkpoint(runs, mode):
         pol.decode_future(pol.cond_latent(np.ones((1, 96, 160), np.float32)), out["future_latent"][:1])
     )
     assert frames.shape == (1, 9, 96, 160)
+
+
+def test_distilled_encoder_regresses_the_vae_latent(runs):
+    root, _, _, p1 = runs
+    cfg = dataclasses.replace(
+        distill.PRESETS["quick"], run_dir=str(root / "distill"), data=p1.data, vae_run=str(root / "vae"),
+        loop=loop.LoopConfig(steps=30, batch_size=4, log_every=10, ckpt_every=30),
+        optim=optim.OptimConfig(lr=3e-3, warmup_steps=2, total_steps=30),
+    )  # fmt: skip
+    summary = distill.main(cfg)
+    # Trained, the regression beats predicting the mean (the standardised targets' variance).
+    assert summary["heldout_mse_standardised"] < summary["target_variance"]
+    assert summary["distilled_encoder_ms"] > 0 and summary["vae_encoder_ms"] > 0
+    pol = Policy(str(root / "p2"), distill_run=str(root / "distill"))
+    z = np.asarray(pol.cond_latent(np.ones((2, 96, 160), np.float32)))
+    assert z.shape == (2, *p1.model.latent_hw, p1.model.latent_channels) and np.all(np.isfinite(z))
 
 
 def test_missing_vae_is_a_clear_error(tmp_path):

@@ -116,7 +116,8 @@ def episode_metrics(final: envlib.State, speeds_B) -> dict:
     return {
         "success": np.asarray(st.success),
         "collision": np.asarray(st.collision),
-        "timeout": ~np.asarray(st.success) & ~np.asarray(st.collision),
+        "timeout": ~np.asarray(st.success) & ~np.asarray(st.collision) & ~np.asarray(st.out_of_bounds),
+        "out_of_bounds": np.asarray(st.out_of_bounds),
         "time": t,
         "mean_speed": mean_speed,
         "peak_speed": np.asarray(m.max_speed, np.float64),
@@ -129,7 +130,7 @@ def episode_metrics(final: envlib.State, speeds_B) -> dict:
 def pool(ep: dict) -> dict:
     ok = ep["success"]
     out = {"episodes": int(ok.size)}
-    for k in ("success", "collision", "timeout"):
+    for k in ("success", "collision", "timeout", "out_of_bounds"):
         out[f"{k}_rate"] = float(np.mean(ep[k]))
     for k in ("time", "mean_speed", "peak_speed", "v_cmd_ratio", "norm_jerk"):
         vals = ep[k][ok]
