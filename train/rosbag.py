@@ -100,6 +100,7 @@ def _fill_small_holes(depth_HxW: np.ndarray, max_hole_px: int) -> np.ndarray:
 def preprocess_depth(raw_HxW: np.ndarray, scale_m: float = 0.001, cfg: DepthConfig = DepthConfig()):
     """Raw depth image (counts or metres) -> (96, 160) float32 metres, 0 = invalid (module doc)."""
     import cv2
+
     d64 = np.asarray(raw_HxW, np.float64) * scale_m  # float64 so 6000 mm is exactly 6 m
     valid = np.isfinite(d64) & (d64 > 0) & (d64 >= cfg.min_range_m) & (d64 <= cfg.max_range_m)
     d = np.where(valid, d64, 0.0).astype(np.float32)
