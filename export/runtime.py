@@ -3,7 +3,7 @@
 Per depth frame (the node's image callback) ``OnboardPlanner.plan`` does:
 
  1. preprocessing: a raw D455 frame, 848x480 16UC1 in mm (or 32FC1 in m), to the 160x96 metres
-    image of DESIGN.md with train.rosbag.preprocess_depth, the very function that prepared the real
+    image of DESIGN.md with train.depth_preprocess.preprocess_depth, the very function that prepared the real
     training bags, so onboard and training depth cannot drift apart;
  2. state into the ego frame: world-frame odometry p, v, q and the goal -> the 25-d
     state-goal vector. a0 and j0 default to the executing plan's at the current plan time, as the
@@ -235,7 +235,7 @@ def _scalar(name: str, x) -> float:
 
 class OnboardPlanner:
     def __init__(self, backend, cfg: RuntimeConfig = RuntimeConfig(), depth_cfg=None):
-        from train.rosbag import DepthConfig, preprocess_depth
+        from train.depth_preprocess import DepthConfig, preprocess_depth
 
         self.backend, self.cfg, self.model_cfg = backend, cfg, backend.model_cfg
         self.depth_cfg = depth_cfg or DepthConfig()

@@ -360,3 +360,13 @@ def test_runtime_loop_bookkeeping_and_bad_input(bundle, tmp_path):
             rt.plan(**(good | change))
     metres = rt.preprocess(raw.astype(np.float32) / 1000.0)
     np.testing.assert_allclose(metres, rt.preprocess(raw), rtol=1e-6)
+
+
+def test_onboard_runtime_imports_without_jax():
+    """The Jetson side needs numpy, opencv and torch/onnxruntime only: importing it must not pull JAX."""
+    import subprocess
+    import sys
+
+    code = "import sys, export.runtime, train.depth_preprocess; assert 'jax' not in sys.modules; print('OK')"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.stdout.strip() == "OK", res.stderr[-2000:]

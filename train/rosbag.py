@@ -44,6 +44,7 @@ from mcap_ros2.decoder import DecoderFactory
 from envs.mcap_shards import FRAME_DT_S, quat_to_rot
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
+from train.depth_preprocess import DepthConfig, preprocess_depth  # noqa: F401 (re-exported)
 
 _IMAGE, _ODOMETRY = "sensor_msgs/msg/Image", "nav_msgs/msg/Odometry"
 _DEPTH_DTYPES = {"16UC1": "u2", "mono16": "u2", "32FC1": "f4"}
@@ -51,17 +52,6 @@ _DEPTH_DTYPES = {"16UC1": "u2", "mono16": "u2", "32FC1": "f4"}
 
 class DataError(ValueError):
     """Unreadable or unexpected input; the message names the file (and topic)."""
-
-
-@dataclass(frozen=True)
-class DepthConfig:
-    out_wh: tuple[int, int] = (160, 96)
-    max_range_m: float = 6.0
-    min_range_m: float = 0.0
-    resize: str = "nearest"  # "nearest" | "area"
-    area_min_valid: float = 0.5
-    fill_holes: bool = True
-    max_hole_px: int = 12
 
 
 @dataclass(frozen=True)
@@ -79,44 +69,6 @@ class BagConfig:
     max_odom_gap_s: float = 0.1
     n_fit: int = 16
     depth: DepthConfig = field(default_factory=DepthConfig)
-
-
-def _fill_small_holes(depth_HxW: np.ndarray, max_hole_px: int) -> np.ndarray:
-    import cv2  # imported where used: training on sim shards needs no opencv
-
-    invalid = (depth_HxW <= 0).astype(np.uint8)
-    _, labels, stats, _ = cv2.connectedComponentsWithStats(invalid, connectivity=4)
-    small = (invalid > 0) & (stats[labels, cv2.CC_STAT_AREA] <= max_hole_px)
-    out = depth_HxW.copy()
-    kernel = np.ones((3, 3), np.uint8)
-    for _ in range(max_hole_px):  # a hole of n pixels closes in at most n rounds
-        todo = small & (out <= 0)
-        if not todo.any():
-            break
-        out[todo] = cv2.dilate(out, kernel)[todo]
-    return out
-
-
-def preprocess_depth(raw_HxW: np.ndarray, scale_m: float = 0.001, cfg: DepthConfig = DepthConfig()):
-    """Raw depth image (counts or metres) -> (96, 160) float32 metres, 0 = invalid (module doc)."""
-    import cv2
-
-    d64 = np.asarray(raw_HxW, np.float64) * scale_m  # float64 so 6000 mm is exactly 6 m
-    valid = np.isfinite(d64) & (d64 > 0) & (d64 >= cfg.min_range_m) & (d64 <= cfg.max_range_m)
-    d = np.where(valid, d64, 0.0).astype(np.float32)
-    w, h = cfg.out_wh
-    if cfg.resize == "nearest":
-        out = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
-    elif cfg.resize == "area":
-        num = cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA)
-        frac = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
-        ok = frac >= cfg.area_min_valid
-        out = np.where(ok, num / np.where(ok, frac, 1.0), 0.0).astype(np.float32)
-    else:
-        raise ValueError(f"resize must be 'nearest' or 'area', got {cfg.resize!r}")
-    if cfg.fill_holes:
-        out = _fill_small_holes(out, cfg.max_hole_px)
-    return out
 
 
 # --- Kinematics of the flown track -------------------------------------------------------------
