@@ -108,9 +108,46 @@ def parse(cls, presets: Mapping[str, object], argv: Sequence[str] | None = None,
     cfg = presets[preset]
     if not isinstance(cfg, cls):
         raise ConfigError(f"preset {preset!r} is not a {cls.__name__}")
+    return apply_overrides(cfg, pairs)
+
+
+def apply_overrides(cfg, pairs):
+    """All `(dotted key, text)` overrides at once: each dataclass is rebuilt a single time, so fields
+    checked against each other (warmup <= total steps, say) may change together."""
+    tree: dict = {}
     for key, text in pairs:
-        cfg = override(cfg, key, text)
-    return cfg
+        node = tree
+        *heads, last = key.split(".")
+        for h in heads:
+            node = node.setdefault(h, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--{key}: {h} is set as a value and as a section")
+        node[last] = text
+    return _apply(cfg, tree, "")
+
+
+def _apply(cfg, tree: dict, prefix: str):
+    types_ = _field_types(type(cfg))
+    changes = {}
+    for name, sub in tree.items():
+        key = prefix + name
+        if name not in types_:
+            raise ConfigError(f"unknown option --{key} for {type(cfg).__name__}; see --help")
+        value = getattr(cfg, name)
+        if isinstance(sub, dict):
+            if not dataclasses.is_dataclass(value):
+                raise ConfigError(f"--{key}: {name} is not a section")
+            changes[name] = _apply(value, sub, key + ".")
+        elif dataclasses.is_dataclass(value):
+            raise ConfigError(f"--{key} is a section; set its fields as --{key}.FIELD=VALUE")
+        else:
+            changes[name] = _convert(sub, types_[name], key)
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except ValueError as err:
+        raise ConfigError(
+            f"{type(cfg).__name__} {', '.join('--' + prefix + k for k in tree)}: {err}"
+        ) from None
 
 
 def to_dict(cfg) -> dict:

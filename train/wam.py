@@ -102,6 +102,7 @@ def initial_params(cfg: WAMTrainConfig):
 def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, key) -> dict:
     """Mean |p_sampled(t) - p_expert(t)| over the horizon (m), full and depth-frozen sampling."""
     t = np.linspace(0.0, cfg.model.horizon_s, 17)
+    modes = ("full", "frozen") if cfg.model.video else ("full",)  # action-only has no depth to freeze
 
     @jax.jit
     def err(batch, k):
@@ -110,7 +111,7 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
         p0, v0, a0 = sg[:, sv.P0], sg[:, sv.V0], sg[:, sv.A0]
         ref = bernstein.position(bernstein.full_points(p0, v0, a0, fb["label_free"]), t)
         out = {}
-        for mode in ("full", "frozen"):
+        for mode in modes:
             s = flow.sample(
                 params, cfg.model, k, cond_latent=fb["cond_latent"], state_goal=sg,
                 speed_cmd=fb["speed_cmd"], prev_ctrl=fb["prev_ctrl"], prev_valid=fb["prev_valid"],
@@ -120,7 +121,7 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
         return out
 
     errs = [jax.device_get(err(b, jax.random.fold_in(key, i))) for i, b in enumerate(batches)]
-    return {f"plan_error_{m}_m": float(np.mean([e[m] for e in errs])) for m in ("full", "frozen")}
+    return {f"plan_error_{m}_m": float(np.mean([e[m] for e in errs])) for m in modes}
 
 
 def train(cfg: WAMTrainConfig, desc: str) -> dict:
