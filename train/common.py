@@ -115,27 +115,28 @@ class FrozenVAE:
             raise FileNotFoundError(f"{stats_path} missing: the VAE run did not finish")
         with open(stats_path) as f:
             stats = json.load(f)
-        self.mean_C = jnp.asarray(stats["mean"], jnp.float32)
-        self.std_C = jnp.asarray(stats["std"], jnp.float32)
+        # fpjax.vae.standardize's form of the statistics.
+        self.stats = {
+            "shift": jnp.asarray(stats["mean"], jnp.float32),
+            "scale": jnp.asarray(stats["std"], jnp.float32),
+        }
 
 
-def encode_clip(params, cfg: vae.VAEConfig, mean_C, std_C, depth_BxTxHxW):
+def encode_clip(params, cfg: vae.VAEConfig, stats, depth_BxTxHxW):
     """Standardised posterior-mean latents of the clip -> (B, Tz, h, w, C), no gradient."""
     mean, _ = vae.encode(params, cfg, depth_BxTxHxW)
-    return jax.lax.stop_gradient((mean - mean_C) / std_C)
+    return jax.lax.stop_gradient(vae.standardize(mean, stats))
 
 
 def latent_stats(params, cfg: vae.VAEConfig, batches) -> dict:
-    """Per-channel mean and std of the posterior means over `batches` of depth clips."""
+    """Per-channel mean and std (fpjax.vae.latent_stats) of the posterior means over `batches` of clips,
+    in the JSON form of STATS_FILE."""
     enc = jax.jit(lambda d: vae.encode(params, cfg, d)[0])
-    s1 = s2 = 0.0
-    n = 0
-    for depth in batches:
-        z = np.asarray(enc(depth), np.float64)
-        z = z.reshape(-1, z.shape[-1])
-        s1 = s1 + z.sum(0)
-        s2 = s2 + (z**2).sum(0)
-        n += z.shape[0]
-    mean = s1 / n
-    std = np.sqrt(np.maximum(s2 / n - mean**2, 1e-8))
-    return {"mean": mean.tolist(), "std": std.tolist(), "count": n}
+    z = jnp.concatenate([enc(depth) for depth in batches], axis=0)
+    stats = vae.latent_stats(z)
+    count = int(np.prod(z.shape[:-1]))
+    return {
+        "mean": np.asarray(stats["shift"]).tolist(),
+        "std": np.asarray(stats["scale"]).tolist(),
+        "count": count,
+    }

@@ -86,11 +86,11 @@ def main(cfg: DistillTrainConfig) -> dict:
 
     def target(depth_BxHxW):
         z = vae.encode_frame(frozen.params, frozen.cfg, depth_BxHxW)
-        return jax.lax.stop_gradient((z - frozen.mean_C) / frozen.std_C)
+        return jax.lax.stop_gradient(vae.standardize(z, frozen.stats))
 
     def loss_fn(params, batch, key):
         z = distill.apply(params, cfg.encoder, batch["frame"])
-        z = (z - frozen.mean_C) / frozen.std_C
+        z = vae.standardize(z, frozen.stats)
         mse = jnp.mean(jnp.square(z - target(batch["frame"])))
         return mse, {"mse": mse}
 

@@ -48,7 +48,7 @@ class Policy:
             z = distill.apply(dparams, dcfg, depth_BxHxW)
         else:
             z = vae.encode_frame(self.vae.params, self.vae.cfg, depth_BxHxW)
-        return (z - self.vae.mean_C) / self.vae.std_C
+        return vae.standardize(z, self.vae.stats)
 
     def plan(self, key, depth_BxHxW, state_goal, speed_cmd, prev_ctrl, prev_valid) -> dict:
         """flow.sample's outputs: 'ctrl' (B, 8, 3) in the ego frame, 'free', 'future_latent'."""
@@ -79,5 +79,5 @@ class Policy:
 
     def decode_future(self, cond_latent, future_latent):
         """Standardised V_c and future latents -> the 9 depth frames the VAE decodes (diagnostics)."""
-        z = jnp.concatenate([cond_latent[:, None], future_latent], axis=1) * self.vae.std_C + self.vae.mean_C
+        z = vae.unstandardize(jnp.concatenate([cond_latent[:, None], future_latent], axis=1), self.vae.stats)
         return vae.decode(self.vae.params, self.vae.cfg, z)

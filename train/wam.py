@@ -53,7 +53,7 @@ class WAMTrainConfig:
 
 def model_batch(frozen: common.FrozenVAE | None, vae_params, batch):
     """Training sample (DESIGN.md) -> flow.loss inputs, latents from the frozen VAE."""
-    lat = common.encode_clip(vae_params, frozen.cfg, frozen.mean_C, frozen.std_C, batch["depth"])
+    lat = common.encode_clip(vae_params, frozen.cfg, frozen.stats, batch["depth"])
     out = {k: batch[k] for k in ("state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "label_free")}
     out.update(cond_latent=lat[:, 0], future_latent=lat[:, 1:])
     return out
@@ -81,7 +81,7 @@ def make_loss(cfg: WAMTrainConfig, frozen: common.FrozenVAE):
 
 
 def check_latents(cfg: WAMTrainConfig, frozen: common.FrozenVAE) -> None:
-    z = jax.eval_shape(lambda: common.encode_clip(frozen.params, frozen.cfg, frozen.mean_C, frozen.std_C,
+    z = jax.eval_shape(lambda: common.encode_clip(frozen.params, frozen.cfg, frozen.stats,
                                                   jnp.zeros((1, 9, 96, 160))))  # fmt: skip
     want = (1, 1 + cfg.model.future_frames, *cfg.model.latent_hw, cfg.model.latent_channels)
     if tuple(z.shape) != want:
