@@ -91,21 +91,40 @@ def run(planner: Planner, state_B: envlib.State, key, max_steps: int, record: bo
     return final, trace
 
 
-def summarize(state_B: envlib.State, speeds_B) -> dict:
-    st, m = jax.device_get(state_B.status), jax.device_get(state_B.metrics)
-    ok = np.asarray(st.success)
-    t = np.asarray(m.time)
-    mean_speed = np.asarray(m.path_length) / np.maximum(t, 1e-6)
+def episode_metrics(final: envlib.State, speeds_B) -> dict:
+    """Per-episode arrays (numpy) of everything the tables need."""
+    st, m = jax.device_get(final.status), jax.device_get(final.metrics)
+    t = np.asarray(m.time, np.float64)
+    length = np.asarray(m.path_length, np.float64)
+    mean_speed = length / np.maximum(t, 1e-9)
     return {
-        "episodes": int(ok.size),
-        "success_rate": float(ok.mean()),
-        "collision_rate": float(np.asarray(st.collision).mean()),
-        "timeout_rate": float(np.mean(~np.asarray(st.done))) + float(np.asarray(st.timeout).mean()),
-        "out_of_bounds_rate": float(np.asarray(st.out_of_bounds).mean()),
-        "task_time_s": float(t[ok].mean()) if ok.any() else float("nan"),
-        "mean_speed": float(mean_speed[ok].mean()) if ok.any() else float("nan"),
-        "v_cmd_ratio": float((mean_speed / np.asarray(speeds_B))[ok].mean()) if ok.any() else float("nan"),
+        "success": np.asarray(st.success),
+        "collision": np.asarray(st.collision),
+        "timeout": ~np.asarray(st.success) & ~np.asarray(st.collision) & ~np.asarray(st.out_of_bounds),
+        "out_of_bounds": np.asarray(st.out_of_bounds),
+        "time": t,
+        "mean_speed": mean_speed,
+        "peak_speed": np.asarray(m.max_speed, np.float64),
+        "v_cmd_ratio": mean_speed / np.asarray(speeds_B, np.float64),
+        "norm_jerk": np.asarray(m.jerk_sq, np.float64) * t**5 / np.maximum(length, 1e-9) ** 2,
+        "speed_cmd": np.asarray(speeds_B, np.float64),
     }
+
+
+def pool(ep: dict) -> dict:
+    ok = ep["success"]
+    out = {"episodes": int(ok.size)}
+    for k in ("success", "collision", "timeout", "out_of_bounds"):
+        out[f"{k}_rate"] = float(np.mean(ep[k]))
+    for k in ("time", "mean_speed", "peak_speed", "v_cmd_ratio", "norm_jerk"):
+        vals = ep[k][ok]
+        out[k] = [float(vals.mean()), float(vals.std())] if vals.size else [float("nan"), float("nan")]
+    return out
+
+
+def summarize(state_B: envlib.State, speeds_B) -> dict:
+    """Rates and (mean, std) of the episode metrics over a batch of finished episodes."""
+    return pool(episode_metrics(state_B, speeds_B))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,9 +152,10 @@ def main(cfg: ExpertEvalConfig) -> dict:
         final = runner(reset_episodes(keys, speeds, ecfg), jax.random.key(cfg.seed + 1))
         jax.block_until_ready(final.status)
         wall = time.perf_counter() - t0
+        ep = episode_metrics(final, speeds)
         for v in cfg.speeds:
-            sel = np.asarray(speeds) == v
-            r = summarize(jax.tree.map(lambda x, sel=sel: x[sel], final), speeds[sel])
+            sel = ep["speed_cmd"] == v
+            r = pool({k: a[sel] for k, a in ep.items()})
             results[f"sparsity={s:g},speed={v:g}"] = r
             print(f"sparsity {s:g} speed {v:g}: " + json.dumps(r), file=sys.stderr, flush=True)
         print(f"sparsity {s:g}: {keys.shape[0]} episodes in {wall:.1f} s", file=sys.stderr, flush=True)

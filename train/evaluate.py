@@ -107,37 +107,6 @@ def scenes(cfg: EvalConfig, sparsity: float):
     return keys, speeds
 
 
-def episode_metrics(final: envlib.State, speeds_B) -> dict:
-    """Per-episode arrays (numpy) of everything the tables need."""
-    st, m = jax.device_get(final.status), jax.device_get(final.metrics)
-    t = np.asarray(m.time, np.float64)
-    length = np.asarray(m.path_length, np.float64)
-    mean_speed = length / np.maximum(t, 1e-9)
-    return {
-        "success": np.asarray(st.success),
-        "collision": np.asarray(st.collision),
-        "timeout": ~np.asarray(st.success) & ~np.asarray(st.collision) & ~np.asarray(st.out_of_bounds),
-        "out_of_bounds": np.asarray(st.out_of_bounds),
-        "time": t,
-        "mean_speed": mean_speed,
-        "peak_speed": np.asarray(m.max_speed, np.float64),
-        "v_cmd_ratio": mean_speed / np.asarray(speeds_B, np.float64),
-        "norm_jerk": np.asarray(m.jerk_sq, np.float64) * t**5 / np.maximum(length, 1e-9) ** 2,
-        "speed_cmd": np.asarray(speeds_B, np.float64),
-    }
-
-
-def pool(ep: dict) -> dict:
-    ok = ep["success"]
-    out = {"episodes": int(ok.size)}
-    for k in ("success", "collision", "timeout", "out_of_bounds"):
-        out[f"{k}_rate"] = float(np.mean(ep[k]))
-    for k in ("time", "mean_speed", "peak_speed", "v_cmd_ratio", "norm_jerk"):
-        vals = ep[k][ok]
-        out[k] = [float(vals.mean()), float(vals.std())] if vals.size else [float("nan"), float("nan")]
-    return out
-
-
 def fly(planner, ecfg: envlib.EnvConfig, keys, speeds, cfg: EvalConfig, record: bool):
     steps = int(round(cfg.max_time_s / ecfg.replan_dt))
     runner = jax.jit(lambda s, k: closed_loop.run(planner, s, k, steps, record=record))
@@ -173,15 +142,18 @@ def main(cfg: EvalConfig) -> dict:
             t0 = time.perf_counter()
             record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
             final, trace = fly(planner, ecfg, keys, speeds, cfg, record)
-            ep = episode_metrics(final, speeds)
+            ep = closed_loop.episode_metrics(final, speeds)
             cells = {}
             for v in cfg.speeds:
                 sel = ep["speed_cmd"] == v
-                cells[f"{v:g}"] = pool({k: a[sel] for k, a in ep.items()})
-            results["grid"].setdefault(name, {})[f"{s:g}"] = {"pooled": pool(ep), "by_speed": cells}
+                cells[f"{v:g}"] = closed_loop.pool({k: a[sel] for k, a in ep.items()})
+            results["grid"].setdefault(name, {})[f"{s:g}"] = {
+                "pooled": closed_loop.pool(ep),
+                "by_speed": cells,
+            }
             if record and trace is not None:
                 traces[(name, s)] = (jax.device_get(final.world), jax.device_get(trace), ep)
-            print(f"evaluate: {name} sparsity {s:g}: success {pool(ep)['success_rate']:.2f} "
+            print(f"evaluate: {name} sparsity {s:g}: success {closed_loop.pool(ep)['success_rate']:.2f} "
                   f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
     ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
     results["latency_ms"] = {n: plan_latency_ms(p, ecfg, cfg.latency_runs) for n, (p, _) in planners.items()}
@@ -193,7 +165,9 @@ def main(cfg: EvalConfig) -> dict:
         speeds = jnp.full((cfg.trials,), cfg.indoor_speed)
         for name, (planner, _) in planners.items():
             final, _ = fly(planner, icfg, keys, speeds, cfg, False)
-            results.setdefault("indoor", {})[name] = pool(episode_metrics(final, speeds))
+            results.setdefault("indoor", {})[name] = closed_loop.pool(
+                closed_loop.episode_metrics(final, speeds)
+            )
     results["wall_s"] = time.perf_counter() - t_all
     common.write_json_atomic(os.path.join(cfg.out_dir, "results.json"), results)
     with open(os.path.join(cfg.out_dir, "table.md"), "w") as f:
