@@ -181,7 +181,8 @@ def main(cfg: GenerateConfig) -> dict:
     from train.loop import data_mesh, maybe_initialize_distributed
 
     maybe_initialize_distributed()
-    mesh = data_mesh()
+    # Each process flies and writes its own worlds: the mesh spans this process's devices only.
+    mesh = data_mesh(jax.local_devices())
     if cfg.worlds % jax.local_device_count():
         raise ValueError(
             f"GenerateConfig.worlds={cfg.worlds} is not divisible by {jax.local_device_count()} devices"
