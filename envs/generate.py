@@ -138,7 +138,8 @@ def _shard_worlds(tree, mesh):
 
 
 def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress):
-    """Fly one segment; `on_samples(rows)` receives sample batches. Returns episode counts."""
+    """Fly one segment; `on_samples(rows)` receives sample batches (None: only count them).
+    Returns episode counts."""
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), jax.process_index()), segment)
     k_reset, k_run = jax.random.split(key)
     state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
@@ -146,11 +147,19 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
     buf, buf_start = None, 0  # buffered step records; row 0 is step buf_start of the segment
     counts = {"episodes": 0, "success": 0, "collision": 0, "steps": 0, "samples": 0}
     id_base = ((jax.process_index() << 20) + segment) << 32
+    starts = range(0, cfg.segment_steps, cfg.chunk_steps)
+    sizes = [min(cfg.chunk_steps, cfg.segment_steps - s) for s in starts]
+
+    def launch(state, first_step, n):  # asynchronous: returns device futures at once
+        return chunk_fn(n)(state, jax.random.fold_in(k_run, first_step))
+
+    # The next chunk is dispatched before this one's records are fetched and written, so the host's
+    # copy, sample assembly and shard writing overlap the device's simulation of the next chunk.
+    state, rec_dev = launch(state, 0, sizes[0])
     done_steps = 0
-    while done_steps < cfg.segment_steps:
-        n = min(cfg.chunk_steps, cfg.segment_steps - done_steps)
-        state, rec = chunk_fn(n)(state, jax.random.fold_in(k_run, done_steps))
-        rec = jax.device_get(rec)
+    for c, n in enumerate(sizes):
+        nxt = launch(state, done_steps + n, sizes[c + 1]) if c + 1 < len(sizes) else None
+        rec = jax.device_get(rec_dev)
         counts["episodes"] += int(rec["done"].sum())
         counts["success"] += int(rec["success"].sum())
         counts["collision"] += int((rec["collision"] & rec["done"]).sum())
@@ -159,12 +168,15 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
         pairs = select_samples(buf["episode"], buf_start, cfg)
         if len(pairs):
             counts["samples"] += len(pairs)
-            on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds))
+            if on_samples is not None:  # None: count only (write=False); assembly is the writer's cost
+                on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds))
         # Steps whose future window is not complete yet carry over to the next chunk.
         cut = max(buf["episode"].shape[0] - cfg.window, 0)
         buf = {k: v[cut:] for k, v in buf.items()}
         buf_start += cut
         done_steps += n
+        if nxt is not None:
+            state, rec_dev = nxt
         on_progress(counts)
     return counts
 
@@ -233,9 +245,7 @@ def main(cfg: GenerateConfig) -> dict:
             )
 
         try:
-            counts = run_segment(
-                cfg, segment, chunk_fn, mesh, writer.add if writer else (lambda rows: None), progress
-            )
+            counts = run_segment(cfg, segment, chunk_fn, mesh, writer.add if writer else None, progress)
         except BaseException:
             if writer:
                 writer.abort()

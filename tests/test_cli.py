@@ -23,6 +23,17 @@ def test_preset_and_nested_typed_overrides():
     assert cfg.wam.model.d_video == PRESETS["small"].wam.model.d_video
 
 
+def test_section_preset_then_fields_on_top_in_any_order():
+    from fpjax import model as M
+
+    both = ["--wam.model=tiny", "--wam.model.video=false"]
+    for argv in (both, both[::-1]):
+        cfg = cli.parse(Phase2Config, PRESETS, ["--preset=base", *argv])
+        assert cfg.wam.model == dataclasses.replace(M.PRESETS["tiny"], video=False)
+        assert cfg.wam.loop == PRESETS["base"].wam.loop  # the rest stays the base preset's
+    assert cli.override(PRESETS["base"].wam, "model", "small").model == M.PRESETS["small"]
+
+
 def test_fields_checked_together_change_together():
     cfg = cli.parse(Phase2Config, PRESETS, ["--wam.optim.total_steps=10", "--wam.optim.warmup_steps=2"])
     assert (cfg.wam.optim.total_steps, cfg.wam.optim.warmup_steps) == (10, 2)
@@ -36,7 +47,8 @@ def test_fields_checked_together_change_together():
         (["--wam.nope=1"], "unknown option --wam.nope"),
         (["--wam.loop.steps=ten"], "--wam.loop.steps: expected int, got 'ten'"),
         (["--wam.model.video=maybe"], "expected a boolean"),
-        (["--wam=1"], "is a section"),
+        (["--wam=1"], "WAMTrainConfig has no such preset"),
+        (["--wam.model=huge"], r"ModelConfig has no such preset; choose one of \['tiny', 'small', 'base'\]"),
         (["--preset=huge"], "unknown preset"),
         (["steps=3"], "expected --key=value"),
     ],

@@ -57,6 +57,17 @@ def test_two_plus_two_steps_equal_four(tmp_path):
     assert first[-1]["loss"] < first[0]["loss"]
 
 
+def test_max_minutes_stops_with_a_checkpoint_and_resume_finishes_exactly(tmp_path):
+    full = _run(tmp_path / "a", 4)
+    cfg = loop.LoopConfig(steps=4, batch_size=8, log_every=1, ckpt_every=100, max_minutes=1e-9)
+    cut = loop.run(str(tmp_path / "b"), cfg, OPT, _loss, _init, _batch_at, {"test": True})
+    assert int(cut.step) == 1  # the deadline passes during the first step
+    assert checkpoint.latest_step(tmp_path / "b") == 1  # saved although 1 is not a ckpt_every step
+    resumed = _run(tmp_path / "b", 4, resume=True)
+    for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_existing_run_dir_is_refused_without_resume(tmp_path):
     _run(tmp_path / "a", 2)
     with pytest.raises(FileExistsError, match="resume"):

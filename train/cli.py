@@ -3,7 +3,10 @@
 Every entry point is `main(cfg)`; `parse(ConfigClass, PRESETS, argv)` builds the config:
 `--preset=NAME` picks a registry entry (default: the first), then each `--field=value` (or
 `--section.field=value` for nested dataclasses) overrides one field, converted to the field's
-declared type. Unknown keys and bad values raise a clear error naming the key and value.
+declared type. `--section=NAME` replaces a whole nested config by the preset NAME of the module
+that defines its class (`--model=tiny` takes fpjax.model.PRESETS["tiny"]); field overrides of that
+section apply on top, whatever their order. Unknown keys and bad values raise a clear error naming
+the key and value.
 """
 
 from __future__ import annotations
@@ -66,8 +69,23 @@ def override(cfg, key: str, text: str):
             raise ConfigError(f"--{key}: {head} is not a section")
         return dataclasses.replace(cfg, **{head: override(value, rest, text)})
     if dataclasses.is_dataclass(value):
-        raise ConfigError(f"--{key} is a section; set its fields as --{key}.FIELD=VALUE")
+        return dataclasses.replace(cfg, **{head: _section_preset(type(value), text, key)})
     return dataclasses.replace(cfg, **{head: _convert(text, types_[head], key)})
+
+
+_PRESET_KEY = "\0preset"  # a section's own value inside the override tree (no field has this name)
+
+
+def _section_preset(cls, name: str, key: str):
+    """The preset `name` of a nested config class, from its module's PRESETS registry."""
+    registry = getattr(sys.modules.get(cls.__module__), "PRESETS", {})
+    choices = [k for k, v in registry.items() if isinstance(v, cls)]
+    if name not in choices:
+        raise ConfigError(
+            f"--{key}={name!r}: {cls.__name__} has no such preset; choose one of {choices} "
+            f"or set its fields as --{key}.FIELD=VALUE"
+        )
+    return registry[name]
 
 
 def _help_lines(cfg, prefix: str = "") -> list[str]:
@@ -119,10 +137,13 @@ def apply_overrides(cfg, pairs):
         node = tree
         *heads, last = key.split(".")
         for h in heads:
+            if isinstance(node.get(h), str):  # a section preset given first: fields go on top
+                node[h] = {_PRESET_KEY: node[h]}
             node = node.setdefault(h, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--{key}: {h} is set as a value and as a section")
-        node[last] = text
+        if isinstance(node.get(last), dict):
+            node[last][_PRESET_KEY] = text
+        else:
+            node[last] = text
     return _apply(cfg, tree, "")
 
 
@@ -137,9 +158,12 @@ def _apply(cfg, tree: dict, prefix: str):
         if isinstance(sub, dict):
             if not dataclasses.is_dataclass(value):
                 raise ConfigError(f"--{key}: {name} is not a section")
+            sub = dict(sub)
+            if _PRESET_KEY in sub:
+                value = _section_preset(type(value), sub.pop(_PRESET_KEY), key)
             changes[name] = _apply(value, sub, key + ".")
         elif dataclasses.is_dataclass(value):
-            raise ConfigError(f"--{key} is a section; set its fields as --{key}.FIELD=VALUE")
+            changes[name] = _section_preset(type(value), sub, key)
         else:
             changes[name] = _convert(sub, types_[name], key)
     try:

@@ -107,10 +107,36 @@ def scenes(cfg: EvalConfig, sparsity: float):
     return keys, speeds
 
 
-def fly(planner, ecfg: envlib.EnvConfig, keys, speeds, cfg: EvalConfig, record: bool):
-    steps = int(round(cfg.max_time_s / ecfg.replan_dt))
-    runner = jax.jit(lambda s, k: closed_loop.run(planner, s, k, steps, record=record))
-    return runner(closed_loop.reset_episodes(keys, speeds, ecfg), jax.random.key(cfg.seed + 7))
+def grid_env(cfg: EvalConfig, sparsity: float) -> envlib.EnvConfig:
+    """The scene config of one sparsity, trees padded to the densest grid cell's count: every sparsity
+    then has the same array shapes, and one compiled closed loop per planner serves the whole grid."""
+    n_max = max(forest.WorldConfig(sparsity=s).n_target for s in cfg.sparsities)
+    world = forest.WorldConfig(sparsity=sparsity, max_trees=n_max)
+    return envlib.EnvConfig(world=world, max_time=cfg.max_time_s)
+
+
+def _stepping_env(cfg: EvalConfig) -> envlib.EnvConfig:
+    # Stepping reads only the world's extents from the config (bounds), never its sparsity, so the
+    # reset states of every sparsity carry this one config, and the jitted loop is not retraced.
+    return grid_env(cfg, cfg.sparsities[0])
+
+
+class Flyer:
+    """Jitted closed loops, compiled once per (planner, record) and reused for every scene batch."""
+
+    def __init__(self, cfg: EvalConfig):
+        self.cfg, self._fns = cfg, {}
+
+    def __call__(self, name, planner, ecfg: envlib.EnvConfig, keys, speeds, record: bool, step_cfg=None):
+        steps = int(round(self.cfg.max_time_s / ecfg.replan_dt))
+        if (name, record, steps) not in self._fns:
+            self._fns[name, record, steps] = jax.jit(
+                lambda s, k: closed_loop.run(planner, s, k, steps, record=record)
+            )
+        state = closed_loop.reset_episodes(keys, speeds, ecfg)
+        if step_cfg is not None:
+            state = dataclasses.replace(state, cfg=step_cfg)
+        return self._fns[name, record, steps](state, jax.random.key(self.cfg.seed + 7))
 
 
 def plan_latency_ms(planner, ecfg: envlib.EnvConfig, runs: int) -> float:
@@ -134,14 +160,16 @@ def main(cfg: EvalConfig) -> dict:
     planners = make_planners(cfg)
     results = {"config": dataclasses.asdict(cfg), "device": jax.devices()[0].device_kind, "grid": {}}
     traces = {}
+    fly = Flyer(cfg)
+    results_path = os.path.join(cfg.out_dir, "results.json")
     t_all = time.perf_counter()
     for s in cfg.sparsities:
-        ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=s), max_time=cfg.max_time_s)
+        ecfg = grid_env(cfg, s)
         keys, speeds = scenes(cfg, s)
         for name, (planner, _) in planners.items():
             t0 = time.perf_counter()
             record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
-            final, trace = fly(planner, ecfg, keys, speeds, cfg, record)
+            final, trace = fly(name, planner, ecfg, keys, speeds, record, _stepping_env(cfg))
             ep = closed_loop.episode_metrics(final, speeds)
             cells = {}
             for v in cfg.speeds:
@@ -155,6 +183,8 @@ def main(cfg: EvalConfig) -> dict:
                 traces[(name, s)] = (jax.device_get(final.world), jax.device_get(trace), ep)
             print(f"evaluate: {name} sparsity {s:g}: success {closed_loop.pool(ep)['success_rate']:.2f} "
                   f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
+            results["wall_s"] = time.perf_counter() - t_all
+            common.write_json_atomic(results_path, results)  # partial results survive an interruption
     ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
     results["latency_ms"] = {n: plan_latency_ms(p, ecfg, cfg.latency_runs) for n, (p, _) in planners.items()}
     if cfg.indoor:
@@ -164,12 +194,12 @@ def main(cfg: EvalConfig) -> dict:
         )
         speeds = jnp.full((cfg.trials,), cfg.indoor_speed)
         for name, (planner, _) in planners.items():
-            final, _ = fly(planner, icfg, keys, speeds, cfg, False)
+            final, _ = fly(name, planner, icfg, keys, speeds, False)
             results.setdefault("indoor", {})[name] = closed_loop.pool(
                 closed_loop.episode_metrics(final, speeds)
             )
     results["wall_s"] = time.perf_counter() - t_all
-    common.write_json_atomic(os.path.join(cfg.out_dir, "results.json"), results)
+    common.write_json_atomic(results_path, results)
     with open(os.path.join(cfg.out_dir, "table.md"), "w") as f:
         f.write(eval_report.markdown(results))
     if cfg.figures:

@@ -8,7 +8,8 @@ Determinism: the step's randomness is `fold_in(state.key, state.step)`, and batc
 sampler indexed by the step, so a run resumed from a checkpoint continues exactly (2 + 2 steps = 4).
 
 Non-finite guard: a step whose loss or gradient norm is not finite leaves parameters and optimizer
-state untouched, increments `skipped`, and `run` stops with a clear error after `max_nonfinite` in a row.
+state untouched, increments `skipped`, and `run` stops with a clear error once `max_nonfinite` in a row
+are seen at a log step (the streak is read only there, so the host never waits on the device between).
 
 `loss_fn(params, batch, key) -> (loss, aux_metrics)` is pure; params arrive in the compute dtype.
 """
@@ -46,6 +47,7 @@ class LoopConfig:
     max_nonfinite: int = 10
     resume: bool = False  # an existing run directory is refused unless resume or overwrite
     overwrite: bool = False
+    max_minutes: float = 0.0  # > 0: checkpoint and stop after this much wall time (resume continues)
 
 
 class TrainState(NamedTuple):
@@ -222,27 +224,41 @@ def run(
     progress = _Progress(loop_cfg.steps, start, desc)
     log_path = os.path.join(run_dir, "metrics.jsonl")
     _truncate_log(log_path, start)
+    deadline = time.perf_counter() + 60 * loop_cfg.max_minutes if loop_cfg.max_minutes > 0 else None
     with open(log_path, "a") as log:
         for step in range(start, loop_cfg.steps):
             state, metrics = step_fn(state, shard_batch(batch_at(step), mesh))
             done = step + 1
-            if done % loop_cfg.log_every == 0 or done == loop_cfg.steps:
+            out_of_time = deadline is not None and time.perf_counter() > deadline
+            last = done == loop_cfg.steps or out_of_time
+            # Host reads (metrics, the non-finite streak) only at log steps: a read every step would
+            # sync the device each step and stall the host's batch preparation behind it.
+            if done % loop_cfg.log_every == 0 or last:
                 host = _to_host(metrics)
                 host["step"] = done
                 host["skipped_total"] = int(state.skipped)
                 log.write(json.dumps(host) + "\n")
                 log.flush()
                 progress.update(done, host, loop_cfg.batch_size)
-            if int(state.nonfinite_streak) >= loop_cfg.max_nonfinite:
+            if (done % loop_cfg.log_every == 0 or last) and int(
+                state.nonfinite_streak
+            ) >= loop_cfg.max_nonfinite:
                 progress.close()
                 raise FloatingPointError(
                     f"{desc}: {int(state.nonfinite_streak)} non-finite steps in a row at step {done} "
                     f"(loss or gradient NaN/inf); lower the learning rate or check the data. "
                     f"The last good checkpoint is in {run_dir}."
                 )
-            if (done % loop_cfg.ckpt_every == 0 or done == loop_cfg.steps) and jax.process_index() == 0:
+            if (done % loop_cfg.ckpt_every == 0 or last) and jax.process_index() == 0:
                 checkpoint.save(
                     run_dir, done, jax.device_get(state), config=config_json, keep=loop_cfg.keep_ckpts
                 )
+            if out_of_time:
+                print(
+                    f"\n{desc}: max_minutes={loop_cfg.max_minutes} reached at step {done}/{loop_cfg.steps};"
+                    f" checkpoint saved, resume=True continues",
+                    file=sys.stderr,
+                )
+                break
     progress.close()
     return state

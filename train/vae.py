@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax import optim, vae
-from train import common, loop
+from train import common, data, loop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,19 +81,20 @@ def main(cfg: VAETrainConfig) -> dict:
     def loss_fn(params, batch, key):
         return vae.loss(params, vcfg, key, batch["depth"])
 
-    def batch_at(step):
-        return {"depth": ds.batch_at(step)["depth"]}
-
-    state = loop.run(
-        cfg.run_dir,
-        cfg.loop,
-        cfg.optim,
-        loss_fn,
-        lambda: vae.init(jax.random.key(cfg.loop.seed), vcfg),
-        batch_at,
-        dataclasses.asdict(cfg),
-        desc="vae",
-    )
+    loader = data.Prefetcher(lambda step: {"depth": ds.batch_at(step)["depth"]}, ds.cfg.prefetch)
+    try:
+        state = loop.run(
+            cfg.run_dir,
+            cfg.loop,
+            cfg.optim,
+            loss_fn,
+            lambda: vae.init(jax.random.key(cfg.loop.seed), vcfg),
+            loader,
+            dataclasses.asdict(cfg),
+            desc="vae",
+        )
+    finally:
+        loader.close()
     params = jax.device_get(optim.ema_params(state.opt))
     # Held-out draws: steps past the end of training are never used by it.
     held_out = [ds.batch_at(10**9 + i)["depth"] for i in range(cfg.eval_batches)]

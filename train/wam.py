@@ -131,16 +131,20 @@ def train(cfg: WAMTrainConfig, desc: str) -> dict:
     frozen = common.FrozenVAE(cfg.vae_run)
     check_latents(cfg, frozen)
     ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
-    state = loop.run(
-        cfg.run_dir,
-        cfg.loop,
-        cfg.optim,
-        make_loss(cfg, frozen),
-        lambda: initial_params(cfg),
-        ds.batch_at,
-        dataclasses.asdict(cfg),
-        desc=desc,
-    )
+    loader = ds.loader()  # batches gathered ahead in a thread while the device trains
+    try:
+        state = loop.run(
+            cfg.run_dir,
+            cfg.loop,
+            cfg.optim,
+            make_loss(cfg, frozen),
+            lambda: initial_params(cfg),
+            loader,
+            dataclasses.asdict(cfg),
+            desc=desc,
+        )
+    finally:
+        loader.close()
     params = jax.device_get(optim.ema_params(state.opt))
     summary = {"steps": int(state.step), "params": M.count_params(params)}
     log = os.path.join(cfg.run_dir, "metrics.jsonl")
