@@ -4,6 +4,7 @@ For each world count B it times, on the device JAX has:
 - depth frames/s of envs.depth (B different forests, one camera each, random poses along the route);
 - physics steps/s: mjx.step under the 100 Hz controller, 50 steps (one replan interval) per call;
 - env steps/s: a full envs.env step (control, physics, collision, render, state vector);
+- optionally (``--warp``) the second backend, MJX's Warp renderer (envs.depth_warp), on the same scenes;
 - the brute-force baseline: every pixel ray-cast with `mjx.ray` against every geom of an MjModel of the
   same scene with capsule trunks (mjx.ray has no cylinders), and our renderer on that identical
   scene, giving the speed-up ratio. The baseline's world count is capped (``--baseline-max``): its
@@ -74,7 +75,18 @@ def baseline_renderer(world0: forest.World, cam: depth.CameraConfig):
     return (lambda pos_Bx3, quat_Bx4: fn(dx.geom_xpos, dx.geom_xmat, pos_Bx3, quat_Bx4)), model.ngeom
 
 
-def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=None, depth_only=False):
+def _warp_fps(wcfg, cam, worlds, pos_Bx3, quat_Bx4, reps: int) -> float:
+    """Frames/s of the second backend (envs.depth_warp, MJX's Warp renderer) on the same scenes."""
+    from envs import depth_warp
+
+    renderer = depth_warp.WarpDepthRenderer(wcfg, cam, pos_Bx3.shape[0])
+    pose = jax.jit(jax.vmap(lambda p, q: depth.camera_pose(p, q, cam)))
+    cam_pos, cam_r = pose(pos_Bx3, quat_Bx4)
+    return pos_Bx3.shape[0] / _time(jax.jit(renderer), worlds, cam_pos, cam_r, reps=reps)
+
+
+def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=None, depth_only=False,
+        warp=False):  # fmt: skip
     wcfg = forest.WorldConfig(sparsity=sparsity)
     cam = depth.CameraConfig()
     ecfg = env.EnvConfig(world=wcfg, camera=cam)
@@ -98,6 +110,7 @@ def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=No
         pos, quat = _poses(jax.random.PRNGKey(b + 1), worlds, wcfg)
         t_render = _time(render_b, worlds, pos, quat, reps=reps)
         row = {"worlds": b, "depth_fps": b / t_render, "phys_sps": float("nan"), "env_sps": float("nan")}
+        row["warp_fps"] = _warp_fps(wcfg, cam, worlds, pos, quat, reps) if warp else float("nan")
         if not depth_only:
             d_b = jax.vmap(lambda p: quadrotor.init_data(mx, p))(pos)
             t_phys = _time(physics_b, d_b, pos, reps=reps)
@@ -125,6 +138,7 @@ def main(argv=None):
     ap.add_argument("--baseline-max", type=int, default=64)
     ap.add_argument("--sparsity", type=float, default=10.0)
     ap.add_argument("--depth-only", action="store_true", help="skip the physics and env columns")
+    ap.add_argument("--warp", action="store_true", help="also time envs.depth_warp (needs warp-lang)")
     args = ap.parse_args(argv)
     worlds, reps, base_max = args.worlds, args.reps, args.baseline_max
     if args.quick:
@@ -136,17 +150,19 @@ def main(argv=None):
         "(capsule trunks + ground) of the batch's first world"
     )
     head = f"{'worlds':>7} {'depth fr/s':>12} {'physics st/s':>13} {'env st/s':>10} "
-    head += f"{'base worlds':>11} {'base fr/s':>10} {'speed-up':>9}"
+    head += f"{'base worlds':>11} {'base fr/s':>10} {'speed-up':>9} {'warp fr/s':>10}"
     print(head, flush=True)
 
     def show(r):
         print(
             f"{r['worlds']:>7} {r['depth_fps']:>12.4g} {r['phys_sps']:>13.4g} {r['env_sps']:>10.4g} "
-            f"{r['base_worlds']:>11} {r['base_fps']:>10.4g} {r['ratio']:>8.1f}x",
+            f"{r['base_worlds']:>11} {r['base_fps']:>10.4g} {r['ratio']:>8.1f}x {r['warp_fps']:>10.4g}",
             flush=True,
         )
 
-    rows = run(worlds, reps, base_max, args.sparsity, progress=show, depth_only=args.depth_only)
+    rows = run(
+        worlds, reps, base_max, args.sparsity, progress=show, depth_only=args.depth_only, warp=args.warp
+    )
     return rows
 
 

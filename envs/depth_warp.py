@@ -1,0 +1,127 @@
+"""Second depth backend: MuJoCo MJX's Warp batch renderer (`mjx.create_render_context`, impl='warp').
+
+Optional: it needs warp-lang (`pip install -e '.[warp]'`; it runs on the CPU too). It renders the
+same scenes as `envs.depth` (the reference backend, used by `envs.env`) and exists to cross-check it
+against an independent ray tracer with a BVH (tests/test_depth_warp.py) and to be timed beside it
+(`python -m envs.bench --warp`).
+
+One MjModel serves a batch of B different worlds: a ground plane, `n_trees` cylinder slots and
+`n_boxes` box slots of the WorldConfig, and one camera on a mocap body. Per world, the slots' poses go
+in through `Data.geom_xpos`/`geom_xmat` and their sizes through a per-world `Model.geom_size`
+(B, G, 3); the scene BVH is refit to them before each render. Padding slots sit far below the ground,
+where no ray from above it reaches. The camera's vertical field of view is `CameraConfig.vfov_deg`,
+so pixels are those of `envs.depth.pixel_dirs`. Output is planar z-depth, 0.0 beyond `max_range`,
+exactly the convention of `envs.depth`.
+
+Warp sizes its buffers for a fixed world count, so a renderer is built for B worlds and is not
+vmapped; call it on (B, ...) arrays, inside or outside `jax.jit`. Shapes: B worlds, G geoms, H x W.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs import forest
+from envs.depth import CameraConfig
+
+_BURIED_Z = -1.0e3  # m, where padding slots go: below the ground plane, invisible from above it
+# MuJoCo cameras look along their -z with +y up, so camera x = -left, y = up, z = -forward.
+_OURS_TO_MJ = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]], np.float32).T
+
+
+def available() -> bool:
+    try:
+        import warp  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def scene_xml(wcfg: forest.WorldConfig, cam: CameraConfig) -> str:
+    """The shared MJCF: ground, tree and box slots (placeholder sizes), a mocap camera."""
+    geoms = ['<geom name="ground" type="plane" size="0 0 1"/>']
+    geoms += [f'<geom name="tree{i}" type="cylinder" size="0.3 1" pos="0 0 {_BURIED_Z}"/>' for i in
+              range(wcfg.n_trees)]  # fmt: skip
+    geoms += [f'<geom name="box{i}" type="box" size="0.5 0.5 0.5" pos="0 0 {_BURIED_Z}"/>' for i in
+              range(wcfg.n_boxes)]  # fmt: skip
+    body = "\n    ".join(geoms)
+    return f"""<mujoco model="depth_warp">
+  <worldbody>
+    {body}
+    <body name="camera" mocap="true">
+      <camera name="depth" fovy="{cam.vfov_deg!r}" resolution="{cam.width} {cam.height}"/>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+class WarpDepthRenderer:
+    """`renderer(worlds_B, cam_pos_Bx3, cam_R_Bx3x3) -> depth (B, H, W)` through MJX's Warp renderer."""
+
+    def __init__(self, wcfg: forest.WorldConfig, cam: CameraConfig, n_worlds: int):
+        if not available():
+            raise ImportError("envs.depth_warp needs warp-lang: pip install -e '.[warp]'")
+        if n_worlds < 1:
+            raise ValueError(f"WarpDepthRenderer n_worlds={n_worlds!r} must be >= 1")
+        self.wcfg, self.cam, self.n_worlds = wcfg, cam, n_worlds
+        self.mjm = mujoco.MjModel.from_xml_string(scene_xml(wcfg, cam))
+        self.ctx = mjx.create_render_context(
+            self.mjm,
+            nworld=n_worlds,
+            cam_res=(cam.width, cam.height),
+            render_rgb=False,
+            render_depth=True,
+            use_textures=False,
+            use_shadows=False,
+        )
+        self.model = mjx.put_model(self.mjm, impl="warp")
+        data = mjx.make_data(self.mjm, impl="warp")
+        self._data = jax.vmap(lambda _: data)(jnp.arange(n_worlds))  # one Data per world
+
+    def _geoms(self, worlds: forest.World):
+        """Per-world geom positions, rotations and sizes, (B, G, 3), (B, G, 3, 3), (B, G, 3)."""
+        b = worlds.trees_Nx3.shape[0]
+        h = jnp.broadcast_to(worlds.tree_h, (b,))
+        half_h_BxN = jnp.broadcast_to(h[:, None] / 2, worlds.trees_Nx3.shape[:2])
+        tree_pos = jnp.concatenate([worlds.trees_Nx3[..., :2], half_h_BxN[..., None]], -1)
+        tree_pos = jnp.where(worlds.tree_valid_N[..., None], tree_pos, jnp.array([0.0, 0.0, _BURIED_Z]))
+        tree_size = jnp.stack([worlds.trees_Nx3[..., 2], half_h_BxN, jnp.zeros_like(half_h_BxN)], -1)
+        buried = jnp.array([0.0, 0.0, _BURIED_Z])
+        box_pos = jnp.where(worlds.box_valid_M[..., None], worlds.box_center_Mx3, buried)
+        c, s = jnp.cos(worlds.box_yaw_M), jnp.sin(worlds.box_yaw_M)
+        z, o = jnp.zeros_like(c), jnp.ones_like(c)
+        box_rot = jnp.stack(
+            [jnp.stack([c, -s, z], -1), jnp.stack([s, c, z], -1), jnp.stack([z, z, o], -1)], -2
+        )
+        n_tree = worlds.trees_Nx3.shape[1]
+        eye = jnp.broadcast_to(jnp.eye(3), (b, 1 + n_tree, 3, 3))
+        ground = jnp.zeros((b, 1, 3))
+        plane_size = jnp.broadcast_to(jnp.asarray(self.mjm.geom_size[0], jnp.float32), (b, 1, 3))
+        pos = jnp.concatenate([ground, tree_pos, box_pos], 1)
+        rot = jnp.concatenate([eye, box_rot], 1)
+        size = jnp.concatenate([plane_size, tree_size, worlds.box_half_Mx3], 1)
+        return pos.astype(jnp.float32), rot.astype(jnp.float32), size.astype(jnp.float32)
+
+    def __call__(self, worlds: forest.World, cam_pos_Bx3, cam_R_Bx3x3):
+        b = cam_pos_Bx3.shape[0]
+        if b != self.n_worlds:
+            raise ValueError(f"WarpDepthRenderer was built for {self.n_worlds} worlds, got a batch of {b}")
+        pos, rot, size = self._geoms(worlds)
+        model = self.model.replace(geom_size=size)
+        cam_xmat = jnp.einsum("bij,jk->bik", cam_R_Bx3x3.astype(jnp.float32), jnp.asarray(_OURS_TO_MJ))
+        data = self._data.replace(
+            geom_xpos=pos,
+            geom_xmat=rot,
+            cam_xpos=cam_pos_Bx3.astype(jnp.float32)[:, None],
+            cam_xmat=cam_xmat[:, None],
+        )
+        handle = self.ctx.pytree()
+        data = mjx.refit_bvh(model, data, handle)
+        _, depth, _ = mjx.render(model, data, handle)
+        depth = depth.reshape(b, self.cam.height, self.cam.width)
+        return jnp.where((depth > 0) & (depth <= self.cam.max_range), depth, 0.0)
