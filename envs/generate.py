@@ -22,6 +22,7 @@ import dataclasses
 import json
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -181,6 +182,35 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
     return counts
 
 
+class _Background:
+    """Calls fn(batch) in order on one worker thread, at most `depth` batches queued, so shard writing
+    (zstd and SHA-1, which release the GIL) overlaps the next chunk's fetch and assembly. The first
+    error is raised in the caller's thread at the next call or at join()."""
+
+    def __init__(self, fn, depth: int = 2):
+        self._pool = ThreadPoolExecutor(max_workers=1)
+        self._fn, self._depth, self._pending = fn, depth, []
+
+    def _reap(self, keep: int):
+        while len(self._pending) > keep:
+            self._pending.pop(0).result()
+
+    def __call__(self, batch):
+        self._reap(self._depth - 1)
+        self._pending.append(self._pool.submit(self._fn, batch))
+
+    def join(self, raise_errors: bool = True):
+        try:
+            if raise_errors:
+                self._reap(0)
+            else:
+                for f in self._pending:
+                    f.exception()
+        finally:
+            self._pending = []
+            self._pool.shutdown(wait=True)
+
+
 def _steady(marks: dict, steps: int, dt: float) -> float:
     """Flight hours per wall minute after the first chunk (excludes compilation)."""
     if "first" not in marks or steps <= marks["first"][1]:
@@ -244,9 +274,14 @@ def main(cfg: GenerateConfig) -> dict:
                 flush=True,
             )
 
+        background = _Background(writer.add) if writer else None
         try:
-            counts = run_segment(cfg, segment, chunk_fn, mesh, writer.add if writer else None, progress)
+            counts = run_segment(cfg, segment, chunk_fn, mesh, background, progress)
+            if background:
+                background.join()  # every batch written (or its error raised) before the shard closes
         except BaseException:
+            if background:
+                background.join(raise_errors=False)
             if writer:
                 writer.abort()
             raise
