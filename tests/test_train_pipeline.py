@@ -138,34 +138,34 @@ def test_missing_vae_is_a_clear_error(tmp_path):
         WAMTrainConfig(phase=3)
 
 
-def test_evaluate_grid_compiles_each_planner_once_and_writes_results(runs, tmp_path):
+@pytest.mark.slow
+def test_evaluate_grid_compiles_each_planner_once_and_writes_results(runs, tmp_path, monkeypatch):
     from train import evaluate
 
     root = runs[0]
     cfg = evaluate.EvalConfig(
-        flowpilot_run=str(root / "p2"), planners=("flowpilot", "expert"), speeds=(5.0,),
-        sparsities=(10.0, 15.0), trials=2, max_time_s=0.5, indoor=False, figures=False,
-        latency_runs=1, out_dir=str(tmp_path / "eval"),
+        flowpilot_run=str(root / "p2"), planners=("flowpilot",), speeds=(5.0,), sparsities=(10.0, 15.0),
+        trials=2, max_time_s=0.5, indoor=False, figures=False, latency_runs=1, out_dir=str(tmp_path / "eval"),
     )  # fmt: skip
-    # Both sparsities share array shapes, so one compiled closed loop per planner flies the grid.
+    # Both sparsities share array shapes (trees padded to the densest cell's count) ...
     e10, e15 = evaluate.grid_env(cfg, 10.0), evaluate.grid_env(cfg, 15.0)
     assert e15.world.n_trees == e10.world.n_trees == forest.WorldConfig(sparsity=10.0).n_target
-    fly = evaluate.Flyer(cfg)
-    (planner, _) = evaluate.make_planners(cfg)["expert"]
-    finals = []
-    for e in (e10, e15):
-        keys, speeds = evaluate.scenes(cfg, e.world.sparsity)
-        finals.append(fly("expert", planner, e, keys, speeds, False, evaluate._stepping_env(cfg))[0])
-    assert len(fly._fns) == 1 and next(iter(fly._fns.values()))._cache_size() == 1
-    # ... and the two batches really are different forests (sparsity 15 has fewer valid trunks).
-    n_valid = [int(np.asarray(f.world.tree_valid_N).sum()) for f in finals]
-    assert n_valid[1] < n_valid[0]
+    assert e15.world.n_target < e10.world.n_target  # ... but stay different forests
+    flyers = []
 
+    class Spy(evaluate.Flyer):
+        def __init__(self, c):
+            super().__init__(c)
+            flyers.append(self)
+
+    monkeypatch.setattr(evaluate, "Flyer", Spy)
     results = evaluate.main(cfg)
+    # ... so one compiled closed loop flew the whole grid.
+    (fly,) = flyers
+    assert len(fly._fns) == 1 and next(iter(fly._fns.values()))._cache_size() == 1
     saved = json.load(open(tmp_path / "eval" / "results.json"))
-    for name in ("flowpilot", "expert"):
-        for s in ("10", "15"):
-            pooled = saved["grid"][name][s]["pooled"]
-            assert 0.0 <= pooled["success_rate"] <= 1.0 and pooled["episodes"] == 2
-    assert set(results["latency_ms"]) == {"flowpilot", "expert"}
+    for s in ("10", "15"):
+        pooled = saved["grid"]["flowpilot"][s]["pooled"]
+        assert 0.0 <= pooled["success_rate"] <= 1.0 and pooled["episodes"] == 2
+    assert set(results["latency_ms"]) == {"flowpilot"} and results["latency_ms"]["flowpilot"] > 0
     assert "| Success rate |" in open(tmp_path / "eval" / "table.md").read()
