@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 
 import jax
 import numpy as np
@@ -12,7 +13,7 @@ from fpjax import bernstein as bz
 from fpjax import model as M
 from fpjax import optim
 from fpjax import statevec as sv
-from train import cli, common, distill, loop, phase1, phase2, vae
+from train import cli, common, distill, loop, phase1, phase2, vae, wam
 from train.policy import Policy
 from train.wam import WAMTrainConfig, initial_params
 
@@ -169,3 +170,30 @@ def test_evaluate_grid_compiles_each_planner_once_and_writes_results(runs, tmp_p
         assert 0.0 <= pooled["success_rate"] <= 1.0 and pooled["episodes"] == 2
     assert set(results["latency_ms"]) == {"flowpilot"} and results["latency_ms"]["flowpilot"] > 0
     assert "| Success rate |" in open(tmp_path / "eval" / "table.md").read()
+
+
+def test_latent_cache_gives_the_encoders_numbers_and_is_reused(runs):
+    from train import latent_cache
+
+    root, _, _, p1 = runs
+    frozen = common.FrozenVAE(str(root / "vae"))
+    ds = common.build_dataset(p1.data, 4, 0)
+    path = latent_cache.cache_file(ds, frozen, str(root / "vae"), p1.data.cache_dir)
+    assert os.path.isfile(path)  # the training runs of the fixture built it
+    mtime = os.stat(path).st_mtime_ns
+    lat = latent_cache.build(ds, frozen, path)
+    assert os.stat(path).st_mtime_ns == mtime and len(lat) == len(ds)  # reused, not rebuilt
+    cached = latent_cache.LatentBatches(ds, lat).batch_at(5)
+    direct = ds.batch_at(5)
+    for k in ("state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "label_free"):
+        np.testing.assert_array_equal(cached[k], direct[k])
+    want = common.encode_clip(frozen.params, frozen.cfg, frozen.stats, direct["depth"])
+    np.testing.assert_allclose(cached[latent_cache.LATENT_KEY], np.asarray(want), atol=2e-5, rtol=1e-5)
+    # The model's inputs agree whichever path made them.
+    a = wam.model_batch(frozen, frozen.params, cached)
+    b = wam.model_batch(frozen, frozen.params, direct)
+    for k in ("cond_latent", "future_latent"):
+        np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), atol=2e-5, rtol=1e-5)
+    # A different VAE checkpoint (or data) gets a different file.
+    other = latent_cache.cache_file(ds, frozen, str(root / "p1"), p1.data.cache_dir)
+    assert other != path

@@ -207,10 +207,22 @@ class PyramidDataset:
         within = np.minimum((u_row * self.level_counts[level]).astype(np.int64), self.level_counts[level] - 1)
         return self._rows_by_level[self._level_start[level] + within]
 
-    def gather(self, rows: np.ndarray) -> dict[str, np.ndarray]:
-        """DESIGN arrays for the given rows (leading dim = len(rows))."""
+    def fingerprint(self) -> list:
+        """What identifies this dataset's rows: its files (path, size, mtime) in order, and the count."""
+        files = [[os.path.abspath(p), os.stat(p).st_size, os.stat(p).st_mtime_ns] for p in self.paths]
+        return [CACHE_VERSION, files, len(self)]
+
+    def process_rows(self, step: int) -> np.ndarray:
+        """This process's slice of the global batch of row indices for `step`."""
+        n = self.batch_size // self.process_count
+        return self.sample_rows(step)[self.process_index * n : (self.process_index + 1) * n]
+
+    def gather(self, rows: np.ndarray, depth: bool = True) -> dict[str, np.ndarray]:
+        """DESIGN arrays for the given rows (leading dim = len(rows)); depth=False leaves out the clips."""
         rows = np.asarray(rows, np.int64)
         out = {k: v[rows] for k, v in self._fields.items()}
+        if not depth:
+            return out
         first = self._frames[0]
         depth = np.empty((len(rows), 9) + first.shape[1:], np.float32)
         fid = self.file_of_row[rows]
@@ -223,9 +235,7 @@ class PyramidDataset:
 
     def batch_at(self, step: int) -> dict[str, np.ndarray]:
         """This process's rows of the global batch for `step` (train.loop.run's batch_at)."""
-        n = self.batch_size // self.process_count
-        rows = self.sample_rows(step)[self.process_index * n : (self.process_index + 1) * n]
-        return self.gather(rows)
+        return self.gather(self.process_rows(step))
 
     def loader(self) -> Prefetcher:
         """`batch_at` with batches built ahead in a background thread."""

@@ -22,7 +22,7 @@ import numpy as np
 from fpjax import bernstein, flow, optim
 from fpjax import model as M
 from fpjax import statevec as sv
-from train import common, loop
+from train import common, data, latent_cache, loop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +39,7 @@ class WAMTrainConfig:
     p_drop_prev: float = flow.P_DROP_PREV
     eval_batches: int = 2
     sample_steps: int = 3
+    cache_latents: bool = True  # encode every sample once (train.latent_cache) instead of every step
 
     def __post_init__(self):
         if self.phase not in (1, 2):
@@ -52,8 +53,12 @@ class WAMTrainConfig:
 
 
 def model_batch(frozen: common.FrozenVAE | None, vae_params, batch):
-    """Training sample (DESIGN.md) -> flow.loss inputs, latents from the frozen VAE."""
-    lat = common.encode_clip(vae_params, frozen.cfg, frozen.stats, batch["depth"])
+    """Training sample (DESIGN.md) -> flow.loss inputs, latents from the frozen VAE (or, where the batch
+    carries them, from train.latent_cache: the same numbers, encoded once)."""
+    if latent_cache.LATENT_KEY in batch:
+        lat = batch[latent_cache.LATENT_KEY]
+    else:
+        lat = common.encode_clip(vae_params, frozen.cfg, frozen.stats, batch["depth"])
     out = {k: batch[k] for k in ("state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "label_free")}
     out.update(cond_latent=lat[:, 0], future_latent=lat[:, 1:])
     return out
@@ -131,7 +136,11 @@ def train(cfg: WAMTrainConfig, desc: str) -> dict:
     frozen = common.FrozenVAE(cfg.vae_run)
     check_latents(cfg, frozen)
     ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
-    loader = ds.loader()  # batches gathered ahead in a thread while the device trains
+    source = ds.batch_at
+    if cfg.cache_latents:
+        path = latent_cache.cache_file(ds, frozen, cfg.vae_run, cfg.data.cache_dir)
+        source = latent_cache.LatentBatches(ds, latent_cache.build(ds, frozen, path)).batch_at
+    loader = data.Prefetcher(source, ds.cfg.prefetch)  # batches gathered ahead while the device trains
     try:
         state = loop.run(
             cfg.run_dir,
