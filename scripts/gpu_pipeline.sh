@@ -12,9 +12,11 @@ WORLDS=${FP_WORLDS:-1024}
 SEGMENTS=${FP_SEGMENTS:-1}
 SEG_STEPS=${FP_SEG_STEPS:-300}
 SAMPLE_EVERY=${FP_SAMPLE_EVERY:-3}
-VAE_STEPS=${FP_VAE_STEPS:-3000} VAE_MIN=${FP_VAE_MIN:-2.5} VAE_BATCH=${FP_VAE_BATCH:-64}
-P1_STEPS=${FP_P1_STEPS:-4000} P1_MIN=${FP_P1_MIN:-3}
-P2_STEPS=${FP_P2_STEPS:-8000} P2_MIN=${FP_P2_MIN:-6}
+VAE_STEPS=${FP_VAE_STEPS:-3000} VAE_MIN=${FP_VAE_MIN:-2} VAE_BATCH=${FP_VAE_BATCH:-64}
+# Step counts set the LR schedule's length; the minute caps stop a stage early if it is slower.
+P1_STEPS=${FP_P1_STEPS:-8000} P1_MIN=${FP_P1_MIN:-2.5}
+P2_STEPS=${FP_P2_STEPS:-16000} P2_MIN=${FP_P2_MIN:-5}
+AO_STEPS=${FP_AO_STEPS:-8000} AO_MIN=${FP_AO_MIN:-0} # > 0: also train the action-only variant
 BATCH=${FP_BATCH:-128}
 WARMUP=${FP_WARMUP:-300}
 TRIALS=${FP_TRIALS:-20}
@@ -53,6 +55,14 @@ stage phase1 900 python -m train.phase1 --preset=base --model="$MODEL" --vae_run
 # shellcheck disable=SC2046
 stage phase2 900 python -m train.phase2 --preset=base --wam.model="$MODEL" --wam.vae_run="$ROOT/vae" \
   --wam.init_from="$ROOT/phase1" $(train_args wam. "$ROOT/phase2" "$P2_STEPS" "$P2_MIN" "$BATCH") || exit 1
-stage evaluate 600 python -m train.evaluate --flowpilot_run="$ROOT/phase2" --trials="$TRIALS" \
-  --speeds="$SPEEDS" --out_dir="$ROOT/eval" --planners=flowpilot,depth_frozen,expert,yopo,ego
+planners=flowpilot,depth_frozen,expert,yopo,ego
+ao=()
+if [ "$AO_MIN" != 0 ]; then # the paper's action-only model: no video stream, so no Phase 1
+  # shellcheck disable=SC2046
+  stage action_only 600 python -m train.phase2 --preset=base --wam.model="$MODEL" --wam.model.video=false \
+    --wam.vae_run="$ROOT/vae" $(train_args wam. "$ROOT/action_only" "$AO_STEPS" "$AO_MIN" "$BATCH") &&
+    ao=(--action_only_run="$ROOT/action_only") && planners=$planners,action_only
+fi
+stage evaluate 600 python -m train.evaluate --flowpilot_run="$ROOT/phase2" "${ao[@]}" --trials="$TRIALS" \
+  --speeds="$SPEEDS" --out_dir="$ROOT/eval" --planners="$planners"
 cat "$ROOT/eval/table.md" 2>/dev/null
