@@ -47,7 +47,7 @@ class LoopConfig:
     max_nonfinite: int = 10
     resume: bool = False  # an existing run directory is refused unless resume or overwrite
     overwrite: bool = False
-    max_minutes: float = 0.0  # > 0: checkpoint and stop after this much wall time (resume continues)
+    max_minutes: float = 0.0  # > 0: checkpoint and stop at the first log step past this wall time
 
 
 class TrainState(NamedTuple):
@@ -174,6 +174,17 @@ def _to_host(metrics: dict) -> dict:
     return out
 
 
+def _past(deadline: float) -> bool:
+    """Whether the wall-time budget is spent; across processes, process 0's clock decides for all, so
+    every process stops after the same step (a process that stopped alone would hang the others)."""
+    late = time.perf_counter() > deadline
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        late = bool(multihost_utils.broadcast_one_to_all(np.asarray(late)))
+    return late
+
+
 def _truncate_log(path: str, step: int) -> None:
     """Drop log lines past the checkpoint we resume from (a crashed run logged steps it then lost)."""
     if not os.path.exists(path):
@@ -229,7 +240,7 @@ def run(
         for step in range(start, loop_cfg.steps):
             state, metrics = step_fn(state, shard_batch(batch_at(step), mesh))
             done = step + 1
-            out_of_time = deadline is not None and time.perf_counter() > deadline
+            out_of_time = deadline is not None and done % loop_cfg.log_every == 0 and _past(deadline)
             last = done == loop_cfg.steps or out_of_time
             # Host reads (metrics, the non-finite streak) only at log steps: a read every step would
             # sync the device each step and stall the host's batch preparation behind it.
