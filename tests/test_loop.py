@@ -152,3 +152,65 @@ def test_sharded_step_equals_single_device():
         [sys.executable, "-c", SHARDED_SCRIPT], env=env, cwd=root, capture_output=True, text=True, timeout=300
     )
     assert "SHARDED_OK" in res.stdout, res.stderr[-3000:]
+
+
+MULTIPROCESS_SCRIPT = textwrap.dedent(
+    """
+    import json, os, sys
+    import jax, numpy as np
+    from train import loop
+    loop.maybe_initialize_distributed()  # from the FLOWPILOT_* variables
+    import tests.test_loop as t
+    pid = jax.process_index()
+    cfg = loop.LoopConfig(steps=4, batch_size=8, log_every=1, ckpt_every=2,
+                          max_minutes=float(os.environ["MAX_MINUTES"]))
+    rows = lambda s: {k: v[4 * pid : 4 * pid + 4] for k, v in t._batch_at(s).items()}  # this process's half
+    state = loop.run(sys.argv[1], cfg, t.OPT, t._loss, t._init, rows, {"test": True})
+    leaves = [np.asarray(jax.device_get(x)).tolist() for x in jax.tree.leaves(state.params)]
+    print("RESULT " + json.dumps({"n": jax.process_count(), "step": int(state.step), "params": leaves}))
+    """
+)
+
+
+def _two_processes(run_dir, max_minutes):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    procs = []
+    for pid, mm in enumerate(max_minutes):
+        env = {**os.environ, "PYTHONPATH": root, "FLOWPILOT_COORDINATOR": f"localhost:{port}"}
+        env.update(FLOWPILOT_NUM_PROCESSES="2", FLOWPILOT_PROCESS_ID=str(pid), MAX_MINUTES=str(mm))
+        env.pop("XLA_FLAGS", None)
+        cmd = [sys.executable, "-c", MULTIPROCESS_SCRIPT, str(run_dir)]
+        procs.append(
+            subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        )
+    outs = []
+    try:
+        for p in procs:
+            out, _ = p.communicate(timeout=240)
+            assert p.returncode == 0, out[-3000:]
+            outs.append(json.loads(out.split("RESULT ")[-1]))
+    finally:
+        for p in procs:  # a process stuck on a collective would outlive the test
+            p.kill()
+    return outs
+
+
+def test_two_processes_under_jax_distributed_equal_one_and_stop_together(tmp_path):
+    """Multi-host through jax.distributed on two local CPU processes: each feeds its half of the global
+    batch, and the result equals one process fed the whole batch. Then process 0's wall-time budget
+    (spent at once) stops process 1 too, though its own budget is huge: otherwise it would wait forever
+    on a collective its peer never joins."""
+    single = _run(tmp_path / "single", 4)
+    outs = _two_processes(tmp_path / "multi", [0.0, 0.0])
+    for out in outs:
+        assert out["n"] == 2 and out["step"] == 4
+        for a, b in zip(out["params"], jax.tree.leaves(single.params), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    outs = _two_processes(tmp_path / "cut", [1e-9, 1e6])
+    assert [o["step"] for o in outs] == [1, 1]
+    assert checkpoint.latest_step(tmp_path / "cut") == 1
