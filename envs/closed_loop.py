@@ -122,6 +122,11 @@ def pool(ep: dict) -> dict:
     return out
 
 
+def pool_by_speed(ep: dict, speeds) -> dict:
+    """`pool` of each commanded speed's episodes, keyed by the speed."""
+    return {v: pool({k: a[ep["speed_cmd"] == v] for k, a in ep.items()}) for v in speeds}
+
+
 def summarize(state_B: envlib.State, speeds_B) -> dict:
     """Rates and (mean, std) of the episode metrics over a batch of finished episodes."""
     return pool(episode_metrics(state_B, speeds_B))
@@ -152,10 +157,7 @@ def main(cfg: ExpertEvalConfig) -> dict:
         final = runner(reset_episodes(keys, speeds, ecfg), jax.random.key(cfg.seed + 1))
         jax.block_until_ready(final.status)
         wall = time.perf_counter() - t0
-        ep = episode_metrics(final, speeds)
-        for v in cfg.speeds:
-            sel = ep["speed_cmd"] == v
-            r = pool({k: a[sel] for k, a in ep.items()})
+        for v, r in pool_by_speed(episode_metrics(final, speeds), cfg.speeds).items():
             results[f"sparsity={s:g},speed={v:g}"] = r
             print(f"sparsity {s:g} speed {v:g}: " + json.dumps(r), file=sys.stderr, flush=True)
         print(f"sparsity {s:g}: {keys.shape[0]} episodes in {wall:.1f} s", file=sys.stderr, flush=True)

@@ -1,5 +1,6 @@
 """train.vae -> train.phase1 -> train.phase2 -> train.policy on tiny configs and a tiny shard set."""
 
+import copy
 import dataclasses
 import json
 import os
@@ -178,7 +179,7 @@ def test_latent_cache_gives_the_encoders_numbers_and_is_reused(runs):
     root, _, _, p1 = runs
     frozen = common.FrozenVAE(str(root / "vae"))
     ds = common.build_dataset(p1.data, 4, 0)
-    path = latent_cache.cache_file(ds, frozen, str(root / "vae"), p1.data.cache_dir)
+    path = latent_cache.cache_file(ds, frozen, p1.data.cache_dir)
     assert os.path.isfile(path)  # the training runs of the fixture built it
     mtime = os.stat(path).st_mtime_ns
     lat = latent_cache.build(ds, frozen, path)
@@ -195,5 +196,6 @@ def test_latent_cache_gives_the_encoders_numbers_and_is_reused(runs):
     for k in ("cond_latent", "future_latent"):
         np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), atol=2e-5, rtol=1e-5)
     # A different VAE checkpoint (or data) gets a different file.
-    other = latent_cache.cache_file(ds, frozen, str(root / "p1"), p1.data.cache_dir)
-    assert other != path
+    later = copy.copy(frozen)
+    later.step = frozen.step + 1
+    assert latent_cache.cache_file(ds, later, p1.data.cache_dir) != path

@@ -106,6 +106,7 @@ class FrozenVAE:
         step = checkpoint.latest_step(run_dir)
         if step is None:
             raise FileNotFoundError(f"{run_dir} holds no train.vae checkpoint")
+        self.run_dir, self.step = run_dir, step
         saved = checkpoint.load_meta(checkpoint.step_dir(run_dir, step)).config
         self.cfg: vae.VAEConfig = cli.from_dict(VAETrainConfig, saved).vae
         template = vae.init(jax.random.key(0), self.cfg)  # shapes only; overwritten by the load

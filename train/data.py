@@ -237,9 +237,9 @@ class PyramidDataset:
         """This process's rows of the global batch for `step` (train.loop.run's batch_at)."""
         return self.gather(self.process_rows(step))
 
-    def loader(self) -> Prefetcher:
-        """`batch_at` with batches built ahead in a background thread."""
-        return Prefetcher(self.batch_at, self.cfg.prefetch)
+    def loader(self, batch_at: Callable[[int], dict] | None = None) -> Prefetcher:
+        """`batch_at` (default: this dataset's) with batches built ahead in a background thread."""
+        return Prefetcher(batch_at or self.batch_at, self.cfg.prefetch)
 
 
 class Prefetcher:

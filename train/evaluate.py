@@ -171,17 +171,12 @@ def main(cfg: EvalConfig) -> dict:
             record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
             final, trace = fly(name, planner, ecfg, keys, speeds, record, _stepping_env(cfg))
             ep = closed_loop.episode_metrics(final, speeds)
-            cells = {}
-            for v in cfg.speeds:
-                sel = ep["speed_cmd"] == v
-                cells[f"{v:g}"] = closed_loop.pool({k: a[sel] for k, a in ep.items()})
-            results["grid"].setdefault(name, {})[f"{s:g}"] = {
-                "pooled": closed_loop.pool(ep),
-                "by_speed": cells,
-            }
+            pooled = closed_loop.pool(ep)
+            cells = {f"{v:g}": r for v, r in closed_loop.pool_by_speed(ep, cfg.speeds).items()}
+            results["grid"].setdefault(name, {})[f"{s:g}"] = {"pooled": pooled, "by_speed": cells}
             if record and trace is not None:
                 traces[(name, s)] = (jax.device_get(final.world), jax.device_get(trace), ep)
-            print(f"evaluate: {name} sparsity {s:g}: success {closed_loop.pool(ep)['success_rate']:.2f} "
+            print(f"evaluate: {name} sparsity {s:g}: success {pooled['success_rate']:.2f} "
                   f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
             results["wall_s"] = time.perf_counter() - t_all
             common.write_json_atomic(results_path, results)  # partial results survive an interruption
@@ -195,9 +190,7 @@ def main(cfg: EvalConfig) -> dict:
         speeds = jnp.full((cfg.trials,), cfg.indoor_speed)
         for name, (planner, _) in planners.items():
             final, _ = fly(name, planner, icfg, keys, speeds, False)
-            results.setdefault("indoor", {})[name] = closed_loop.pool(
-                closed_loop.episode_metrics(final, speeds)
-            )
+            results.setdefault("indoor", {})[name] = closed_loop.summarize(final, speeds)
     results["wall_s"] = time.perf_counter() - t_all
     common.write_json_atomic(results_path, results)
     with open(os.path.join(cfg.out_dir, "table.md"), "w") as f:

@@ -24,15 +24,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax import checkpoint
 from train import common
 from train.data import PyramidDataset
 
 LATENT_KEY = "latent"  # batch key of the cached clip latents (B, Tz, h, w, C), standardised
 
 
-def cache_file(ds: PyramidDataset, frozen: common.FrozenVAE, vae_run: str, cache_dir: str) -> str:
-    ident = [ds.fingerprint(), os.path.abspath(vae_run), checkpoint.latest_step(vae_run), repr(frozen.cfg)]
+def cache_file(ds: PyramidDataset, frozen: common.FrozenVAE, cache_dir: str) -> str:
+    ident = [ds.fingerprint(), os.path.abspath(frozen.run_dir), frozen.step, repr(frozen.cfg)]
     key = hashlib.sha1(json.dumps(ident).encode()).hexdigest()[:24]
     return os.path.join(cache_dir, f"latents-{key}.npy")
 

@@ -240,26 +240,25 @@ def run(
         for step in range(start, loop_cfg.steps):
             state, metrics = step_fn(state, shard_batch(batch_at(step), mesh))
             done = step + 1
-            out_of_time = deadline is not None and done % loop_cfg.log_every == 0 and _past(deadline)
+            at_log = done % loop_cfg.log_every == 0
+            out_of_time = deadline is not None and at_log and _past(deadline)
             last = done == loop_cfg.steps or out_of_time
             # Host reads (metrics, the non-finite streak) only at log steps: a read every step would
             # sync the device each step and stall the host's batch preparation behind it.
-            if done % loop_cfg.log_every == 0 or last:
+            if at_log or last:
                 host = _to_host(metrics)
                 host["step"] = done
                 host["skipped_total"] = int(state.skipped)
                 log.write(json.dumps(host) + "\n")
                 log.flush()
                 progress.update(done, host, loop_cfg.batch_size)
-            if (done % loop_cfg.log_every == 0 or last) and int(
-                state.nonfinite_streak
-            ) >= loop_cfg.max_nonfinite:
-                progress.close()
-                raise FloatingPointError(
-                    f"{desc}: {int(state.nonfinite_streak)} non-finite steps in a row at step {done} "
-                    f"(loss or gradient NaN/inf); lower the learning rate or check the data. "
-                    f"The last good checkpoint is in {run_dir}."
-                )
+                if int(state.nonfinite_streak) >= loop_cfg.max_nonfinite:
+                    progress.close()
+                    raise FloatingPointError(
+                        f"{desc}: {int(state.nonfinite_streak)} non-finite steps in a row at step {done} "
+                        f"(loss or gradient NaN/inf); lower the learning rate or check the data. "
+                        f"The last good checkpoint is in {run_dir}."
+                    )
             if (done % loop_cfg.ckpt_every == 0 or last) and jax.process_index() == 0:
                 checkpoint.save(
                     run_dir, done, jax.device_get(state), config=config_json, keep=loop_cfg.keep_ckpts

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax import optim, vae
-from train import common, data, loop
+from train import common, loop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,7 +81,7 @@ def main(cfg: VAETrainConfig) -> dict:
     def loss_fn(params, batch, key):
         return vae.loss(params, vcfg, key, batch["depth"])
 
-    loader = data.Prefetcher(lambda step: {"depth": ds.batch_at(step)["depth"]}, ds.cfg.prefetch)
+    loader = ds.loader(lambda step: {"depth": ds.batch_at(step)["depth"]})
     try:
         state = loop.run(
             cfg.run_dir,

@@ -22,7 +22,7 @@ import numpy as np
 from fpjax import bernstein, flow, optim
 from fpjax import model as M
 from fpjax import statevec as sv
-from train import common, data, latent_cache, loop
+from train import common, latent_cache, loop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,9 +138,9 @@ def train(cfg: WAMTrainConfig, desc: str) -> dict:
     ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
     source = ds.batch_at
     if cfg.cache_latents:
-        path = latent_cache.cache_file(ds, frozen, cfg.vae_run, cfg.data.cache_dir)
+        path = latent_cache.cache_file(ds, frozen, cfg.data.cache_dir)
         source = latent_cache.LatentBatches(ds, latent_cache.build(ds, frozen, path)).batch_at
-    loader = data.Prefetcher(source, ds.cfg.prefetch)  # batches gathered ahead while the device trains
+    loader = ds.loader(source)  # batches gathered ahead while the device trains
     try:
         state = loop.run(
             cfg.run_dir,
