@@ -55,7 +55,11 @@ def _peak(dtype: str) -> float | None:
     return None
 
 
-def _time(fn, runs: int) -> np.ndarray:
+def call_seconds(fn, runs: int, warmup: int = 0) -> np.ndarray:
+    """Wall seconds of each of `runs` calls of `fn()` (blocking on its result), after `warmup` untimed
+    calls: the one batch-1 latency loop of train.bench, train.distill and train.evaluate."""
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
     out = []
     for _ in range(runs):
         t0 = time.perf_counter()
@@ -71,7 +75,7 @@ def matmul_ceiling(n: int, dtype: str) -> float:
     mm = jax.jit(lambda a, b: a @ b)
     jax.block_until_ready(mm(xs[0], xs[1]))
     it = iter(range(10**9))
-    t = _time(lambda: mm(xs[next(it) % 3], xs[1]), 10)
+    t = call_seconds(lambda: mm(xs[next(it) % 3], xs[1]), 10)
     return 2 * n**3 / np.median(t) / 1e12
 
 
@@ -154,8 +158,8 @@ def main(cfg: BenchConfig) -> dict:
     pv = one["prev_valid"]
     jax.block_until_ready(plan(params, jax.random.key(0), cond, pv))
     jax.block_until_ready(evaluate_once(params, cond, pv))
-    plan_t = _time(lambda: plan(params, jax.random.key(1), cond, pv), cfg.plan_runs)
-    eval_t = _time(lambda: evaluate_once(params, cond, pv), cfg.plan_runs)
+    plan_t = call_seconds(lambda: plan(params, jax.random.key(1), cond, pv), cfg.plan_runs)
+    eval_t = call_seconds(lambda: evaluate_once(params, cond, pv), cfg.plan_runs)
     rows["plan_3step_ms_median"] = float(np.median(plan_t)) * 1e3
     rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
     rows["one_eval_ms_median"] = float(np.median(eval_t)) * 1e3

@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import time
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +18,7 @@ import numpy as np
 
 from fpjax import checkpoint, distill, optim, vae
 from train import cli, common, loop
+from train.bench import call_seconds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,13 +52,7 @@ PRESETS = {
 
 
 def _median_ms(fn, x, runs=100) -> float:
-    jax.block_until_ready(fn(x))
-    t = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(x))
-        t.append(time.perf_counter() - t0)
-    return float(np.median(t) * 1e3)
+    return float(np.median(call_seconds(lambda: fn(x), runs, warmup=1)) * 1e3)
 
 
 def load_encoder(run_dir: str):

@@ -35,6 +35,7 @@ from envs import closed_loop, forest
 from envs import env as envlib
 from envs import expert as expertlib
 from train import common
+from train.bench import call_seconds
 
 ALL_PLANNERS = ("flowpilot", "depth_frozen", "action_only", "expert", "yopo", "ego")
 
@@ -145,11 +146,8 @@ def plan_latency_ms(planner, ecfg: envlib.EnvConfig, runs: int) -> float:
     memory = planner.init(state)
     fn = jax.jit(planner.plan)
     jax.block_until_ready(fn(memory, state, jax.random.key(1)))
-    t = []
-    for i in range(runs):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(memory, state, jax.random.key(i)))
-        t.append(time.perf_counter() - t0)
+    keys = iter(range(runs))  # a fresh key per timed call, as a replan gets
+    t = call_seconds(lambda: fn(memory, state, jax.random.key(next(keys))), runs)
     return float(np.median(t) * 1e3)
 
 
