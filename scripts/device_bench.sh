@@ -14,8 +14,8 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for p in "${parts[@]}"; do
   echo "=== $p $(date +%T)"
   case $p in
-    train)  timeout 140 python -m train.bench --out="$OUT/train_bench.json" 2>&1 | grep -v warp | tee "$OUT/train_bench.txt" ;;
-    gen)    timeout 150 python -m envs.generate --preset=base --write=false --segments=1 --segment_steps=200 \
+    train)  timeout 200 python -m train.bench --out="$OUT/train_bench.json" --profile_dir=/tmp/fp_prof 2>&1 | grep -v warp | tee "$OUT/train_bench.txt" ;;
+    gen)    timeout 200 python -m envs.generate --preset=base --write=false --segments=1 --segment_steps=200 \
               --chunk_steps=50 --worlds=4096 2>&1 | grep -v warp | tr '\r' '\n' | tail -3 | tee "$OUT/gen.txt" ;;
     expert) timeout 170 python -m envs.closed_loop --trials=100 --out="$OUT/expert_grid.json" 2>&1 \
               | grep -v warp | tee "$OUT/expert.txt" ;;

@@ -24,7 +24,7 @@ import numpy as np
 
 from fpjax import flow, model_cost, optim
 from fpjax import model as M
-from train import loop
+from train import loop, trace_summary
 
 PEAK_TFLOPS = {"h100": {"bfloat16": 989.0, "float32": 494.0}, "h200": {"bfloat16": 989.0, "float32": 494.0}}
 
@@ -38,12 +38,16 @@ class BenchConfig:
     warmup: int = 3
     plan_runs: int = 200
     matmul_n: int = 8192
+    sweep: tuple[int, ...] = (1024,)  # further batch sizes, step time and MFU only
+    profile_dir: str = ""  # non-empty: trace the step and the plan there, print kernel tables
     out: str = ""
 
 
 PRESETS = {
     "default": BenchConfig(),
-    "cpu": BenchConfig(model="small", batch_size=16, dtype="float32", steps=5, plan_runs=20, matmul_n=1024),
+    "cpu": BenchConfig(
+        model="small", batch_size=16, dtype="float32", steps=5, plan_runs=20, matmul_n=1024, sweep=()
+    ),
 }
 
 
@@ -94,13 +98,9 @@ def synthetic_batch(cfg: M.ModelConfig, batch: int, key) -> dict:
     }
 
 
-def main(cfg: BenchConfig) -> dict:
-    mcfg = M.PRESETS[cfg.model]
-    dev = jax.devices()[0]
-    rows = {"device": f"{jax.device_count()} x {dev.device_kind}", "model": cfg.model}
-    rows["params_M"] = model_cost.param_count(mcfg) / 1e6
-    ceiling = matmul_ceiling(cfg.matmul_n, cfg.dtype)
-    rows["matmul_ceiling_tflops"] = ceiling
+def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
+    """Median step time of the real sharded Phase-2 train step at one batch size -> (rows, holder, run):
+    ``run()`` takes one more step; ``holder["state"]`` is the newest state (the step donates its input)."""
 
     def loss_fn(params, batch, key):
         return flow.loss(params, mcfg, key, batch, lam=1.0, mask_mode="full")
@@ -110,13 +110,13 @@ def main(cfg: BenchConfig) -> dict:
     step = loop.make_train_step(loss_fn, ocfg, cfg.dtype, mesh)
     state = loop.replicate(loop.init_state(M.init(jax.random.key(0), mcfg), ocfg, 0), mesh)
     batches = [
-        loop.shard_batch(jax.device_get(synthetic_batch(mcfg, cfg.batch_size, jax.random.key(i))), mesh)
+        loop.shard_batch(jax.device_get(synthetic_batch(mcfg, batch_size, jax.random.key(i))), mesh)
         for i in range(3)
     ]
     compiled = step.lower(state, batches[0]).compile()
     xla = compiled.cost_analysis()
     xla = xla[0] if isinstance(xla, list | tuple) else xla
-    rows["xla_step_gflop"] = float(xla.get("flops", float("nan"))) / 1e9 if xla else float("nan")
+    rows = {"xla_step_gflop": float(xla.get("flops", float("nan"))) / 1e9 if xla else float("nan")}
     for i in range(cfg.warmup):
         state, m = step(state, batches[i % 3])
     jax.block_until_ready(m)
@@ -127,18 +127,48 @@ def main(cfg: BenchConfig) -> dict:
         jax.block_until_ready(m["loss"])
         t.append(time.perf_counter() - t0)
     step_s = float(np.median(t))
-    model_flops = 3 * model_cost.flops_per_step(mcfg, cfg.batch_size)
+    model_flops = 3 * model_cost.flops_per_step(mcfg, batch_size)
     rows.update(
-        batch=cfg.batch_size,
+        batch=batch_size,
         dtype=cfg.dtype,
         step_ms=step_s * 1e3,
-        samples_per_s=cfg.batch_size / step_s,
+        samples_per_s=batch_size / step_s,
         model_gflop_per_step=model_flops / 1e9,
         achieved_tflops=model_flops / step_s / 1e12,
     )
+    holder = {"state": state}
+
+    def run_step():  # for the profiler: the state advances, as in training
+        holder["state"], m = step(holder["state"], batches[0])
+        return m["loss"]
+
+    return rows, holder, run_step
+
+
+def main(cfg: BenchConfig) -> dict:
+    mcfg = M.PRESETS[cfg.model]
+    dev = jax.devices()[0]
+    rows = {"device": f"{jax.device_count()} x {dev.device_kind}", "model": cfg.model}
+    rows["params_M"] = model_cost.param_count(mcfg) / 1e6
+    ceiling = matmul_ceiling(cfg.matmul_n, cfg.dtype)
+    rows["matmul_ceiling_tflops"] = ceiling
+
     peak = _peak(cfg.dtype)
-    rows["mfu_vs_datasheet"] = rows["achieved_tflops"] / peak if peak else float("nan")
-    rows["mfu_vs_measured_matmul"] = rows["achieved_tflops"] / ceiling
+    profiles = {}
+    state = None
+    for i, batch_size in enumerate((cfg.batch_size, *cfg.sweep)):
+        r, holder, run_step = time_train_step(mcfg, cfg, batch_size)
+        r["mfu_vs_datasheet"] = r["achieved_tflops"] / peak if peak else float("nan")
+        r["mfu_vs_measured_matmul"] = r["achieved_tflops"] / ceiling
+        if i == 0:
+            rows.update(r)
+            if cfg.profile_dir:
+                profiles["train_step"] = trace_summary.profile(run_step, 5, cfg.profile_dir + "/step")
+            state = holder["state"]
+        else:
+            for k in ("step_ms", "samples_per_s", "achieved_tflops", "mfu_vs_datasheet"):
+                rows[f"b{batch_size}_{k}"] = r[k]
+        del holder, run_step
 
     params = state.params  # stays on the device: a host copy would be re-sent every call
     one = synthetic_batch(mcfg, 1, jax.random.key(7))  # device arrays
@@ -164,12 +194,20 @@ def main(cfg: BenchConfig) -> dict:
     rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
     rows["one_eval_ms_median"] = float(np.median(eval_t)) * 1e3
     rows["plan_over_3_evals"] = rows["plan_3step_ms_median"] / (3 * rows["one_eval_ms_median"])
+    if cfg.profile_dir:
+        profiles["plan_3step"] = trace_summary.profile(
+            lambda: plan(params, jax.random.key(2), cond, pv), 20, cfg.profile_dir + "/plan"
+        )
+        rows["plan_kernels"] = profiles["plan_3step"]["kernels"]
+        rows["step_kernels"] = profiles["train_step"]["kernels"]
     print(f"{'quantity':<28} value")
     for k, v in rows.items():
         print(f"{k:<28} {v:.4g}" if isinstance(v, float) else f"{k:<28} {v}")
+    for name, prof in profiles.items():
+        print(trace_summary.format_table(prof, name))
     if cfg.out:
         with open(cfg.out, "w") as f:
-            json.dump(rows, f, indent=1)
+            json.dump(dict(rows, profiles=profiles), f, indent=1)
     return rows
 
 

@@ -1,0 +1,36 @@
+"""train.trace_summary on a hand-written trace: counts, overlap-aware busy time, ranking."""
+
+import gzip
+import json
+
+import pytest
+
+from train import trace_summary
+
+
+def _trace(path):
+    events = [
+        {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
+        {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+        {"ph": "X", "pid": 1, "tid": 0, "ts": 0.0, "dur": 1000.0, "name": "host work"},
+        {"ph": "X", "pid": 2, "tid": 7, "ts": 0.0, "dur": 10.0, "name": "gemm"},
+        {"ph": "X", "pid": 2, "tid": 8, "ts": 5.0, "dur": 10.0, "name": "gemm"},  # overlaps by 5
+        {"ph": "X", "pid": 2, "tid": 7, "ts": 40.0, "dur": 4.0, "name": "fusion"},
+        {"ph": "X", "pid": 2, "tid": 7, "ts": 96.0, "dur": 4.0, "name": "fusion"},
+    ]
+    with gzip.open(path, "wt") as f:
+        json.dump({"traceEvents": events}, f)
+
+
+def test_summarize_counts_device_kernels_only(tmp_path):
+    p = str(tmp_path / "x.trace.json.gz")
+    _trace(p)
+    s = trace_summary.summarize(p, calls=2)
+    assert s["kernels"] == 2.0  # 4 device events over 2 calls; the host event is not a kernel
+    assert s["kernel_ms"] == pytest.approx(28e-3 / 2)
+    assert s["busy_ms"] == pytest.approx(23e-3 / 2)  # 0-15 once, plus 4 + 4
+    assert s["span_ms"] == pytest.approx(100e-3 / 2)
+    assert s["busy_frac"] == pytest.approx(0.23)
+    assert [r["name"] for r in s["top"]] == ["gemm", "fusion"]
+    assert s["top"][0]["share"] == pytest.approx(20 / 28)
+    assert "gemm" in trace_summary.format_table(s, "t")
