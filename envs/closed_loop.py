@@ -75,19 +75,51 @@ def reset_episodes(keys_B, speeds_B, cfg: envlib.EnvConfig) -> envlib.State:
 
 
 def run(planner: Planner, state_B: envlib.State, key, max_steps: int, record: bool = False):
-    """Fly `max_steps` replans (finished worlds stay frozen); -> (final state, per-step trace or None)."""
+    """Fly up to `max_steps` replans -> (final state, per-step trace or None).
 
-    def body(carry, k):
-        memory, state = carry
+    A `lax.while_loop` that stops as soon as every world's episode has ended: finished worlds are
+    frozen by envs.env.step, so the result equals that of all `max_steps` steps (replan i always gets
+    key i of `split(key, max_steps)`). The trace has `max_steps` rows; rows after the stop repeat the
+    last one, as the frozen worlds would have.
+    """
+    keys = jax.random.split(key, max_steps)
+
+    def record_row(new, ctrl):
+        qs = jax.vmap(quadrotor.read_state)(new.data)
+        return {"pos": qs.pos_x3, "vel": qs.vel_x3, "done": new.status.done, "ctrl_ego": ctrl}
+
+    def advance(memory, state, k):
         memory, ctrl = planner.plan(memory, state, k)
-        new = jax.vmap(envlib.step)(state, ctrl)
-        out = None
-        if record:
-            qs = jax.vmap(quadrotor.read_state)(new.data)
-            out = {"pos": qs.pos_x3, "vel": qs.vel_x3, "done": new.status.done, "ctrl_ego": ctrl}
-        return (memory, new), out
+        return memory, jax.vmap(envlib.step)(state, ctrl), ctrl
 
-    (_, final), trace = jax.lax.scan(body, (planner.init(state_B), state_B), jax.random.split(key, max_steps))
+    memory0 = planner.init(state_B)
+    trace0 = None
+    if record:
+        shapes = jax.eval_shape(lambda m, s: record_row(*advance(m, s, keys[0])[1:]), memory0, state_B)
+        trace0 = jax.tree.map(lambda a: jnp.zeros((max_steps, *a.shape), a.dtype), shapes)
+
+    def cond(carry):
+        i, _, state, _ = carry
+        return (i < max_steps) & ~jnp.all(state.status.done)
+
+    def body(carry):
+        i, memory, state, trace = carry
+        memory, new, ctrl = advance(memory, state, keys[i])
+        if record:
+            row = record_row(new, ctrl)
+            trace = jax.tree.map(lambda t, r: jax.lax.dynamic_update_index_in_dim(t, r, i, 0), trace, row)
+        return i + 1, memory, new, trace
+
+    n, _, final, trace = jax.lax.while_loop(cond, body, (jnp.int32(0), memory0, state_B, trace0))
+    if record:
+        last = jnp.maximum(n - 1, 0)
+        fill = jnp.arange(max_steps) < n
+
+        def pad(t):
+            f = fill.reshape((max_steps,) + (1,) * (t.ndim - 1))
+            return jnp.where(f, t, jax.lax.dynamic_index_in_dim(t, last, 0, keepdims=True))
+
+        trace = jax.tree.map(pad, trace)
     return final, trace
 
 

@@ -162,9 +162,13 @@ def test_evaluate_grid_compiles_each_planner_once_and_writes_results(runs, tmp_p
 
     monkeypatch.setattr(evaluate, "Flyer", Spy)
     results = evaluate.main(cfg)
-    # ... so one compiled closed loop flew the whole grid.
+    # ... so one compiled closed loop flew the whole grid, in one batch.
     (fly,) = flyers
-    assert len(fly._fns) == 1 and next(iter(fly._fns.values()))._cache_size() == 1
+    assert len(fly._fns) == 1 and set(fly.compile_s) == {"flowpilot"}
+    state, speeds = evaluate.grid_states(cfg)
+    assert state.world.trees_Nx3.shape[0] == speeds.shape[0] == 4  # 2 sparsities x 2 trials x 1 speed
+    n_trees = np.asarray(state.world.tree_valid_N).sum(1)
+    assert n_trees[:2].min() > n_trees[2:].max()  # sparsity-major: the denser forests first
     saved = json.load(open(tmp_path / "eval" / "results.json"))
     for s in ("10", "15"):
         pooled = saved["grid"]["flowpilot"][s]["pooled"]

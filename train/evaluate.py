@@ -123,21 +123,40 @@ def _stepping_env(cfg: EvalConfig) -> envlib.EnvConfig:
 
 
 class Flyer:
-    """Jitted closed loops, compiled once per (planner, record) and reused for every scene batch."""
+    """Closed loops compiled ahead of time once per (planner, record, steps, input shapes) and reused;
+    ``compile_s[name]`` is the compile time, kept apart from the flying time in the log."""
 
     def __init__(self, cfg: EvalConfig):
-        self.cfg, self._fns = cfg, {}
+        self.cfg, self._fns, self.compile_s = cfg, {}, {}
 
-    def __call__(self, name, planner, ecfg: envlib.EnvConfig, keys, speeds, record: bool, step_cfg=None):
-        steps = int(round(self.cfg.max_time_s / ecfg.replan_dt))
-        if (name, record, steps) not in self._fns:
-            self._fns[name, record, steps] = jax.jit(
-                lambda s, k: closed_loop.run(planner, s, k, steps, record=record)
-            )
-        state = closed_loop.reset_episodes(keys, speeds, ecfg)
-        if step_cfg is not None:
-            state = dataclasses.replace(state, cfg=step_cfg)
-        return self._fns[name, record, steps](state, jax.random.key(self.cfg.seed + 7))
+    def __call__(self, name, planner, state: envlib.State, record: bool):
+        steps = int(round(self.cfg.max_time_s / state.cfg.replan_dt))
+        key = jax.random.key(self.cfg.seed + 7)
+        leaves, tree = jax.tree.flatten(state)
+        sig = (name, record, steps, tree, tuple((a.shape, a.dtype) for a in leaves))
+        if sig not in self._fns:
+            t0 = time.perf_counter()
+            fn = jax.jit(lambda s, k: closed_loop.run(planner, s, k, steps, record=record))
+            self._fns[sig] = fn.lower(state, key).compile()
+            self.compile_s[name] = self.compile_s.get(name, 0.0) + time.perf_counter() - t0
+        return self._fns[sig](state, key)
+
+
+def grid_states(cfg: EvalConfig) -> tuple[envlib.State, np.ndarray]:
+    """The episodes of every sparsity in one batch (sparsity-major) and each episode's speed: one
+    flight per planner covers the whole grid."""
+    step_cfg = _stepping_env(cfg)
+    states, speeds = [], []
+    for s in cfg.sparsities:
+        keys, v = scenes(cfg, s)
+        st = closed_loop.reset_episodes(keys, v, grid_env(cfg, s))
+        states.append(dataclasses.replace(st, cfg=step_cfg))
+        speeds.append(np.asarray(v))
+    return jax.tree.map(lambda *a: jnp.concatenate(a), *states), np.concatenate(speeds)
+
+
+def _rows(tree, sl: slice):
+    return jax.tree.map(lambda a: a[sl], tree)
 
 
 def plan_latency_ms(planner, ecfg: envlib.EnvConfig, runs: int) -> float:
@@ -161,23 +180,30 @@ def main(cfg: EvalConfig) -> dict:
     fly = Flyer(cfg)
     results_path = os.path.join(cfg.out_dir, "results.json")
     t_all = time.perf_counter()
-    for s in cfg.sparsities:
-        ecfg = grid_env(cfg, s)
-        keys, speeds = scenes(cfg, s)
-        for name, (planner, _) in planners.items():
-            t0 = time.perf_counter()
-            record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
-            final, trace = fly(name, planner, ecfg, keys, speeds, record, _stepping_env(cfg))
-            ep = closed_loop.episode_metrics(final, speeds)
+    state, speeds = grid_states(cfg)
+    n = cfg.trials * len(cfg.speeds)  # episodes per sparsity
+    for name, (planner, _) in planners.items():
+        t0 = time.perf_counter()
+        record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
+        final, trace = fly(name, planner, state, record)
+        for j, s in enumerate(cfg.sparsities):
+            sl = slice(j * n, (j + 1) * n)
+            ep = closed_loop.episode_metrics(_rows(final, sl), speeds[sl])
             pooled = closed_loop.pool(ep)
             cells = {f"{v:g}": r for v, r in closed_loop.pool_by_speed(ep, cfg.speeds).items()}
             results["grid"].setdefault(name, {})[f"{s:g}"] = {"pooled": pooled, "by_speed": cells}
             if record and trace is not None:
-                traces[(name, s)] = (jax.device_get(final.world), jax.device_get(trace), ep)
-            print(f"evaluate: {name} sparsity {s:g}: success {pooled['success_rate']:.2f} "
-                  f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
-            results["wall_s"] = time.perf_counter() - t_all
-            common.write_json_atomic(results_path, results)  # partial results survive an interruption
+                tr = jax.tree.map(lambda a, sl=sl: a[:, sl], jax.device_get(trace))
+                traces[(name, s)] = (jax.device_get(_rows(final.world, sl)), tr, ep)
+            print(f"evaluate: {name} sparsity {s:g}: success {pooled['success_rate']:.2f}",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        wall = time.perf_counter() - t0
+        results.setdefault("wall_by_planner_s", {})[name] = {"total": wall, "compile": fly.compile_s[name]}
+        comp = fly.compile_s[name]
+        print(f"evaluate: {name}: {len(speeds)} episodes in {wall:.1f} s ({comp:.1f} s of it compiling)",
+              file=sys.stderr, flush=True)  # fmt: skip
+        results["wall_s"] = time.perf_counter() - t_all
+        common.write_json_atomic(results_path, results)  # partial results survive an interruption
     ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
     results["latency_ms"] = {n: plan_latency_ms(p, ecfg, cfg.latency_runs) for n, (p, _) in planners.items()}
     if cfg.indoor:
@@ -185,9 +211,10 @@ def main(cfg: EvalConfig) -> dict:
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(cfg.seed + 99), i))(
             jnp.arange(cfg.trials)
         )
-        speeds = jnp.full((cfg.trials,), cfg.indoor_speed)
+        speeds = np.full((cfg.trials,), cfg.indoor_speed, np.float32)
+        indoor = closed_loop.reset_episodes(keys, speeds, icfg)
         for name, (planner, _) in planners.items():
-            final, _ = fly(name, planner, icfg, keys, speeds, False)
+            final, _ = fly(name, planner, indoor, False)
             results.setdefault("indoor", {})[name] = closed_loop.summarize(final, speeds)
     results["wall_s"] = time.perf_counter() - t_all
     common.write_json_atomic(results_path, results)
