@@ -18,7 +18,7 @@ import json
 import sys
 import time
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +32,25 @@ from fpjax import statevec as sv
 
 
 class Planner(NamedTuple):
+    """`init`, `plan` as in the module docstring. A planner that reads large arrays (network weights)
+    lists them in `consts` and gives `rebind(consts) -> Planner` reading those instead: `jit_run`
+    then passes them into the compiled program as arguments. Closed over, jit would bake them into
+    the program as constants (250 MB for the base model: slow compiles, a copy per program)."""
+
     init: Callable
     plan: Callable
+    consts: Any = ()
+    rebind: Callable | None = None
+
+
+def bind(planner: Planner, consts) -> Planner:
+    """The planner reading `consts` (traced arguments inside jit) instead of its own."""
+    return planner if planner.rebind is None else planner.rebind(consts)
+
+
+def jit_run(planner: Planner, max_steps: int, record: bool = False):
+    """`run` jitted with the planner's consts as an argument: -> fn(consts, state_B, key)."""
+    return jax.jit(lambda c, s, k: run(bind(planner, c), s, k, max_steps, record=record))
 
 
 def stateless(plan_fn) -> Planner:

@@ -143,7 +143,13 @@ def future_depth_strip(policy, cfg, plt, at_step: int = 6) -> None:
     ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=cfg.sparsities[0]))
     state = closed_loop.reset_episodes(jax.random.key(cfg.seed)[None], jnp.array([cfg.speeds[0]]), ecfg)
     planner = policy.planner()
-    step = jax.jit(lambda s, k: jax.vmap(envlib.step)(s, planner.plan((), s, k)[1]))
+    step_fn = jax.jit(
+        lambda c, s, k: jax.vmap(envlib.step)(s, closed_loop.bind(planner, c).plan((), s, k)[1])
+    )
+
+    def step(s, k):
+        return step_fn(planner.consts, s, k)
+
     frames, pred = [], None
     for i in range(at_step + 17):
         if i == at_step:

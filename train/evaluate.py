@@ -26,6 +26,7 @@ import dataclasses
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -123,23 +124,55 @@ def _stepping_env(cfg: EvalConfig) -> envlib.EnvConfig:
 
 
 class Flyer:
-    """Closed loops compiled ahead of time once per (planner, record, steps, input shapes) and reused;
-    ``compile_s[name]`` is the compile time, kept apart from the flying time in the log."""
+    """Closed loops compiled ahead of time once per (planner, record, steps, input shapes) and reused.
+
+    `compile_all` lowers every job (tracing holds the GIL) and then compiles them on a thread pool:
+    XLA's compiler runs outside the GIL, so on a many-core host the planners compile side by side.
+    ``compile_s[name]`` is each planner's compile time (summed over its jobs); ``compile_wall_s`` the
+    pool's wall time."""
 
     def __init__(self, cfg: EvalConfig):
-        self.cfg, self._fns, self.compile_s = cfg, {}, {}
+        self.cfg, self._fns, self.compile_s, self.compile_wall_s = cfg, {}, {}, 0.0
+
+    def _sig(self, name, state, record):
+        steps = int(round(self.cfg.max_time_s / state.cfg.replan_dt))
+        leaves, tree = jax.tree.flatten(state)
+        return (name, record, steps, tree, tuple((a.shape, a.dtype) for a in leaves)), steps
+
+    def compile_all(self, jobs) -> None:
+        """jobs: (name, planner, state, record) tuples; those already compiled are skipped."""
+        key = jax.random.key(self.cfg.seed + 7)
+        lowered = {}
+        for name, planner, state, record in jobs:
+            sig, steps = self._sig(name, state, record)
+            if sig not in self._fns and sig not in lowered:
+                lowered[sig] = closed_loop.jit_run(planner, steps, record).lower(planner.consts, state, key)
+
+        def compile_one(item):
+            sig, low = item
+            t0 = time.perf_counter()
+            return sig, low.compile(), time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        with ThreadPoolExecutor(max(1, min(len(lowered), os.cpu_count() or 1))) as pool:
+            for sig, exe, secs in pool.map(compile_one, lowered.items()):
+                self._fns[sig] = exe
+                self.compile_s[sig[0]] = self.compile_s.get(sig[0], 0.0) + secs
+        self.compile_wall_s += time.perf_counter() - t0
 
     def __call__(self, name, planner, state: envlib.State, record: bool):
-        steps = int(round(self.cfg.max_time_s / state.cfg.replan_dt))
-        key = jax.random.key(self.cfg.seed + 7)
-        leaves, tree = jax.tree.flatten(state)
-        sig = (name, record, steps, tree, tuple((a.shape, a.dtype) for a in leaves))
+        sig, _ = self._sig(name, state, record)
         if sig not in self._fns:
-            t0 = time.perf_counter()
-            fn = jax.jit(lambda s, k: closed_loop.run(planner, s, k, steps, record=record))
-            self._fns[sig] = fn.lower(state, key).compile()
-            self.compile_s[name] = self.compile_s.get(name, 0.0) + time.perf_counter() - t0
-        return self._fns[sig](state, key)
+            self.compile_all([(name, planner, state, record)])
+        return self._fns[sig](planner.consts, state, jax.random.key(self.cfg.seed + 7))
+
+
+def indoor_states(cfg: EvalConfig) -> tuple[envlib.State, np.ndarray]:
+    """The zero-shot man-made layouts: ``trials`` episodes at ``indoor_speed``."""
+    icfg = envlib.EnvConfig(world=forest.WorldConfig(layout="indoor"), max_time=cfg.max_time_s)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(cfg.seed + 99), i))(jnp.arange(cfg.trials))
+    speeds = np.full((cfg.trials,), cfg.indoor_speed, np.float32)
+    return closed_loop.reset_episodes(keys, speeds, icfg), speeds
 
 
 def grid_states(cfg: EvalConfig) -> tuple[envlib.State, np.ndarray]:
@@ -163,10 +196,11 @@ def plan_latency_ms(planner, ecfg: envlib.EnvConfig, runs: int) -> float:
     """Median wall time of one jitted replan at batch 1 (observation already on the device)."""
     state = closed_loop.reset_episodes(jax.random.key(0)[None], jnp.array([5.0]), ecfg)
     memory = planner.init(state)
-    fn = jax.jit(planner.plan)
-    jax.block_until_ready(fn(memory, state, jax.random.key(1)))
+    fn = jax.jit(lambda c, m, s, k: closed_loop.bind(planner, c).plan(m, s, k))
+    c = planner.consts  # weights as arguments, on the device, as onboard
+    jax.block_until_ready(fn(c, memory, state, jax.random.key(1)))
     keys = iter(range(runs))  # a fresh key per timed call, as a replan gets
-    t = call_seconds(lambda: fn(memory, state, jax.random.key(next(keys))), runs)
+    t = call_seconds(lambda: fn(c, memory, state, jax.random.key(next(keys))), runs)
     return float(np.median(t) * 1e3)
 
 
@@ -181,6 +215,17 @@ def main(cfg: EvalConfig) -> dict:
     results_path = os.path.join(cfg.out_dir, "results.json")
     t_all = time.perf_counter()
     state, speeds = grid_states(cfg)
+    indoor, indoor_speeds = indoor_states(cfg) if cfg.indoor else (None, None)
+    jobs = []
+    for name, (planner, _) in planners.items():
+        record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
+        jobs.append((name, planner, state, record))
+        if indoor is not None:
+            jobs.append((name, planner, indoor, False))
+    fly.compile_all(jobs)
+    results["compile_wall_s"] = fly.compile_wall_s
+    print(f"evaluate: {len(jobs)} closed loops compiled in {fly.compile_wall_s:.1f} s "
+          f"(summed {sum(fly.compile_s.values()):.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
     n = cfg.trials * len(cfg.speeds)  # episodes per sparsity
     for name, (planner, _) in planners.items():
         t0 = time.perf_counter()
@@ -198,24 +243,17 @@ def main(cfg: EvalConfig) -> dict:
             print(f"evaluate: {name} sparsity {s:g}: success {pooled['success_rate']:.2f}",
                   file=sys.stderr, flush=True)  # fmt: skip
         wall = time.perf_counter() - t0
-        results.setdefault("wall_by_planner_s", {})[name] = {"total": wall, "compile": fly.compile_s[name]}
-        comp = fly.compile_s[name]
-        print(f"evaluate: {name}: {len(speeds)} episodes in {wall:.1f} s ({comp:.1f} s of it compiling)",
-              file=sys.stderr, flush=True)  # fmt: skip
+        results.setdefault("fly_s", {})[name] = wall
+        print(f"evaluate: {name}: {len(speeds)} episodes flown in {wall:.1f} s "
+              f"(compiling it took {fly.compile_s[name]:.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
         results["wall_s"] = time.perf_counter() - t_all
         common.write_json_atomic(results_path, results)  # partial results survive an interruption
     ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
     results["latency_ms"] = {n: plan_latency_ms(p, ecfg, cfg.latency_runs) for n, (p, _) in planners.items()}
-    if cfg.indoor:
-        icfg = envlib.EnvConfig(world=forest.WorldConfig(layout="indoor"), max_time=cfg.max_time_s)
-        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(cfg.seed + 99), i))(
-            jnp.arange(cfg.trials)
-        )
-        speeds = np.full((cfg.trials,), cfg.indoor_speed, np.float32)
-        indoor = closed_loop.reset_episodes(keys, speeds, icfg)
+    if indoor is not None:
         for name, (planner, _) in planners.items():
             final, _ = fly(name, planner, indoor, False)
-            results.setdefault("indoor", {})[name] = closed_loop.summarize(final, speeds)
+            results.setdefault("indoor", {})[name] = closed_loop.summarize(final, indoor_speeds)
     results["wall_s"] = time.perf_counter() - t_all
     common.write_json_atomic(results_path, results)
     with open(os.path.join(cfg.out_dir, "table.md"), "w") as f:

@@ -41,22 +41,33 @@ class Policy:
 
             self.distill = load_encoder(distill_run)
 
-    def cond_latent(self, depth_BxHxW):
-        """Standardised V_c latent (B, h, w, C) of the current depth frame."""
-        if self.distill is not None:
-            dparams, dcfg = self.distill
-            z = distill.apply(dparams, dcfg, depth_BxHxW)
-        else:
-            z = vae.encode_frame(self.vae.params, self.vae.cfg, depth_BxHxW)
-        return vae.standardize(z, self.vae.stats)
+    def consts(self) -> dict:
+        """Every array the policy reads: the model's and the encoder's weights, latent statistics."""
+        return {
+            "model": self.params,
+            "vae": self.vae.params,
+            "stats": self.vae.stats,
+            "distill": None if self.distill is None else self.distill[0],
+        }
 
-    def plan(self, key, depth_BxHxW, state_goal, speed_cmd, prev_ctrl, prev_valid) -> dict:
-        """flow.sample's outputs: 'ctrl' (B, 8, 3) in the ego frame, 'free', 'future_latent'."""
+    def cond_latent(self, depth_BxHxW, consts=None):
+        """Standardised V_c latent (B, h, w, C) of the current depth frame."""
+        c = self.consts() if consts is None else consts
+        if self.distill is not None:
+            z = distill.apply(c["distill"], self.distill[1], depth_BxHxW)
+        else:
+            z = vae.encode_frame(c["vae"], self.vae.cfg, depth_BxHxW)
+        return vae.standardize(z, c["stats"])
+
+    def plan(self, key, depth_BxHxW, state_goal, speed_cmd, prev_ctrl, prev_valid, consts=None) -> dict:
+        """flow.sample's outputs: 'ctrl' (B, 8, 3) in the ego frame, 'free', 'future_latent'.
+        ``consts`` (default: this policy's own, see `consts`) lets jit take the weights as arguments."""
+        c = self.consts() if consts is None else consts
         return flow.sample(
-            self.params,
+            c["model"],
             self.cfg,
             key,
-            cond_latent=self.cond_latent(depth_BxHxW),
+            cond_latent=self.cond_latent(depth_BxHxW, c),
             state_goal=state_goal,
             speed_cmd=speed_cmd,
             prev_ctrl=prev_ctrl,
@@ -65,17 +76,19 @@ class Policy:
             mode=self.mode,
         )
 
-    def planner(self):
-        """An envs.closed_loop.Planner reading only the observation."""
+    def planner(self, consts=None):
+        """An envs.closed_loop.Planner reading only the observation; its weights are its `consts`
+        (closed_loop.jit_run passes them as arguments)."""
         from envs.closed_loop import stateless
+
+        c = self.consts() if consts is None else consts
 
         def plan_fn(state, key):
             o = state.obs
-            return self.plan(key, o.depth_HxW, o.state_goal_25, o.speed_cmd, o.prev_ctrl_8x3, o.prev_valid)[
-                "ctrl"
-            ]
+            out = self.plan(key, o.depth_HxW, o.state_goal_25, o.speed_cmd, o.prev_ctrl_8x3, o.prev_valid, c)
+            return out["ctrl"]
 
-        return stateless(plan_fn)
+        return stateless(plan_fn)._replace(consts=c, rebind=self.planner)
 
     def decode_future(self, cond_latent, future_latent):
         """Standardised V_c and future latents -> the 9 depth frames the VAE decodes (diagnostics)."""
