@@ -38,7 +38,7 @@ class BenchConfig:
     warmup: int = 3
     plan_runs: int = 200
     matmul_n: int = 8192
-    sweep: tuple[int, ...] = (1024,)  # further batch sizes, step time and MFU only
+    sweep: tuple[int, ...] = (1024, 2048)  # further batch sizes, step time and MFU only
     profile_dir: str = ""  # non-empty: trace the step and the plan there, print kernel tables
     out: str = ""
 
