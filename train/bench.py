@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 
 import jax
@@ -40,6 +41,7 @@ class BenchConfig:
     matmul_n: int = 8192
     sweep: tuple[int, ...] = (1024, 2048)  # further batch sizes, step time and MFU only
     profile_dir: str = ""  # non-empty: trace the step and the plan there, print kernel tables
+    plan_only: bool = False  # skip the train step (e.g. to compare XLA_FLAGS on the plan alone)
     out: str = ""
 
 
@@ -152,11 +154,12 @@ def main(cfg: BenchConfig) -> dict:
     rows["params_M"] = model_cost.param_count(mcfg) / 1e6
     ceiling = matmul_ceiling(cfg.matmul_n, cfg.dtype)
     rows["matmul_ceiling_tflops"] = ceiling
+    rows["xla_flags"] = os.environ.get("XLA_FLAGS", "")
 
     peak = _peak(cfg.dtype)
     profiles = {}
-    state = None
-    for i, batch_size in enumerate((cfg.batch_size, *cfg.sweep)):
+    params = M.init(jax.random.key(0), mcfg)
+    for i, batch_size in enumerate(() if cfg.plan_only else (cfg.batch_size, *cfg.sweep)):
         r, holder, run_step = time_train_step(mcfg, cfg, batch_size)
         r["mfu_vs_datasheet"] = r["achieved_tflops"] / peak if peak else float("nan")
         r["mfu_vs_measured_matmul"] = r["achieved_tflops"] / ceiling
@@ -164,13 +167,13 @@ def main(cfg: BenchConfig) -> dict:
             rows.update(r)
             if cfg.profile_dir:
                 profiles["train_step"] = trace_summary.profile(run_step, 5, cfg.profile_dir + "/step")
-            state = holder["state"]
+            params = holder["state"].params  # trained a few steps: not the zero-init heads
         else:
             for k in ("step_ms", "samples_per_s", "achieved_tflops", "mfu_vs_datasheet"):
                 rows[f"b{batch_size}_{k}"] = r[k]
         del holder, run_step
 
-    params = state.params  # stays on the device: a host copy would be re-sent every call
+    params = jax.device_put(params)  # stays on the device: a host copy would be re-sent every call
     one = synthetic_batch(mcfg, 1, jax.random.key(7))  # device arrays
     cond = {k: one[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
 
@@ -199,7 +202,8 @@ def main(cfg: BenchConfig) -> dict:
             lambda: plan(params, jax.random.key(2), cond, pv), 20, cfg.profile_dir + "/plan"
         )
         rows["plan_kernels"] = profiles["plan_3step"]["kernels"]
-        rows["step_kernels"] = profiles["train_step"]["kernels"]
+        if "train_step" in profiles:
+            rows["step_kernels"] = profiles["train_step"]["kernels"]
     print(f"{'quantity':<28} value")
     for k, v in rows.items():
         print(f"{k:<28} {v:.4g}" if isinstance(v, float) else f"{k:<28} {v}")
