@@ -16,8 +16,8 @@ at sparsity 10 and 15 and indoors with roll and pitch up to 0.45 rad; steeper at
 (the z-depth limit reaches far along rays above a pitched-down axis) and use the fallback.
 
 Shape legend: H x W image, T tiles, P pixels (P_t per tile), K selected obstacles, N trees, M boxes;
-``dirs_TxPx3`` ray directions, ``t_PxK`` hit parameters, ``R_3x3`` camera to world (columns: forward,
-left, up).
+``dirs_3xTxP`` ray direction components (dx, dy, dz), ``t_PxK`` hit parameters, ``R_3x3`` camera to
+world (columns: forward, left, up).
 """
 
 from __future__ import annotations
@@ -117,6 +117,18 @@ def _tile_pixels(cfg: CameraConfig) -> np.ndarray:
     return d.reshape(ty * tx, h * w, 3)
 
 
+def _world_dirs(cfg: CameraConfig, cam_R_3x3):
+    """World-frame ray components (dx, dy, dz), each (T, P_t), of every tile's pixels.
+
+    Written as broadcast multiply-adds of the constant camera-frame rays (1, -u, -v), not as a matmul:
+    XLA then fuses them into each consumer instead of writing a (B, T, P, 3) array to memory and
+    reading it back for every obstacle test.
+    """
+    d = _tile_pixels(cfg)
+    mu, mv = jnp.asarray(d[..., 1]), jnp.asarray(d[..., 2])  # -u, -v
+    return tuple(cam_R_3x3[i, 0] + mu * cam_R_3x3[i, 1] + mv * cam_R_3x3[i, 2] for i in range(3))
+
+
 def _untile(t_TxP, cfg: CameraConfig):
     ty, tx = cfg.tiles
     h, w = cfg.height // ty, cfg.width // tx
@@ -164,12 +176,13 @@ def _score(support_fn, valid_N, cam_pos_x3, cam_R_3x3, cfg):
     return jnp.where(visible, near[None], INF)
 
 
-def ray_cylinders(o_x3, dirs_Px3, trees_Kx3, h):
-    """Ray parameter of the first hit on each vertical cylinder (side or top cap), (P, K); inf if none."""
+def ray_cylinders(o_x3, d_P3, trees_Kx3, h):
+    """Ray parameter of the first hit on each vertical cylinder (side or top cap), (P, K); inf if none.
+    ``d_P3`` is the rays' world components (dx, dy, dz), each (P,)."""
     ox = o_x3[0] - trees_Kx3[:, 0]
     oy = o_x3[1] - trees_Kx3[:, 1]
     r = trees_Kx3[:, 2]
-    dx, dy, dz = dirs_Px3[:, 0:1], dirs_Px3[:, 1:2], dirs_Px3[:, 2:3]
+    dx, dy, dz = (c[:, None] for c in d_P3)
     a = dx * dx + dy * dy
     half_b = dx * ox + dy * oy
     c = ox * ox + oy * oy - r * r
@@ -185,19 +198,22 @@ def ray_cylinders(o_x3, dirs_Px3, trees_Kx3, h):
     return jnp.minimum(jnp.where(side_ok, t_side, INF), jnp.where(cap_ok, t_cap, INF))
 
 
-def ray_boxes(o_x3, dirs_Px3, center_Kx3, half_Kx3, yaw_K):
-    """Ray parameter of the entry point into each yawed box, (P, K); inf if none or inside."""
+def ray_boxes(o_x3, d_P3, center_Kx3, half_Kx3, yaw_K):
+    """Ray parameter of the entry point into each yawed box, (P, K); inf if none or inside.
+    ``d_P3`` as in `ray_cylinders`. Slabs per axis, never a stacked (P, K, 3) array."""
     c, s = jnp.cos(yaw_K), jnp.sin(yaw_K)
     rel = o_x3 - center_Kx3
-    o_l = jnp.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], -1)
-    dx, dy, dz = dirs_Px3[:, 0:1], dirs_Px3[:, 1:2], dirs_Px3[:, 2:3]
-    d_l = jnp.stack([c * dx + s * dy, -s * dx + c * dy, jnp.broadcast_to(dz, (dx.shape[0], c.shape[0]))], -1)
+    o_l = (c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2])
+    dx, dy, dz = (d[:, None] for d in d_P3)
+    d_l = (c * dx + s * dy, -s * dx + c * dy, dz)
     tiny = 1e-12
-    inv = 1.0 / jnp.where(jnp.abs(d_l) < tiny, tiny, d_l)
-    t1 = (-half_Kx3 - o_l) * inv
-    t2 = (half_Kx3 - o_l) * inv
-    t_near = jnp.max(jnp.minimum(t1, t2), -1)
-    t_far = jnp.min(jnp.maximum(t1, t2), -1)
+    t_near, t_far = -INF, INF
+    for a in range(3):
+        inv = 1.0 / jnp.where(jnp.abs(d_l[a]) < tiny, tiny, d_l[a])
+        t1 = (-half_Kx3[:, a] - o_l[a]) * inv
+        t2 = (half_Kx3[:, a] - o_l[a]) * inv
+        t_near = jnp.maximum(t_near, jnp.minimum(t1, t2))
+        t_far = jnp.minimum(t_far, jnp.maximum(t1, t2))
     return jnp.where((t_near > 0) & (t_far >= t_near), t_near, INF)
 
 
@@ -235,9 +251,9 @@ def _cast(score_N, k, hit_fn, n_pix):
 
 def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
     """Depth (H, W) and, per tile, the numbers of trees and boxes that passed culling (T,), (T,)."""
-    dirs_TxPx3 = jnp.asarray(_tile_pixels(cfg)) @ cam_R_3x3.T
-    n_pix = dirs_TxPx3.shape[1]
-    pz, dz = cam_pos_x3[2], dirs_TxPx3[..., 2]
+    dirs_3xTxP = _world_dirs(cfg, cam_R_3x3)
+    n_pix = dirs_3xTxP[0].shape[1]
+    pz, dz = cam_pos_x3[2], dirs_3xTxP[2]
     t_ground = jnp.where((dz < 0) & (pz > 0), pz / jnp.where(dz < 0, -dz, 1.0), INF)
 
     trees, h = world.trees_Nx3, world.tree_h
@@ -251,14 +267,14 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
     )
     t_tree, n_trees = jax.vmap(
         lambda sc, d: _cast(sc, cfg.k_trees, lambda i: ray_cylinders(cam_pos_x3, d, trees[i], h), n_pix)
-    )(score_t, dirs_TxPx3)
+    )(score_t, dirs_3xTxP)
     ctr, half, yaw = world.box_center_Mx3, world.box_half_Mx3, world.box_yaw_M
     score_b = _score(lambda n: _support_box(n, ctr, half, yaw), world.box_valid_M, cam_pos_x3, cam_R_3x3, cfg)
     t_box, n_boxes = jax.vmap(
         lambda sc, d: _cast(
             sc, cfg.k_boxes, lambda i: ray_boxes(cam_pos_x3, d, ctr[i], half[i], yaw[i]), n_pix
         )
-    )(score_b, dirs_TxPx3)
+    )(score_b, dirs_3xTxP)
     t = jnp.minimum(jnp.minimum(t_ground, t_tree), t_box)
     depth = jnp.where(t <= cfg.max_range, t, 0.0).astype(jnp.float32)
     return _untile(depth, cfg), n_trees, n_boxes
