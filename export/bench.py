@@ -158,6 +158,17 @@ def table(results: dict, header: str) -> str:
     return "\n".join(lines)
 
 
+class _Progress(dict):
+    """The results dict, printing each backend's row as it lands (a timeout still leaves the rows)."""
+
+    def __setitem__(self, name, stages):
+        super().__setitem__(name, stages)
+        cells = "; ".join(
+            f"{k}: {v['mean']:.3f} +- {v['std']:.3f} (max {v['max']:.3f}) ms" for k, v in stages.items()
+        )
+        print(f"export.bench: {name}: {cells}", flush=True)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="export.bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", default=None, help="file of python -m export.torch (default: --preset)")
@@ -187,7 +198,8 @@ def main(argv=None) -> dict:
     onboard = runtime.OnboardPlanner(runtime.TorchBackend(planner))
     raw = d455_frame()
     pre = {STAGES[0]: _stats(lambda: onboard.preprocess(raw), a.runs, a.warmup)}
-    results = {"host (opencv)": pre}
+    results = _Progress()
+    results["host (opencv)"] = pre
     if a.device in ("all", "cpu"):
         results["torch eager, cpu"] = bench_torch(planner, x, "cpu", a.runs, a.warmup)
         results["onnxruntime, cpu"] = bench_ort(
@@ -214,7 +226,7 @@ def main(argv=None) -> dict:
     print(table(results, header))
     if cuda and "onnxruntime, cuda" not in results:
         print("(onnxruntime here has no CUDAExecutionProvider: its CUDA row is absent)")
-    out = {"header": header, "results": results}
+    out = {"header": header, "results": dict(results)}
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=1)

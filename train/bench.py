@@ -74,6 +74,11 @@ def call_seconds(fn, runs: int, warmup: int = 0) -> np.ndarray:
     return np.array(out)
 
 
+def _progress(rows: dict) -> None:
+    """One line per finished stage, so a run cut short by a timeout still leaves its numbers."""
+    print("train.bench: " + json.dumps(rows, default=str), flush=True)
+
+
 def matmul_ceiling(n: int, dtype: str) -> float:
     """Achieved TFLOP/s of an n x n x n matmul in `dtype` (median of 10, rotating inputs)."""
     keys = jax.random.split(jax.random.key(0), 3)
@@ -155,6 +160,7 @@ def main(cfg: BenchConfig) -> dict:
     ceiling = matmul_ceiling(cfg.matmul_n, cfg.dtype)
     rows["matmul_ceiling_tflops"] = ceiling
     rows["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    _progress(rows)
 
     peak = _peak(cfg.dtype)
     profiles = {}
@@ -163,10 +169,12 @@ def main(cfg: BenchConfig) -> dict:
         r, holder, run_step = time_train_step(mcfg, cfg, batch_size)
         r["mfu_vs_datasheet"] = r["achieved_tflops"] / peak if peak else float("nan")
         r["mfu_vs_measured_matmul"] = r["achieved_tflops"] / ceiling
+        _progress(r)
         if i == 0:
             rows.update(r)
             if cfg.profile_dir:
                 profiles["train_step"] = trace_summary.profile(run_step, 5, cfg.profile_dir + "/step")
+                print(trace_summary.format_table(profiles["train_step"], "train_step"), flush=True)
             params = holder["state"].params  # trained a few steps: not the zero-init heads
         else:
             for k in ("step_ms", "samples_per_s", "achieved_tflops", "mfu_vs_datasheet"):
@@ -197,18 +205,18 @@ def main(cfg: BenchConfig) -> dict:
     rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
     rows["one_eval_ms_median"] = float(np.median(eval_t)) * 1e3
     rows["plan_over_3_evals"] = rows["plan_3step_ms_median"] / (3 * rows["one_eval_ms_median"])
+    _progress({k: v for k, v in rows.items() if k.startswith(("plan", "one_eval"))})
     if cfg.profile_dir:
         profiles["plan_3step"] = trace_summary.profile(
             lambda: plan(params, jax.random.key(2), cond, pv), 20, cfg.profile_dir + "/plan"
         )
+        print(trace_summary.format_table(profiles["plan_3step"], "plan_3step"), flush=True)
         rows["plan_kernels"] = profiles["plan_3step"]["kernels"]
         if "train_step" in profiles:
             rows["step_kernels"] = profiles["train_step"]["kernels"]
     print(f"{'quantity':<28} value")
     for k, v in rows.items():
         print(f"{k:<28} {v:.4g}" if isinstance(v, float) else f"{k:<28} {v}")
-    for name, prof in profiles.items():
-        print(trace_summary.format_table(prof, name))
     if cfg.out:
         with open(cfg.out, "w") as f:
             json.dump(dict(rows, profiles=profiles), f, indent=1)
