@@ -135,7 +135,7 @@ def main(argv=None):
     ap.add_argument("--worlds", type=int, nargs="+", default=[1, 64, 1024, 8192])
     ap.add_argument("--quick", action="store_true", help="1 and 8 worlds, one repetition (CPU)")
     ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--baseline-max", type=int, default=64)
+    ap.add_argument("--baseline-max", type=int, default=1024)
     ap.add_argument("--sparsity", type=float, default=10.0)
     ap.add_argument("--depth-only", action="store_true", help="skip the physics and env columns")
     ap.add_argument("--warp", action="store_true", help="also time envs.depth_warp (needs warp-lang)")
