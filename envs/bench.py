@@ -118,11 +118,18 @@ def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=No
             t_env = _time(env.step_batch, st, jnp.zeros((b, bz.NUM_POINTS, 3)), reps=reps)
             row["phys_sps"] = b * ecfg.ticks * round(ccfg.ctrl_dt / qcfg.dt) / t_phys
             row["env_sps"] = b / t_env
-        nb = min(b, baseline_max)
         base_fn, n_geom = baseline_renderer(jax.tree.map(lambda x: x[0], worlds), cam)
+        nb = min(b, baseline_max)
+        while True:  # the baseline's memory grows as worlds x pixels x geoms: halve until it fits
+            try:
+                t_base = _time(base_fn, pos[:nb], quat[:nb], reps=reps)
+                break
+            except jax.errors.JaxRuntimeError as err:
+                if "RESOURCE_EXHAUSTED" not in str(err) or nb == 1:
+                    raise
+                nb //= 2
         same = jax.tree.map(lambda x, n=nb: jnp.broadcast_to(x[:1], (n,) + x.shape[1:]), worlds)
         t_ours_same = _time(render_b, same, pos[:nb], quat[:nb], reps=reps)
-        t_base = _time(base_fn, pos[:nb], quat[:nb], reps=reps)
         row.update(base_worlds=nb, base_fps=nb / t_base, ratio=t_base / t_ours_same, geoms=n_geom)
         rows.append(row)
         if progress:
