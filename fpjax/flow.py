@@ -28,7 +28,10 @@ API:
         -> (scalar, metrics); batch keys: cond_latent, future_latent, state_goal, speed_cmd,
         prev_ctrl, prev_valid, label_free (label_free only with action_loss)
     sample(params, cfg, key, *, cond_latent, state_goal, speed_cmd, prev_ctrl, prev_valid, steps,
-        mode, shift) -> {"free_norm", "free", "ctrl", "future_latent"}
+        mode, shift, folded=None) -> {"free_norm", "free", "ctrl", "future_latent"}
+    fold_schedule(params, cfg, steps, mode, shift) -> folded: the AdaLN modulations of every step of
+        that static grid (fpjax.model.modulations at batch 1), computed once per checkpoint; `sample`
+        given them skips the time embeddings and AdaLN linears, with the same result.
 """
 
 from __future__ import annotations
@@ -132,6 +135,25 @@ def loss(
     return total, metrics
 
 
+def _step_times(steps: int, mode: str, shift: float):
+    """(sigma_i, t_v,i, sigma_{i+1} - sigma_i) of every Euler step of the static grid."""
+    if mode not in ("full", "frozen"):
+        raise ValueError(f"unknown sampler mode {mode!r}")
+    grid = sigma_grid(steps, shift)
+    return [
+        (float(grid[i]), 1.0 if mode == "frozen" else float(grid[i]), float(grid[i + 1] - grid[i]))
+        for i in range(steps)
+    ]
+
+
+def fold_schedule(params, cfg: M.ModelConfig, steps: int = 3, mode: str = "full", shift: float = 1.0):
+    """The per-step AdaLN modulations of `sample`'s grid, batch 1 (they broadcast over any batch)."""
+    return tuple(
+        M.modulations(params, cfg, jnp.full((1,), t_v), jnp.full((1,), sig))
+        for sig, t_v, _ in _step_times(steps, mode, shift)
+    )
+
+
 def sample(
     params,
     cfg: M.ModelConfig,
@@ -146,10 +168,13 @@ def sample(
     mode: str = "full",
     shift: float = 1.0,
     apply_fn=None,
+    folded=None,
 ):
-    """Euler sampler (static ``steps``, ``mode`` and ``shift``); see the module docstring."""
-    if mode not in ("full", "frozen"):
-        raise ValueError(f"unknown sampler mode {mode!r}")
+    """Euler sampler (static ``steps``, ``mode`` and ``shift``); see the module docstring.
+    ``folded``: `fold_schedule(params, cfg, steps, mode, shift)`, computed beforehand."""
+    times = _step_times(steps, mode, shift)
+    if folded is not None and len(folded) != steps:
+        raise ValueError(f"folded holds {len(folded)} steps' modulations, the sampler takes {steps}")
     apply_fn = M.apply if apply_fn is None else apply_fn
     B = state_goal.shape[0]
     k_a, k_v = jax.random.split(key)
@@ -160,21 +185,20 @@ def sample(
         z_v = jax.random.normal(k_v, (B, cfg.future_frames, h, w, cfg.latent_channels))
     eps_v = z_v
     cond = dict(cond_latent=cond_latent, state_goal=state_goal, speed_cmd=speed_cmd, prev_ctrl=prev_ctrl)
-    grid = sigma_grid(steps, shift)
     v_v = None
-    for i in range(steps):
-        sig, dsig = float(grid[i]), float(grid[i + 1] - grid[i])
-        t_v = jnp.full((B,), 1.0 if mode == "frozen" else sig)
+    for i, (sig, t_v, dsig) in enumerate(times):
+        extra = {} if folded is None else {"mods": folded[i]}
         v_v, v_a = apply_fn(
             params,
             cfg,
             **cond,
             prev_use=prev_valid,
             noisy_video=z_v,
-            t_video=t_v,
+            t_video=jnp.full((B,), t_v),
             noisy_action=z_a,
             t_action=jnp.full((B,), sig),
             mask_mode="full",
+            **extra,
         )
         z_a = z_a + dsig * v_a
         if cfg.video and mode == "full":

@@ -39,7 +39,8 @@ channel first (fpjax.vae.latent_stats, fpjax.vae.standardize).
 API:
     init(key, cfg) -> params
     apply(params, cfg, *, cond_latent, noisy_video, t_video, state_goal, speed_cmd, prev_ctrl,
-          prev_use, noisy_action, t_action, mask_mode="full") -> (v_video | None, v_action)
+          prev_use, noisy_action, t_action, mask_mode="full", mods=None) -> (v_video | None, v_action)
+    modulations(params, cfg, t_video, t_action) -> every AdaLN output (precomputable for fixed times)
     attention_mask(cfg, mode) -> bool (N, N) numpy, layout(cfg) -> {name: slice}
 Costs live in fpjax.model_cost; presets in PRESETS.
 
@@ -268,11 +269,33 @@ def init(key, cfg: ModelConfig):
     return p
 
 
-def _block(p, cfg: ModelConfig, xs, cs, ang_NxK2, mask):
+def modulations(params, cfg: ModelConfig, t_video, t_action):
+    """Every AdaLN output for flow times (t_video, t_action), each (B,) (t_video unused without video):
+    {"blocks": {layer: {stream: 6 arrays (B, D)}}, "action_out": 2 arrays, "video_out": 2 arrays}.
+
+    They depend on the flow times and the weights only, so a sampler on a fixed sigma grid can compute
+    them once per step and per checkpoint (fpjax.flow.fold_schedule) instead of in every plan: the
+    AdaLN linears hold about a third of the base model's weights.
+    """
+    cs = {"action": nn.time_embed(params["t_embed_action"], t_action)}
+    if cfg.video:
+        cs["video"] = nn.time_embed(params["t_embed_video"], t_video)
+    out = {
+        "blocks": {
+            str(i): {s: nn.adaln(params["blocks"][str(i)][s]["adaln"], cs[s], 6) for s in streams(cfg)}
+            for i in range(cfg.n_layers)
+        },
+        "action_out": nn.adaln(params["action_out"]["adaln"], cs["action"], 2),
+    }
+    if cfg.video:
+        out["video_out"] = nn.adaln(params["video_out"]["adaln"], cs["video"], 2)
+    return out
+
+
+def _block(p, cfg: ModelConfig, xs, mods, ang_NxK2, mask):
     """One MoT layer: per-stream modulation and projections around one joint attention."""
-    mods, qs, ks, vs = {}, [], [], []
+    qs, ks, vs = [], [], []
     for s in streams(cfg):
-        mods[s] = nn.adaln(p[s]["adaln"], cs[s], 6)
         shift, scale = mods[s][0], mods[s][1]
         q, k, v = att.project_qkv(
             p[s]["attn"], nn.modulate(nn.layernorm({}, xs[s]), shift, scale), cfg.n_heads
@@ -292,8 +315,8 @@ def _block(p, cfg: ModelConfig, xs, cs, ang_NxK2, mask):
     return out
 
 
-def _head(p, x_BxTxD, c_BxD):
-    shift, scale = nn.adaln(p["adaln"], c_BxD, 2)
+def _head(p, x_BxTxD, mod):
+    shift, scale = mod
     return nn.linear(p["linear"], nn.modulate(nn.layernorm({}, x_BxTxD), shift, scale))
 
 
@@ -311,6 +334,7 @@ def apply(
     noisy_action,
     t_action,
     mask_mode: str = "full",
+    mods=None,
 ):
     """Velocity predictions (v_video (B, F, h, w, C) or None, v_action (B, 5, 3)).
 
@@ -318,6 +342,7 @@ def apply(
     cfg.video is False); state_goal (B, 25) SI, body frame; speed_cmd (B,) m/s; prev_ctrl (B, 8, 3)
     metres; prev_use (B,) bool; noisy_action (B, 5, 3) normalized; t_action (B,). mask_mode is
     static: "full" or "phase1". The compute dtype is the parameters' (cast the tree for bf16).
+    ``mods``: `modulations` computed beforehand (batch 1 broadcasts); then t_video, t_action are unused.
     """
     dt = params["action_in"]["weight"].dtype
     B = state_goal.shape[0]
@@ -336,26 +361,26 @@ def apply(
     )
     cond_tokens = patchify(cfg, cond_latent[:, None].astype(dt))
     xs = {"action": x_a}
-    cs = {"action": nn.time_embed(params["t_embed_action"], t_action)}
+    if mods is None:
+        mods = modulations(params, cfg, t_video, t_action)
     if cfg.video:
         vtype = params["video_type"]
         v_c = nn.linear(params["video_in"], cond_tokens) + vtype[0]
         v = nn.linear(params["video_in"], patchify(cfg, noisy_video.astype(dt))) + vtype[1]
         xs["video"] = jnp.concatenate([v_c, v], axis=1)
-        cs["video"] = nn.time_embed(params["t_embed_video"], t_video)
     else:
         xs["action"] = jnp.concatenate([nn.linear(params["cond_in"], cond_tokens), x_a], axis=1)
 
     ang = att.rope_angles(jnp.asarray(positions(cfg)), cfg.head_dim, cfg.rope_theta)
     mask = None if mask_mode == "full" else jnp.asarray(attention_mask(cfg, mask_mode))
     for i in range(cfg.n_layers):
-        xs = _block(params["blocks"][str(i)], cfg, xs, cs, ang, mask)
+        xs = _block(params["blocks"][str(i)], cfg, xs, mods["blocks"][str(i)], ang, mask)
 
     a0 = 3 + (0 if cfg.video else cfg.n_cond)  # A follows P, S, T_p in the action stream
-    v_action = _head(params["action_out"], xs["action"][:, a0 : a0 + N_FREE], cs["action"])
+    v_action = _head(params["action_out"], xs["action"][:, a0 : a0 + N_FREE], mods["action_out"])
     if not cfg.video:
         return None, v_action
-    v_tokens = _head(params["video_out"], xs["video"][:, cfg.n_cond :], cs["video"])
+    v_tokens = _head(params["video_out"], xs["video"][:, cfg.n_cond :], mods["video_out"])
     return unpatchify(cfg, v_tokens, cfg.future_frames), v_action
 
 

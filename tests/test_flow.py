@@ -216,6 +216,35 @@ def train(loss_fn, steps=400, B=128):
     return params
 
 
+@pytest.mark.parametrize("mode", ["full", "frozen"])
+def test_folded_modulations_give_the_same_plan(mode):
+    """fold_schedule's precomputed AdaLN outputs (batch 1) reproduce the sampler at batch 3."""
+    params = M.init(jax.random.PRNGKey(0), CFG)
+    # Random weights everywhere: AdaLN-Zero starts at zero, where any modulation would look right.
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
+    noisy = [x + 0.1 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+    params = tree.unflatten(noisy)
+    B, (h, w) = 3, CFG.latent_hw
+    k = jax.random.split(jax.random.PRNGKey(2), 4)
+    cond = dict(
+        cond_latent=jax.random.normal(k[0], (B, h, w, CFG.latent_channels)),
+        state_goal=jax.random.normal(k[1], (B, 25)).at[:, :3].set(0.0),
+        speed_cmd=jnp.array([3.0, 5.0, 8.0]),
+        prev_ctrl=jax.random.normal(k[2], (B, 8, 3)),
+        prev_valid=jnp.array([True, False, True]),
+    )
+    plain = flow.sample(params, CFG, k[3], **cond, steps=3, mode=mode)
+    folded = flow.fold_schedule(params, CFG, 3, mode)
+    mods0 = folded[0]["blocks"]["0"]["action"][2]  # a gate: nonzero with these weights
+    assert mods0.shape == (1, CFG.d_action) and float(jnp.abs(mods0).max()) > 1e-3
+    fast = flow.sample(params, CFG, k[3], **cond, steps=3, mode=mode, folded=folded)
+    for key in ("free", "ctrl", "future_latent"):
+        np.testing.assert_allclose(np.asarray(fast[key]), np.asarray(plain[key]), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="folded"):
+        flow.sample(params, CFG, k[3], **cond, steps=2, mode=mode, folded=folded)
+
+
 @pytest.mark.slow
 def test_flow_sampler_keeps_both_modes_where_regression_averages():
     flow_params = train(lambda p, k, batch, z: flow.loss(p, TOY, k, batch)[0])

@@ -9,6 +9,7 @@ import pytest
 
 from fpjax import model as M
 from fpjax import model_cost as MC
+from fpjax import nn
 
 CFG = M.PRESETS["tiny"]
 ACTION_ONLY = dataclasses.replace(CFG, video=False)
@@ -133,7 +134,8 @@ def test_adaln_zero_blocks_are_identity_at_init():
     xs = {s: jnp.asarray(rng.standard_normal((2, n, dims[s]))) for s, n in M.stream_sizes(CFG).items()}
     cs = {s: jnp.asarray(rng.standard_normal((2, dims[s]))) for s in M.streams(CFG)}
     ang = jnp.zeros((M.n_tokens(CFG), CFG.head_dim // 2))
-    out = M._block(p["blocks"]["0"], CFG, xs, cs, ang, None)
+    mods = {s: nn.adaln(p["blocks"]["0"][s]["adaln"], c, 6) for s, c in cs.items()}  # zero-init: all 0
+    out = M._block(p["blocks"]["0"], CFG, xs, mods, ang, None)
     for s in xs:
         np.testing.assert_array_equal(out[s], xs[s])
 

@@ -5,8 +5,9 @@ Measured in one run on whatever device JAX has:
   * train step: the real sharded step (train.loop.make_train_step over fpjax.flow.loss, Phase-2 losses,
     full attention) on latents of the model's shapes, samples/s, step time, MFU = model FLOPs/s over
     the datasheet peak (H100 SXM bf16 dense 989 TFLOP/s; none on CPU) and over the measured ceiling,
-  * plan: the jitted 3-step Euler sampler at batch 1 (median of `plan_runs`), and one model
-    evaluation for the ratio (3 steps should cost about 3 evaluations).
+  * plan: the jitted 3-step Euler sampler at batch 1 (median of `plan_runs`) as train.policy runs it,
+    with the fixed grid's AdaLN modulations folded once (fpjax.flow.fold_schedule), beside the
+    unfolded sampler and one unfolded model evaluation (3 steps should cost about 3 evaluations).
 Model FLOPs = 3 x forward (fpjax.model_cost), the usual fwd + bwd convention; XLA's own count of the
 compiled step is printed beside it. The VAE encoder is not in the step: the latents of a frozen VAE
 can be computed once per sample (train.common.encode_clip), as the paper's frozen Wan VAE.
@@ -186,7 +187,12 @@ def main(cfg: BenchConfig) -> dict:
     cond = {k: one[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
 
     @jax.jit
-    def plan(params, key, cond, prev_valid):
+    def plan(params, key, cond, prev_valid, folded):
+        # As train.policy plans: the AdaLN modulations of the fixed grid folded once per checkpoint.
+        return flow.sample(params, mcfg, key, **cond, prev_valid=prev_valid, steps=3, folded=folded)["ctrl"]
+
+    @jax.jit
+    def plan_unfolded(params, key, cond, prev_valid):
         return flow.sample(params, mcfg, key, **cond, prev_valid=prev_valid, steps=3)["ctrl"]
 
     @jax.jit
@@ -197,18 +203,22 @@ def main(cfg: BenchConfig) -> dict:
                        noisy_action=jnp.zeros((1, 5, 3)), t_action=jnp.ones(1))[1]  # fmt: skip
 
     pv = one["prev_valid"]
-    jax.block_until_ready(plan(params, jax.random.key(0), cond, pv))
+    folded = flow.fold_schedule(params, mcfg, 3)
+    jax.block_until_ready(plan(params, jax.random.key(0), cond, pv, folded))
+    jax.block_until_ready(plan_unfolded(params, jax.random.key(0), cond, pv))
     jax.block_until_ready(evaluate_once(params, cond, pv))
-    plan_t = call_seconds(lambda: plan(params, jax.random.key(1), cond, pv), cfg.plan_runs)
+    plan_t = call_seconds(lambda: plan(params, jax.random.key(1), cond, pv, folded), cfg.plan_runs)
+    unfolded_t = call_seconds(lambda: plan_unfolded(params, jax.random.key(1), cond, pv), cfg.plan_runs)
     eval_t = call_seconds(lambda: evaluate_once(params, cond, pv), cfg.plan_runs)
     rows["plan_3step_ms_median"] = float(np.median(plan_t)) * 1e3
     rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
+    rows["plan_3step_unfolded_ms_median"] = float(np.median(unfolded_t)) * 1e3
     rows["one_eval_ms_median"] = float(np.median(eval_t)) * 1e3
     rows["plan_over_3_evals"] = rows["plan_3step_ms_median"] / (3 * rows["one_eval_ms_median"])
     _progress({k: v for k, v in rows.items() if k.startswith(("plan", "one_eval"))})
     if cfg.profile_dir:
         profiles["plan_3step"] = trace_summary.profile(
-            lambda: plan(params, jax.random.key(2), cond, pv), 20, cfg.profile_dir + "/plan"
+            lambda: plan(params, jax.random.key(2), cond, pv, folded), 20, cfg.profile_dir + "/plan"
         )
         print(trace_summary.format_table(profiles["plan_3step"], "plan_3step"), flush=True)
         rows["plan_kernels"] = profiles["plan_3step"]["kernels"]

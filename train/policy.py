@@ -35,6 +35,7 @@ class Policy:
         self.params, _ = common.latest_params(run_dir, template)
         self.vae = common.FrozenVAE(self.train_cfg.vae_run)
         self.mode, self.steps = mode, steps
+        self._folded = None
         self.distill = None
         if distill_run:
             from train.distill import load_encoder
@@ -43,8 +44,11 @@ class Policy:
 
     def consts(self) -> dict:
         """Every array the policy reads: the model's and the encoder's weights, latent statistics."""
+        if self._folded is None:  # the AdaLN modulations of the sampler's fixed grid, once per load
+            self._folded = flow.fold_schedule(self.params, self.cfg, self.steps, self.mode)
         return {
             "model": self.params,
+            "folded": self._folded,
             "vae": self.vae.params,
             "stats": self.vae.stats,
             "distill": None if self.distill is None else self.distill[0],
@@ -74,6 +78,7 @@ class Policy:
             prev_valid=prev_valid,
             steps=self.steps,
             mode=self.mode,
+            folded=c["folded"],
         )
 
     def planner(self, consts=None):
