@@ -132,8 +132,8 @@ def encode_clip(params, cfg: vae.VAEConfig, stats, depth_BxTxHxW):
 def latent_stats(params, cfg: vae.VAEConfig, batches) -> dict:
     """Per-channel mean and std (fpjax.vae.latent_stats) of the posterior means over `batches` of clips,
     in the JSON form of STATS_FILE."""
-    enc = jax.jit(lambda d: vae.encode(params, cfg, d)[0])
-    z = jnp.concatenate([enc(depth) for depth in batches], axis=0)
+    enc = jax.jit(lambda p, d: vae.encode(p, cfg, d)[0])  # weights as an argument, not HLO constants
+    z = jnp.concatenate([enc(params, depth) for depth in batches], axis=0)
     stats = vae.latent_stats(z)
     count = int(np.prod(z.shape[:-1]))
     return {

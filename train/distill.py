@@ -51,8 +51,8 @@ PRESETS = {
 }
 
 
-def _median_ms(fn, x, runs=100) -> float:
-    return float(np.median(call_seconds(lambda: fn(x), runs, warmup=1)) * 1e3)
+def _median_ms(fn, *args, runs=100) -> float:
+    return float(np.median(call_seconds(lambda: fn(*args), runs, warmup=1)) * 1e3)
 
 
 def load_encoder(run_dir: str):
@@ -108,8 +108,13 @@ def main(cfg: DistillTrainConfig) -> dict:
         "steps": int(state.step),
         "heldout_mse_standardised": mse,
         "target_variance": var,
-        "vae_encoder_ms": _median_ms(jax.jit(lambda x: vae.encode_frame(frozen.params, frozen.cfg, x)), one),
-        "distilled_encoder_ms": _median_ms(jax.jit(lambda x: distill.apply(params, cfg.encoder, x)), one),
+        # Weights as arguments, as onboard: closed over, jit would bake them in as constants.
+        "vae_encoder_ms": _median_ms(
+            jax.jit(lambda p, x: vae.encode_frame(p, frozen.cfg, x)), frozen.params, one
+        ),
+        "distilled_encoder_ms": _median_ms(
+            jax.jit(lambda p, x: distill.apply(p, cfg.encoder, x)), jax.device_put(params), one
+        ),
         "device": jax.devices()[0].device_kind,
     }
     common.write_json_atomic(os.path.join(cfg.run_dir, "summary.json"), summary)

@@ -133,6 +133,7 @@ class Flyer:
 
     def __init__(self, cfg: EvalConfig):
         self.cfg, self._fns, self.compile_s, self.compile_wall_s = cfg, {}, {}, 0.0
+        self.key = jax.random.key(cfg.seed + 7)  # the closed loops' replan keys: the same for every planner
 
     def _sig(self, name, state, record):
         steps = int(round(self.cfg.max_time_s / state.cfg.replan_dt))
@@ -141,12 +142,12 @@ class Flyer:
 
     def compile_all(self, jobs) -> None:
         """jobs: (name, planner, state, record) tuples; those already compiled are skipped."""
-        key = jax.random.key(self.cfg.seed + 7)
         lowered = {}
         for name, planner, state, record in jobs:
             sig, steps = self._sig(name, state, record)
             if sig not in self._fns and sig not in lowered:
-                lowered[sig] = closed_loop.jit_run(planner, steps, record).lower(planner.consts, state, key)
+                fn = closed_loop.jit_run(planner, steps, record)
+                lowered[sig] = fn.lower(planner.consts, state, self.key)
 
         def compile_one(item):
             sig, low = item
@@ -164,7 +165,7 @@ class Flyer:
         sig, _ = self._sig(name, state, record)
         if sig not in self._fns:
             self.compile_all([(name, planner, state, record)])
-        return self._fns[sig](planner.consts, state, jax.random.key(self.cfg.seed + 7))
+        return self._fns[sig](planner.consts, state, self.key)
 
 
 def indoor_states(cfg: EvalConfig) -> tuple[envlib.State, np.ndarray]:
@@ -216,10 +217,11 @@ def main(cfg: EvalConfig) -> dict:
     t_all = time.perf_counter()
     state, speeds = grid_states(cfg)
     indoor, indoor_speeds = indoor_states(cfg) if cfg.indoor else (None, None)
+    # One flight is recorded for the Fig. 5 figure: FlowPilot's, or the expert's without it.
+    recorded = "flowpilot" if "flowpilot" in planners else "expert"
     jobs = []
     for name, (planner, _) in planners.items():
-        record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
-        jobs.append((name, planner, state, record))
+        jobs.append((name, planner, state, name == recorded))
         if indoor is not None:
             jobs.append((name, planner, indoor, False))
     fly.compile_all(jobs)
@@ -229,7 +231,7 @@ def main(cfg: EvalConfig) -> dict:
     n = cfg.trials * len(cfg.speeds)  # episodes per sparsity
     for name, (planner, _) in planners.items():
         t0 = time.perf_counter()
-        record = name == "flowpilot" or (name == "expert" and "flowpilot" not in planners)
+        record = name == recorded
         final, trace = fly(name, planner, state, record)
         for j, s in enumerate(cfg.sparsities):
             sl = slice(j * n, (j + 1) * n)

@@ -40,9 +40,11 @@ def build(ds: PyramidDataset, frozen: common.FrozenVAE, path: str, batch: int = 
     """Encode every row of `ds` (or reuse a complete cache at `path`) -> read-only memmap (N, ...)."""
     if os.path.isfile(path):
         return np.load(path, mmap_mode="r")
-    enc = jax.jit(lambda d: common.encode_clip(frozen.params, frozen.cfg, frozen.stats, d))
+    # Weights and statistics as arguments: closed over, jit would bake them in as constants.
+    enc = jax.jit(lambda p, s, d: common.encode_clip(p, frozen.cfg, s, d))
     n = len(ds)
-    shape = jax.eval_shape(enc, jax.ShapeDtypeStruct((batch, 9, 96, 160), jnp.float32)).shape[1:]
+    clip = jax.ShapeDtypeStruct((batch, 9, 96, 160), jnp.float32)
+    shape = jax.eval_shape(enc, frozen.params, frozen.stats, clip).shape[1:]
     tmp = f"{path}.{os.getpid()}.tmp.npy"
     out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float32, shape=(n, *shape))
     t0 = time.perf_counter()
@@ -51,7 +53,7 @@ def build(ds: PyramidDataset, frozen: common.FrozenVAE, path: str, batch: int = 
         depth = ds.gather(rows)["depth"]
         if len(rows) < batch:  # one compiled shape: pad the last batch
             depth = np.concatenate([depth, np.zeros((batch - len(rows), *depth.shape[1:]), depth.dtype)])
-        out[rows] = np.asarray(enc(depth))[: len(rows)]
+        out[rows] = np.asarray(enc(frozen.params, frozen.stats, depth))[: len(rows)]
         done = rows[-1] + 1
         rate = done / max(time.perf_counter() - t0, 1e-9)
         print(f"\rlatent cache: {done}/{n} samples encoded, {rate:,.0f}/s", end="", file=sys.stderr)

@@ -1,9 +1,9 @@
 """Where device time goes: a jax.profiler trace of a few calls, reduced to a kernel table.
 
 `profile(fn, calls, log_dir)` traces `calls` blocking calls of `fn()` (after one untimed call) with
-`jax.profiler.trace(..., create_perfetto_trace=True)` and returns `summarize(path)` of the trace it
-wrote. `summarize` reads the Chrome-trace JSON (gzipped) and, over the events of the device
-processes (names starting with ``/device:``, e.g. ``/device:GPU:0``; none on a CPU backend), reports:
+`jax.profiler.trace` and returns `summarize(path)` of the ``*.trace.json.gz`` it wrote. `summarize`
+reads that Chrome-trace JSON and, over the events of the device processes (names starting with
+``/device:`` or naming a GPU, e.g. ``/device:GPU:0``; none on a CPU backend), reports:
 
   kernels        events per call
   kernel_ms      summed kernel time per call
