@@ -153,6 +153,12 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
     return rows, holder, run_step
 
 
+def _add_mfu(r: dict, peak: float | None, ceiling: float) -> None:
+    r["mfu_vs_datasheet"] = r["achieved_tflops"] / peak if peak else float("nan")
+    r["mfu_vs_measured_matmul"] = r["achieved_tflops"] / ceiling
+    _progress(r)
+
+
 def main(cfg: BenchConfig) -> dict:
     mcfg = M.PRESETS[cfg.model]
     dev = jax.devices()[0]
@@ -166,20 +172,14 @@ def main(cfg: BenchConfig) -> dict:
     peak = _peak(cfg.dtype)
     profiles = {}
     params = M.init(jax.random.key(0), mcfg)
-    for i, batch_size in enumerate(() if cfg.plan_only else (cfg.batch_size, *cfg.sweep)):
-        r, holder, run_step = time_train_step(mcfg, cfg, batch_size)
-        r["mfu_vs_datasheet"] = r["achieved_tflops"] / peak if peak else float("nan")
-        r["mfu_vs_measured_matmul"] = r["achieved_tflops"] / ceiling
-        _progress(r)
-        if i == 0:
-            rows.update(r)
-            if cfg.profile_dir:
-                profiles["train_step"] = trace_summary.profile(run_step, 5, cfg.profile_dir + "/step")
-                print(trace_summary.format_table(profiles["train_step"], "train_step"), flush=True)
-            params = holder["state"].params  # trained a few steps: not the zero-init heads
-        else:
-            for k in ("step_ms", "samples_per_s", "achieved_tflops", "mfu_vs_datasheet"):
-                rows[f"b{batch_size}_{k}"] = r[k]
+    if not cfg.plan_only:
+        r, holder, run_step = time_train_step(mcfg, cfg, cfg.batch_size)
+        _add_mfu(r, peak, ceiling)
+        rows.update(r)
+        if cfg.profile_dir:
+            profiles["train_step"] = trace_summary.profile(run_step, 5, cfg.profile_dir + "/step")
+            print(trace_summary.format_table(profiles["train_step"], "train_step"), flush=True)
+        params = holder["state"].params  # trained a few steps: not the zero-init heads
         del holder, run_step
 
     params = jax.device_put(params)  # stays on the device: a host copy would be re-sent every call
@@ -224,6 +224,14 @@ def main(cfg: BenchConfig) -> dict:
         rows["plan_kernels"] = profiles["plan_3step"]["kernels"]
         if "train_step" in profiles:
             rows["step_kernels"] = profiles["train_step"]["kernels"]
+    # The sweep comes last: its large-batch compiles are the slowest part, and a timeout there
+    # should not cost the plan's numbers.
+    for batch_size in () if cfg.plan_only else cfg.sweep:
+        r, holder, run_step = time_train_step(mcfg, cfg, batch_size)
+        _add_mfu(r, peak, ceiling)
+        for k in ("step_ms", "samples_per_s", "achieved_tflops", "mfu_vs_datasheet"):
+            rows[f"b{batch_size}_{k}"] = r[k]
+        del holder, run_step
     print(f"{'quantity':<28} value")
     for k, v in rows.items():
         print(f"{k:<28} {v:.4g}" if isinstance(v, float) else f"{k:<28} {v}")
