@@ -63,16 +63,19 @@ def baseline_renderer(world0: forest.World, cam: depth.CameraConfig):
     mx, dx = mjx.put_model(model), mjx.put_data(model, data)
     dirs_cam = jnp.asarray(depth.pixel_dirs(cam).reshape(-1, 3))
 
-    def one(geom_xpos, geom_xmat, pos_x3, quat_x4):
+    def one(geom_size, geom_xpos, geom_xmat, pos_x3, quat_x4):
         cam_pos, cam_r = depth.camera_pose(pos_x3, quat_x4, cam)
         d = dx.replace(geom_xpos=geom_xpos, geom_xmat=geom_xmat)
-        dist_P, _ = jax.vmap(lambda v: mjx.ray(mx, d, cam_pos, v))(dirs_cam @ cam_r.T)
+        m = mx.replace(geom_size=geom_size)
+        dist_P, _ = jax.vmap(lambda v: mjx.ray(m, d, cam_pos, v))(dirs_cam @ cam_r.T)
         hit = (dist_P >= 0) & (dist_P <= cam.max_range)
         return jnp.where(hit, dist_P, 0.0).reshape(cam.height, cam.width)
 
-    # Geom poses are arguments, not constants: XLA would otherwise constant-fold the scene for ages.
-    fn = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
-    return (lambda pos_Bx3, quat_Bx4: fn(dx.geom_xpos, dx.geom_xmat, pos_Bx3, quat_Bx4)), model.ngeom
+    # Geom poses and sizes are arguments, not constants: XLA would otherwise constant-fold the scene
+    # for ages (the infinite ground plane's size test alone took 10 s per compile on the H100).
+    fn = jax.jit(jax.vmap(one, in_axes=(None, None, None, 0, 0)))
+    size = jnp.asarray(model.geom_size)
+    return (lambda pos_Bx3, quat_Bx4: fn(size, dx.geom_xpos, dx.geom_xmat, pos_Bx3, quat_Bx4)), model.ngeom
 
 
 def _warp_fps(wcfg, cam, worlds, pos_Bx3, quat_Bx4, reps: int) -> float:

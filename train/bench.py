@@ -221,7 +221,14 @@ def main(cfg: BenchConfig) -> dict:
             lambda: plan(params, jax.random.key(2), cond, pv, folded), 20, cfg.profile_dir + "/plan"
         )
         print(trace_summary.format_table(profiles["plan_3step"], "plan_3step"), flush=True)
+        # On the H100 the folded plan ran slower than the unfolded one (5.05 vs 4.26 ms): its
+        # kernel count and busy time say whether that is launches or kernels.
+        profiles["plan_3step_unfolded"] = trace_summary.profile(
+            lambda: plan_unfolded(params, jax.random.key(2), cond, pv), 20, cfg.profile_dir + "/plan_u"
+        )
+        print(trace_summary.format_table(profiles["plan_3step_unfolded"], "plan_3step_unfolded"), flush=True)
         rows["plan_kernels"] = profiles["plan_3step"]["kernels"]
+        rows["plan_unfolded_kernels"] = profiles["plan_3step_unfolded"]["kernels"]
         if "train_step" in profiles:
             rows["step_kernels"] = profiles["train_step"]["kernels"]
     # The sweep comes last: its large-batch compiles are the slowest part, and a timeout there
