@@ -11,6 +11,9 @@ reads that Chrome-trace JSON and, over the events of the device processes (names
   span_ms        first kernel start to last kernel end, per call
   busy_frac      busy / span: near 1 means the device never waits; far below 1 means launch-bound
   top            the kernels with the most summed time: name, count per call, ms per call, share
+  by_kind        the same summed over kinds (`kernel_kind`): matmul, or XLA's fusion kind
+                 (loop_add, input_reduce, input_transpose, ...), best first: where the step's
+                 time goes beyond the top few kernels
 
 This is the "count the work first" tool of METHOD.md: kernels per call times a few microseconds each
 is the launch floor that batch-1 latency cannot go under without fewer, larger kernels.
@@ -23,6 +26,7 @@ import glob
 import gzip
 import json
 import os
+import re
 
 import jax
 
@@ -36,6 +40,18 @@ def _device_events(trace: dict) -> list[dict]:
     }
     device_pids = {pid for pid, n in names.items() if str(n).startswith("/device:") or "GPU" in str(n)}
     return [e for e in events if e.get("ph") == "X" and e.get("pid") in device_pids and "dur" in e]
+
+
+_MATMUL = re.compile(r"gemm|nvjet|cublas|cutlass|xmma|sm90_|sm80_|ampere_")
+
+
+def kernel_kind(name: str) -> str:
+    """'matmul' for cuBLAS/cuDNN/Triton GEMMs, else XLA's fusion kind without its number
+    ('loop_add_fusion_7' -> 'loop_add', 'input_reduce_fusion' -> 'input_reduce'), else the name."""
+    if _MATMUL.search(name):
+        return "matmul"
+    head = name.split("_fusion")[0] if "_fusion" in name else re.sub(r"[._]\d+$", "", name)
+    return head or name
 
 
 def _union_us(intervals: list[tuple[float, float]]) -> float:
@@ -53,7 +69,8 @@ def summarize(path: str, calls: int = 1, top: int = 12) -> dict:
         events = _device_events(json.load(f))
     out = {"trace": path, "calls": calls, "kernels": len(events) / calls}
     if not events:
-        return dict(out, kernel_ms=0.0, busy_ms=0.0, span_ms=0.0, busy_frac=float("nan"), top=[])
+        empty = dict(kernel_ms=0.0, busy_ms=0.0, span_ms=0.0, busy_frac=float("nan"), top=[], by_kind=[])
+        return dict(out, **empty)
     iv = [(float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in events]
     kernel_us = sum(b - a for a, b in iv)
     span_us = max(b for _, b in iv) - min(a for a, _ in iv)
@@ -62,6 +79,10 @@ def summarize(path: str, calls: int = 1, top: int = 12) -> dict:
         per_name[e["name"]][0] += 1
         per_name[e["name"]][1] += float(e["dur"])
     ranked = sorted(per_name.items(), key=lambda kv: -kv[1][1])[:top]
+    per_kind = collections.defaultdict(lambda: [0, 0.0])
+    for n, (c, us) in per_name.items():
+        per_kind[kernel_kind(n)][0] += c
+        per_kind[kernel_kind(n)][1] += us
     busy_us = _union_us(iv)
     return dict(
         out,
@@ -72,6 +93,10 @@ def summarize(path: str, calls: int = 1, top: int = 12) -> dict:
         top=[
             {"name": n[:90], "count": c / calls, "ms": us / calls / 1e3, "share": us / kernel_us}
             for n, (c, us) in ranked
+        ],
+        by_kind=[
+            {"kind": k, "count": c / calls, "ms": us / calls / 1e3, "share": us / kernel_us}
+            for k, (c, us) in sorted(per_kind.items(), key=lambda kv: -kv[1][1])
         ],
     )
 
@@ -95,6 +120,9 @@ def format_table(s: dict, title: str) -> str:
         f"{title}: {s['kernels']:.0f} kernels/call, kernel {s['kernel_ms']:.3f} ms, "
         f"busy {s['busy_ms']:.3f} ms, span {s['span_ms']:.3f} ms, busy/span {s['busy_frac']:.2f}"
     ]
+    if s["by_kind"]:
+        kinds = ", ".join(f"{r['kind']} {r['share']:.0%} (x{r['count']:.0f})" for r in s["by_kind"][:8])
+        lines.append(f"  by kind: {kinds}")
     for r in s["top"]:
         lines.append(f"  {r['ms']:8.3f} ms {r['share']:6.1%} x{r['count']:<6.1f} {r['name']}")
     return "\n".join(lines)
