@@ -30,8 +30,9 @@ API:
     sample(params, cfg, key, *, cond_latent, state_goal, speed_cmd, prev_ctrl, prev_valid, steps,
         mode, shift, folded=None) -> {"free_norm", "free", "ctrl", "future_latent"}
     fold_schedule(params, cfg, steps, mode, shift) -> folded: the AdaLN modulations of every step of
-        that static grid (fpjax.model.modulations at batch 1), computed once per checkpoint; `sample`
-        given them skips the time embeddings and AdaLN linears, with the same result.
+        that static grid (fpjax.model.modulations at batch 1, stacked into an fpjax.packed.Packed),
+        computed once per checkpoint; `sample` given them skips the time embeddings and AdaLN
+        linears, with the same result.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ import numpy as np
 
 from fpjax import bernstein, statevec
 from fpjax import model as M
+from fpjax.packed import Packed, unpacked
 
 SHIFT = 5.0
 P_DROP_PREV = 0.2
@@ -147,10 +149,14 @@ def _step_times(steps: int, mode: str, shift: float):
 
 
 def fold_schedule(params, cfg: M.ModelConfig, steps: int = 3, mode: str = "full", shift: float = 1.0):
-    """The per-step AdaLN modulations of `sample`'s grid, batch 1 (they broadcast over any batch)."""
-    return tuple(
-        M.modulations(params, cfg, jnp.full((1,), t_v), jnp.full((1,), sig))
-        for sig, t_v, _ in _step_times(steps, mode, shift)
+    """The per-step AdaLN modulations of `sample`'s grid, batch 1 (they broadcast over any batch),
+    as a `Packed` tuple of steps: a few stacked arrays rather than hundreds of (1, D) leaves, each of
+    which a jitted call would take as its own argument buffer."""
+    return Packed.pack(
+        tuple(
+            M.modulations(params, cfg, jnp.full((1,), t_v), jnp.full((1,), sig))
+            for sig, t_v, _ in _step_times(steps, mode, shift)
+        )
     )
 
 
@@ -173,6 +179,7 @@ def sample(
     """Euler sampler (static ``steps``, ``mode`` and ``shift``); see the module docstring.
     ``folded``: `fold_schedule(params, cfg, steps, mode, shift)`, computed beforehand."""
     times = _step_times(steps, mode, shift)
+    folded = unpacked(folded)
     if folded is not None and len(folded) != steps:
         raise ValueError(f"folded holds {len(folded)} steps' modulations, the sampler takes {steps}")
     apply_fn = M.apply if apply_fn is None else apply_fn

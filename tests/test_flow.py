@@ -236,11 +236,16 @@ def test_folded_modulations_give_the_same_plan(mode):
     )
     plain = flow.sample(params, CFG, k[3], **cond, steps=3, mode=mode)
     folded = flow.fold_schedule(params, CFG, 3, mode)
-    mods0 = folded[0]["blocks"]["0"]["action"][2]  # a gate: nonzero with these weights
+    # Packed: jit takes one stacked array per leaf shape, not one argument per modulation.
+    shapes = {x.shape for x in jax.tree.leaves(folded.unpack())}
+    assert len(jax.tree.leaves(folded)) == len(shapes) < len(jax.tree.leaves(folded.unpack()))
+    mods0 = folded.unpack()[0]["blocks"]["0"]["action"][2]  # a gate: nonzero with these weights
     assert mods0.shape == (1, CFG.d_action) and float(jnp.abs(mods0).max()) > 1e-3
-    fast = flow.sample(params, CFG, k[3], **cond, steps=3, mode=mode, folded=folded)
+    fast = jax.jit(lambda f: flow.sample(params, CFG, k[3], **cond, steps=3, mode=mode, folded=f))(folded)
+    unpacked = flow.sample(params, CFG, k[3], **cond, steps=3, mode=mode, folded=folded.unpack())
     for key in ("free", "ctrl", "future_latent"):
         np.testing.assert_allclose(np.asarray(fast[key]), np.asarray(plain[key]), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(unpacked[key]), np.asarray(plain[key]), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="folded"):
         flow.sample(params, CFG, k[3], **cond, steps=2, mode=mode, folded=folded)
 
