@@ -29,14 +29,14 @@ class Packed:
     @classmethod
     def pack(cls, tree: Any) -> Packed:
         leaves, treedef = jax.tree.flatten(tree)
-        groups: dict[tuple, list] = {}
+        groups: dict[tuple, tuple[int, list]] = {}  # (shape, dtype) -> (group index, members)
         where = []
         for leaf in leaves:
             leaf = jnp.asarray(leaf)
-            members = groups.setdefault((leaf.shape, leaf.dtype), [])
-            where.append((list(groups).index((leaf.shape, leaf.dtype)), len(members)))
+            g, members = groups.setdefault((leaf.shape, leaf.dtype), (len(groups), []))
+            where.append((g, len(members)))
             members.append(leaf)
-        stacks = tuple(jnp.stack(members) for members in groups.values())
+        stacks = tuple(jnp.stack(members) for _, members in groups.values())
         return cls(stacks, (treedef, tuple(where)))
 
     def unpack(self) -> Any:

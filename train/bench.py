@@ -217,18 +217,17 @@ def main(cfg: BenchConfig) -> dict:
     rows["plan_over_3_evals"] = rows["plan_3step_ms_median"] / (3 * rows["one_eval_ms_median"])
     _progress({k: v for k, v in rows.items() if k.startswith(("plan", "one_eval"))})
     if cfg.profile_dir:
-        profiles["plan_3step"] = trace_summary.profile(
-            lambda: plan(params, jax.random.key(2), cond, pv, folded), 20, cfg.profile_dir + "/plan"
-        )
-        print(trace_summary.format_table(profiles["plan_3step"], "plan_3step"), flush=True)
-        # On the H100 the folded plan ran slower than the unfolded one (5.05 vs 4.26 ms): its
-        # kernel count and busy time say whether that is launches or kernels.
-        profiles["plan_3step_unfolded"] = trace_summary.profile(
-            lambda: plan_unfolded(params, jax.random.key(2), cond, pv), 20, cfg.profile_dir + "/plan_u"
-        )
-        print(trace_summary.format_table(profiles["plan_3step_unfolded"], "plan_3step_unfolded"), flush=True)
-        rows["plan_kernels"] = profiles["plan_3step"]["kernels"]
-        rows["plan_unfolded_kernels"] = profiles["plan_3step_unfolded"]["kernels"]
+        # Both plans: on the H100 the folded one ran slower (bench_results, lease 4), and their
+        # kernel counts and busy times say whether that is launches or kernels.
+        plans = {
+            "plan": lambda: plan(params, jax.random.key(2), cond, pv, folded),
+            "plan_unfolded": lambda: plan_unfolded(params, jax.random.key(2), cond, pv),
+        }
+        for name, fn in plans.items():
+            title = name.replace("plan", "plan_3step", 1)
+            profiles[title] = trace_summary.profile(fn, 20, f"{cfg.profile_dir}/{name}")
+            print(trace_summary.format_table(profiles[title], title), flush=True)
+            rows[f"{name}_kernels"] = profiles[title]["kernels"]
         if "train_step" in profiles:
             rows["step_kernels"] = profiles["train_step"]["kernels"]
     # The sweep comes last: its large-batch compiles are the slowest part, and a timeout there

@@ -46,7 +46,8 @@ _MATMUL = re.compile(r"gemm|nvjet|cublas|cutlass|xmma|sm90_|sm80_|ampere_")
 
 
 def kernel_kind(name: str) -> str:
-    """'matmul' for cuBLAS/cuDNN/Triton GEMMs, else XLA's fusion kind without its number
+    """'matmul' for GEMM kernels (cuBLAS, CUTLASS, XLA's Triton gemm fusions: names with gemm, nvjet,
+    cublas, cutlass, xmma or an sm80_/sm90_ tag), else XLA's fusion kind without its number
     ('loop_add_fusion_7' -> 'loop_add', 'input_reduce_fusion' -> 'input_reduce'), else the name."""
     if _MATMUL.search(name):
         return "matmul"
@@ -81,8 +82,9 @@ def summarize(path: str, calls: int = 1, top: int = 12) -> dict:
     ranked = sorted(per_name.items(), key=lambda kv: -kv[1][1])[:top]
     per_kind = collections.defaultdict(lambda: [0, 0.0])
     for n, (c, us) in per_name.items():
-        per_kind[kernel_kind(n)][0] += c
-        per_kind[kernel_kind(n)][1] += us
+        kind = per_kind[kernel_kind(n)]
+        kind[0] += c
+        kind[1] += us
     busy_us = _union_us(iv)
     return dict(
         out,
