@@ -146,11 +146,17 @@ def episode_metrics(final: envlib.State, speeds_B) -> dict:
     t = np.asarray(m.time, np.float64)
     length = np.asarray(m.path_length, np.float64)
     mean_speed = length / np.maximum(t, 1e-9)
+    # A non-finite vehicle state (a planner that emitted NaN) fails every flag test silently; it is
+    # counted apart so that it never reads as a timeout.
+    qpos, qvel = np.asarray(final.data.qpos), np.asarray(final.data.qvel)
+    diverged = ~(np.isfinite(qpos).all(-1) & np.isfinite(qvel).all(-1))
+    ended = np.asarray(st.success) | np.asarray(st.collision) | np.asarray(st.out_of_bounds)
     return {
         "success": np.asarray(st.success),
         "collision": np.asarray(st.collision),
-        "timeout": ~np.asarray(st.success) & ~np.asarray(st.collision) & ~np.asarray(st.out_of_bounds),
+        "timeout": ~ended & ~diverged,
         "out_of_bounds": np.asarray(st.out_of_bounds),
+        "diverged": diverged & ~ended,
         "time": t,
         "mean_speed": mean_speed,
         "peak_speed": np.asarray(m.max_speed, np.float64),
@@ -163,7 +169,7 @@ def episode_metrics(final: envlib.State, speeds_B) -> dict:
 def pool(ep: dict) -> dict:
     ok = ep["success"]
     out = {"episodes": int(ok.size)}
-    for k in ("success", "collision", "timeout", "out_of_bounds"):
+    for k in ("success", "collision", "timeout", "out_of_bounds", "diverged"):
         out[f"{k}_rate"] = float(np.mean(ep[k]))
     for k in ("time", "mean_speed", "peak_speed", "v_cmd_ratio", "norm_jerk"):
         vals = ep[k][ok]

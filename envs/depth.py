@@ -32,6 +32,8 @@ import numpy as np
 from envs.forest import World
 from fpjax.statevec import quat_to_mat
 
+_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
+
 INF = jnp.inf
 
 
@@ -85,7 +87,9 @@ def camera_pose(pos_x3, quat_x4, cfg: CameraConfig):
     tilt = math.radians(cfg.tilt_deg)
     c, s = math.cos(tilt), math.sin(tilt)
     r_mount = jnp.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])  # about y by -tilt
-    return pos_x3 + r_body @ jnp.asarray(cfg.mount_pos), r_body @ r_mount
+    return pos_x3 + jnp.matmul(r_body, jnp.asarray(cfg.mount_pos), precision=_HI), jnp.matmul(
+        r_body, r_mount, precision=_HI
+    )
 
 
 def _tile_corners(cfg: CameraConfig) -> np.ndarray:
@@ -150,7 +154,7 @@ def _support_box(n_Sx3, center_Mx3, half_Mx3, yaw_M):
     c, s = jnp.cos(yaw_M)[None], jnp.sin(yaw_M)[None]
     nx, ny, nz = n_Sx3[:, 0:1], n_Sx3[:, 1:2], n_Sx3[:, 2:3]
     return (
-        n_Sx3 @ center_Mx3.T
+        jnp.matmul(n_Sx3, center_Mx3.T, precision=_HI)
         + half_Mx3[None, :, 0] * jnp.abs(nx * c + ny * s)
         + half_Mx3[None, :, 1] * jnp.abs(-nx * s + ny * c)
         + half_Mx3[None, :, 2] * jnp.abs(nz)
@@ -160,15 +164,17 @@ def _support_box(n_Sx3, center_Mx3, half_Mx3, yaw_M):
 def _score(support_fn, valid_N, cam_pos_x3, cam_R_3x3, cfg):
     """Nearest depth of each obstacle that may be in each tile's view, +inf for the culled, (T, N)."""
     axis = cam_R_3x3[:, 0]
-    n_tiles = _tile_normals(cfg).reshape(-1, 3) @ cam_R_3x3.T  # (4T, 3) world frame
+    n_tiles = jnp.matmul(_tile_normals(cfg).reshape(-1, 3), cam_R_3x3.T, precision=_HI)  # (4T, 3) world frame
     normals = jnp.concatenate([n_tiles, -axis[None], axis[None]])
-    sup = support_fn(normals) - (normals @ cam_pos_x3)[:, None]  # max over obstacle of n . (p - cam)
+    sup = (
+        support_fn(normals) - jnp.matmul(normals, cam_pos_x3, precision=_HI)[:, None]
+    )  # max over obstacle of n . (p - cam)
     near = -sup[-2]  # min depth over the obstacle
     ahead = (sup[-1] >= 0) & valid_N
     sides = jnp.all(sup[:-2].reshape(-1, 4, sup.shape[1]) >= 0, axis=1)  # (T, N)
     # Ground occlusion: a tile whose four corner rays all point down sees nothing deeper than the
     # deepest corner's ground hit (over a tile, 1 / -dz is convex, so its maximum is at a corner).
-    dz_Tx4 = (jnp.asarray(_tile_corners(cfg), jnp.float32) @ cam_R_3x3.T)[..., 2]
+    dz_Tx4 = jnp.matmul(jnp.asarray(_tile_corners(cfg), jnp.float32), cam_R_3x3.T, precision=_HI)[..., 2]
     ground_T = jnp.max(cam_pos_x3[2] / jnp.where(dz_Tx4 < 0, -dz_Tx4, 1.0), axis=1)
     down_T = jnp.all(dz_Tx4 < 0, axis=1) & (cam_pos_x3[2] > 0)
     far_T = jnp.where(down_T, jnp.minimum(ground_T, cfg.max_range), cfg.max_range)

@@ -28,6 +28,8 @@ from mujoco import mjx
 from envs import forest
 from envs.depth import CameraConfig
 
+_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
+
 _BURIED_Z = -1.0e3  # m, where padding slots go: below the ground plane, invisible from above it
 # MuJoCo cameras look along their -z with +y up, so camera x = -left, y = up, z = -forward.
 _OURS_TO_MJ = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]], np.float32).T
@@ -113,7 +115,9 @@ class WarpDepthRenderer:
             raise ValueError(f"WarpDepthRenderer was built for {self.n_worlds} worlds, got a batch of {b}")
         pos, rot, size = self._geoms(worlds)
         model = self.model.replace(geom_size=size)
-        cam_xmat = jnp.einsum("bij,jk->bik", cam_R_Bx3x3.astype(jnp.float32), jnp.asarray(_OURS_TO_MJ))
+        cam_xmat = jnp.einsum(
+            "bij,jk->bik", cam_R_Bx3x3.astype(jnp.float32), jnp.asarray(_OURS_TO_MJ), precision=_HI
+        )
         data = self._data.replace(
             geom_xpos=pos,
             geom_xmat=rot,

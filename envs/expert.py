@@ -30,6 +30,8 @@ import numpy as np
 from envs import forest
 from fpjax import bernstein as bz
 
+_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
+
 
 @dataclasses.dataclass(frozen=True)
 class ExpertConfig:
@@ -115,8 +117,22 @@ def candidates(p0_x3, v0_x3, a0_x3, goal_x3, speed, cfg: ExpertConfig):
     b7 = p_end_Cx3
     b6 = b7 - T / 7.0 * v_end_Cx3
     fixed_Cx5x3 = jnp.concatenate([jnp.broadcast_to(b012, (b7.shape[0], 3, 3)), b6[:, None], b7[:, None]], 1)
-    b345 = jnp.einsum("ij,cjd->cid", jnp.asarray(_min_jerk_matrices(T)), fixed_Cx5x3)
+    b345 = jnp.einsum("ij,cjd->cid", jnp.asarray(_min_jerk_matrices(T)), fixed_Cx5x3, precision=_HI)
     return jnp.concatenate([fixed_Cx5x3[:, :3], b345, fixed_Cx5x3[:, 3:]], 1)
+
+
+def safe_norm(x_x3, axis=-1):
+    """Euclidean norm with a zero gradient at x = 0, where jnp.linalg.norm's is NaN (0/0). Trajectory
+    costs differentiate norms of sampled velocities and accelerations, which are exactly zero on a
+    straight constant-speed guess whenever rounding lands that way (it does on a GPU)."""
+    sq = jnp.sum(x_x3 * x_x3, axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def safe_sqrt(x):
+    """sqrt with a finite gradient at 0 (the gradient of sqrt there is +inf)."""
+    return jnp.sqrt(jnp.maximum(x, 1e-12))
 
 
 def _sample_times(cfg: ExpertConfig):
@@ -138,14 +154,14 @@ def cost_terms(ctrl_Cx8x3, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg
     hard = (jnp.min(clear, -1) < cfg.drone_radius + 0.05) | (
         jnp.min(pos[..., 2], -1) < cfg.drone_radius + 0.1
     )
-    speed_ = jnp.linalg.norm(vel, axis=-1)
+    speed_ = safe_norm(vel)
     c_lim = jnp.mean(
         jnp.maximum(speed_ - cfg.v_max_factor * speed, 0.0) ** 2
-        + jnp.maximum(jnp.linalg.norm(acc, axis=-1) - cfg.a_max, 0.0) ** 2,
+        + jnp.maximum(safe_norm(acc) - cfg.a_max, 0.0) ** 2,
         -1,
     )
-    d_goal = jnp.linalg.norm(goal_x3 - pos, axis=-1)  # CxM
-    v_des = jnp.minimum(speed, jnp.sqrt(2.0 * cfg.brake_acc * d_goal))
+    d_goal = safe_norm(goal_x3 - pos)  # CxM
+    v_des = jnp.minimum(speed, safe_sqrt(2.0 * cfg.brake_acc * d_goal))
     c_speed = jnp.mean((speed_ - v_des) ** 2, -1) / speed**2
     d0 = jnp.linalg.norm(goal_x3 - ctrl_Cx8x3[:, 0], axis=-1)
     c_prog = (d_goal[:, -1] - d0) / (speed * T) + 1.0

@@ -18,10 +18,13 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+
+_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
 
 GRAVITY = 9.81
 # Rotor sign pattern of the X layout: position signs (x, y) and spin direction (+1 reacts +z torque).
@@ -98,7 +101,7 @@ def allocation(cfg: QuadConfig) -> np.ndarray:
 def mix(wrench_x4, cfg: QuadConfig):
     """Rotor thrusts realising a body wrench, clipped to [0, thrust_max] (batched over leading dims)."""
     a_inv = jnp.asarray(np.linalg.inv(allocation(cfg)), jnp.float32)
-    thrust_x4 = jnp.einsum("ij,...j->...i", a_inv, wrench_x4)
+    thrust_x4 = jnp.einsum("ij,...j->...i", a_inv, wrench_x4, precision=_HI)
     return jnp.clip(thrust_x4, 0.0, cfg.thrust_max)
 
 

@@ -25,15 +25,20 @@ offset from the constant-acceleration extrapolation would, since its z = 0 keeps
 
 Shapes: leading batch dims `...` are free everywhere; `_x3` is a 3-vector, `ctrl_8x3` all control points,
 `free_5x3` the free points b3..b7, `t_N` sample times in seconds.
+
+Every contraction here passes ``precision=HIGHEST``: on an Ampere or Hopper GPU a float32 dot at the
+default precision rounds its inputs to TF32 (10 mantissa bits), centimetres of error on a 40 m route.
 """
 
 from __future__ import annotations
 
 from math import comb
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+HIGHEST = jax.lax.Precision.HIGHEST  # true float32 dots on every device (module docstring)
 DEGREE = 7
 NUM_POINTS = DEGREE + 1
 NUM_FIXED = 3
@@ -92,7 +97,7 @@ def derivative(ctrl_8x3, t, order: int, horizon_s=HORIZON_S):
     coef = falling / horizon_s**order
     diff_Kx3 = _difference(ctrl_8x3, order)
     B_NxK = basis(t_N / horizon_s, n - order)
-    out_Nx3 = coef * jnp.einsum("nk,...kd->...nd", B_NxK, diff_Kx3)
+    out_Nx3 = coef * jnp.einsum("nk,...kd->...nd", B_NxK, diff_Kx3, precision=HIGHEST)
     return out_Nx3[..., 0, :] if scalar else out_Nx3
 
 
@@ -143,7 +148,9 @@ def denormalize(z_5x3, p0_x3, v0_x3, a0_x3, speed, horizon_s=HORIZON_S):
 def transform_points(ctrl_Kx3, R_3x3, t_3):
     """Control points under the rigid map p' = R p + t. A Bernstein curve is affine invariant, so the
     mapped points describe exactly the mapped curve."""
-    return jnp.einsum("...ij,...kj->...ki", R_3x3, ctrl_Kx3) + jnp.asarray(t_3)[..., None, :]
+    return (
+        jnp.einsum("...ij,...kj->...ki", R_3x3, ctrl_Kx3, precision=HIGHEST) + jnp.asarray(t_3)[..., None, :]
+    )
 
 
 def yaw_rotation(yaw):
@@ -157,7 +164,9 @@ def to_ego_frame(ctrl_Kx3, origin_x3, yaw):
     """World-frame points -> the ego frame anchored at `origin` with heading `yaw` (DESIGN.md)."""
     R_wb = yaw_rotation(yaw)
     R_bw = jnp.swapaxes(R_wb, -1, -2)
-    return transform_points(ctrl_Kx3, R_bw, -jnp.einsum("...ij,...j->...i", R_bw, origin_x3))
+    return transform_points(
+        ctrl_Kx3, R_bw, -jnp.einsum("...ij,...j->...i", R_bw, origin_x3, precision=HIGHEST)
+    )
 
 
 def fit_free_points(t_N, path_Nx3, p0_x3, v0_x3, a0_x3, horizon_s=HORIZON_S, weights_N=None):
@@ -172,9 +181,11 @@ def fit_free_points(t_N, path_Nx3, p0_x3, v0_x3, a0_x3, horizon_s=HORIZON_S, wei
     if t_N.ndim == 1:
         B_NxK = jnp.broadcast_to(B_NxK, path_Nx3.shape[:-1] + (NUM_POINTS,))
     fixed_3x3 = constrained_points(p0_x3, v0_x3, a0_x3, horizon_s)
-    resid_Nx3 = path_Nx3 - jnp.einsum("...nk,...kd->...nd", B_NxK[..., :NUM_FIXED], fixed_3x3)
+    resid_Nx3 = path_Nx3 - jnp.einsum(
+        "...nk,...kd->...nd", B_NxK[..., :NUM_FIXED], fixed_3x3, precision=HIGHEST
+    )
     A_Nx5 = B_NxK[..., NUM_FIXED:]
     w_N = jnp.ones(A_Nx5.shape[:-1], A_Nx5.dtype) if weights_N is None else jnp.asarray(weights_N)
-    gram_5x5 = jnp.einsum("...ni,...n,...nj->...ij", A_Nx5, w_N, A_Nx5)
-    rhs_5x3 = jnp.einsum("...ni,...n,...nd->...id", A_Nx5, w_N, resid_Nx3)
+    gram_5x5 = jnp.einsum("...ni,...n,...nj->...ij", A_Nx5, w_N, A_Nx5, precision=HIGHEST)
+    rhs_5x3 = jnp.einsum("...ni,...n,...nd->...id", A_Nx5, w_N, resid_Nx3, precision=HIGHEST)
     return jnp.linalg.solve(gram_5x5, rhs_5x3)

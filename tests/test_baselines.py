@@ -201,6 +201,43 @@ def test_sample_field_is_bilinear():
     np.testing.assert_allclose(got, 0.3 * xy[:, 0] - 0.7 * xy[:, 1] + 0.1 * xy[:, 0] * xy[:, 1], atol=1e-3)
 
 
+def _straight_context(speed=4.0):
+    """A hover-free straight flight along +x at exactly representable, evenly spaced control points:
+    every sampled acceleration is exactly zero (what TF32 rounding on a GPU produced in flight)."""
+    T = ECFG.horizon_s
+    v0, a0 = jnp.array([7.0 / T, 0.0, 0.0]), jnp.zeros(3)
+    free = jnp.array([[float(k), 0.0, 0.0] for k in range(3, 8)])
+    field = jnp.full((ECFG.cells, ECFG.cells), 5.0)  # 5 m of clearance everywhere
+    ctx = (field, jnp.array([-50, -50], jnp.int32), jnp.array([0.0, 0.0, 1.5]), jnp.float32(0.0), v0, a0,
+           jnp.array([30.0, 0.0, 0.0]), jnp.float32(speed))  # fmt: skip
+    return free, ctx
+
+
+def test_ego_cost_gradient_is_finite_where_acceleration_is_zero():
+    free, ctx = _straight_context()
+    ctrl = jnp.concatenate([jnp.zeros((1, 3)), jnp.array([[1.0, 0, 0], [2.0, 0, 0]]), free])
+    acc = np.asarray(ego.bz.acceleration(ctrl, jnp.linspace(0.1, ECFG.horizon_s, 8), ECFG.horizon_s))
+    assert np.all(acc == 0.0)  # the case itself
+    f = jax.jit(lambda x: ego.cost(x, ctx, ECFG)[0])
+    g = np.asarray(jax.grad(lambda x: ego.cost(x, ctx, ECFG)[0])(free))
+    assert np.isfinite(g).all()
+    # Against central differences (the hinges are inactive here, so the cost is smooth).
+    h, fd = 1e-2, np.zeros_like(g)
+    for idx in np.ndindex(*g.shape):
+        e = jnp.zeros_like(free).at[idx].set(h)
+        fd[idx] = (float(f(free + e)) - float(f(free - e))) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=0.05, atol=2e-3 * np.abs(fd).max())
+
+
+def test_ego_optimize_never_returns_a_non_finite_start():
+    free, ctx = _straight_context()
+    x_ref, c_ref = ego.optimize(free[None], ctx, ECFG)
+    nan_start = jnp.full_like(free, jnp.nan)
+    x, c = ego.optimize(jnp.stack([nan_start, free]), ctx, ECFG)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(x_ref), rtol=1e-6)
+    assert float(c) == pytest.approx(float(c_ref), rel=1e-6)
+
+
 def _blind(state, odometry: bool):
     """The state with the world (and, unless odometry, the vehicle's physics state) set to NaN."""
 

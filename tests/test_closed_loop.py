@@ -58,3 +58,22 @@ def test_early_stop_equals_the_full_scan():
         np.asarray(trace["ctrl_ego"][: first_all + 1]), np.asarray(ref_trace["ctrl_ego"][: first_all + 1])
     )
     assert closed_loop.summarize(final, speeds)["episodes"] == 3
+
+
+def test_a_planner_that_emits_nan_is_counted_as_diverged_not_timeout():
+    cfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=15.0, route_length=8.0), max_time=1.0)
+    speeds = jnp.array([3.0, 3.0, 3.0])
+    state = closed_loop.reset_episodes(jax.random.split(jax.random.key(4), 3), speeds, cfg)
+
+    def half_nan(state, key):  # episode 0 gets a NaN reference; the others hover in place
+        hover = jnp.zeros((3, 8, 3))
+        return hover.at[0].set(jnp.nan)
+
+    final, _ = jax.jit(lambda s, k: closed_loop.run(closed_loop.stateless(half_nan), s, k, 10))(
+        state, jax.random.key(0)
+    )
+    ep = closed_loop.episode_metrics(final, speeds)
+    assert ep["diverged"].tolist() == [True, False, False]
+    assert ep["timeout"].tolist() == [False, True, True]  # 1 s is too short to fly 8 m
+    pooled = closed_loop.pool(ep)
+    assert pooled["diverged_rate"] == 1 / 3 and pooled["timeout_rate"] == 2 / 3

@@ -16,6 +16,7 @@ _ROWS = [
     ("collision_rate", "Collision rate", "{:.0%}"),
     ("timeout_rate", "Timeout rate", "{:.0%}"),
     ("out_of_bounds_rate", "Left the world", "{:.0%}"),
+    ("diverged_rate", "Non-finite state", "{:.0%}"),
     ("time", "Task time (s)", "{:.2f} ± {:.2f}"),
     ("mean_speed", "Mean speed (m/s)", "{:.2f} ± {:.2f}"),
     ("peak_speed", "Peak speed (m/s)", "{:.2f} ± {:.2f}"),

@@ -38,6 +38,8 @@ from envs import expert as expertlib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
 
+_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
+
 BIG = 1.0e8  # squared cells: "no obstacle" in the distance transform
 
 
@@ -106,7 +108,9 @@ def depth_points(depth_HxW, pos_x3, quat_x4, cam: depth.CameraConfig):
     """World points of every pixel, (H*W, 3), and their validity (a return), (H*W,)."""
     cam_pos, cam_R = depth.camera_pose(pos_x3, quat_x4, cam)
     d = depth_HxW.reshape(-1)
-    pts = cam_pos + (d[:, None] * jnp.asarray(depth.pixel_dirs(cam)).reshape(-1, 3)) @ cam_R.T
+    pts = cam_pos + jnp.matmul(
+        d[:, None] * jnp.asarray(depth.pixel_dirs(cam)).reshape(-1, 3), cam_R.T, precision=_HI
+    )
     return pts, d > 0
 
 
@@ -189,7 +193,7 @@ def cost(free_5x3, ctx, cfg: EgoConfig):
     clear = sample_field(field, origin, pw[:, :2], cfg)
     safe = cfg.drone_radius + cfg.margin + 0.5 * cfg.cell  # half a cell: obstacles anywhere in their cell
     c_col = jnp.mean(jnp.maximum(safe - clear, 0.0) ** 2) / cfg.margin**2
-    vn, an = jnp.linalg.norm(v, axis=-1), jnp.linalg.norm(a, axis=-1)
+    vn, an = expertlib.safe_norm(v), expertlib.safe_norm(a)
     c_feas = jnp.mean(
         jnp.maximum(vn - cfg.v_max_factor * speed, 0.0) ** 2 + jnp.maximum(an - cfg.a_max, 0.0) ** 2
     )
@@ -197,7 +201,7 @@ def cost(free_5x3, ctx, cfg: EgoConfig):
     dist = jnp.linalg.norm(goal)
     target = goal * jnp.minimum(speed * T / jnp.maximum(dist, 1e-6), 1.0)
     c_goal = jnp.sum((p[-1] - target) ** 2) / (speed * T) ** 2
-    v_des = jnp.minimum(speed, jnp.sqrt(2.0 * cfg.brake_acc * jnp.linalg.norm(goal - p, axis=-1)))
+    v_des = jnp.minimum(speed, expertlib.safe_sqrt(2.0 * cfg.brake_acc * expertlib.safe_norm(goal - p)))
     c_speed = jnp.mean((vn - v_des) ** 2) / speed**2
     z = pw[:, 2]
     c_alt = jnp.mean(jnp.maximum(cfg.z_min - z, 0.0) ** 2 + jnp.maximum(z - cfg.z_max, 0.0) ** 2)
@@ -226,8 +230,11 @@ def optimize(free_Kx5x3, ctx, cfg: EgoConfig):
     (x, _, _), _ = jax.lax.scan(step, (free_Kx5x3, z, z), jnp.arange(cfg.iters, dtype=jnp.float32))
     total, clear = jax.vmap(lambda f: cost(f, ctx, cfg))(x)
     total = total + cfg.w_infeasible * (clear < cfg.drone_radius + 0.5 * cfg.cell)
-    best = jnp.argmin(total)
-    return x[best], total[best]
+    # A start whose descent went non-finite never wins (argmin would pick a NaN); if every start did,
+    # fly the first one unoptimized, which is finite whenever the inputs are.
+    ok = jnp.isfinite(total) & jnp.all(jnp.isfinite(x), axis=(1, 2))
+    best = jnp.argmin(jnp.where(ok, total, jnp.inf))
+    return jnp.where(ok[best], x[best], free_Kx5x3[0]), jnp.where(ok[best], total[best], jnp.inf)
 
 
 def plan_one(m: Map, obs, pos_x3, quat_x4, cam: depth.CameraConfig, cfg: EgoConfig):
