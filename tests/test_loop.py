@@ -1,5 +1,6 @@
 """train.loop: exact resume, the non-finite guard, and sharded == single-device steps."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -99,6 +100,25 @@ def test_nonfinite_step_is_skipped_then_stops(tmp_path):
 
     with pytest.raises(FloatingPointError, match="non-finite steps in a row"):
         _run(tmp_path / "c", 10, batch_at=always_bad, max_nonfinite=3)
+
+
+def test_a_skipped_step_between_log_lines_is_logged(tmp_path):
+    def bad_at(step):
+        b = _batch_at(step)
+        if step in (1, 3):  # steps 2 and 4 (1-based) go bad; lines are due at 3 and 6 only
+            b["y"] = b["y"] * np.nan
+        return b
+
+    cfg = loop.LoopConfig(steps=6, batch_size=8, log_every=3, ckpt_every=100)
+    state = loop.run(str(tmp_path / "a"), cfg, OPT, _loss, _init, bad_at, {"test": True})
+    assert int(state.skipped) == 2
+    logs = [json.loads(x) for x in open(tmp_path / "a" / "metrics.jsonl")]
+    assert [(r["step"], r["finite"]) for r in logs] == [(2, False), (3, True), (4, False), (6, True)]
+    assert np.isnan(logs[0]["loss"]) and logs[3]["skipped_total"] == 2
+    resumed = loop.run(str(tmp_path / "a"), dataclasses.replace(cfg, steps=6, resume=True), OPT, _loss,
+                       _init, bad_at, {"test": True})  # fmt: skip
+    assert int(resumed.step) == 6  # nothing left to do; the log is untouched
+    assert len(open(tmp_path / "a" / "metrics.jsonl").readlines()) == 4
 
 
 SHARDED_SCRIPT = textwrap.dedent(

@@ -200,6 +200,19 @@ def _truncate_log(path: str, step: int) -> None:
     os.replace(tmp, path)
 
 
+def _log_skipped(log, pending, desc: str) -> None:
+    """Writes the metrics of every non-finite step among `pending` (step, device metrics), so the first
+    NaN's step, loss and gradient norm are on record even between log lines; the first goes to stderr."""
+    for done, m in pending:
+        host = _to_host(m)
+        if host["finite"]:
+            continue
+        host["step"] = done
+        log.write(json.dumps(host) + "\n")
+        print(f"\n{desc}: step {done} skipped: loss {host['loss']}, gradient norm {host['grad_norm']}",
+              file=sys.stderr)  # fmt: skip
+
+
 def run(
     run_dir: str,
     loop_cfg: LoopConfig,
@@ -236,16 +249,22 @@ def run(
     log_path = os.path.join(run_dir, "metrics.jsonl")
     _truncate_log(log_path, start)
     deadline = time.perf_counter() + 60 * loop_cfg.max_minutes if loop_cfg.max_minutes > 0 else None
+    pending, skipped_seen = [], int(state.skipped)  # metrics since the last log line, still on the device
     with open(log_path, "a") as log:
         for step in range(start, loop_cfg.steps):
             state, metrics = step_fn(state, shard_batch(batch_at(step), mesh))
             done = step + 1
+            pending.append((done, metrics))
             at_log = done % loop_cfg.log_every == 0
             out_of_time = deadline is not None and at_log and _past(deadline)
             last = done == loop_cfg.steps or out_of_time
             # Host reads (metrics, the non-finite streak) only at log steps: a read every step would
             # sync the device each step and stall the host's batch preparation behind it.
             if at_log or last:
+                skipped_now = int(state.skipped)
+                if skipped_now > skipped_seen:  # a step between log lines was skipped: put it on record
+                    _log_skipped(log, pending[:-1], desc)
+                pending, skipped_seen = [], skipped_now
                 host = _to_host(metrics)
                 host["step"] = done
                 host["skipped_total"] = int(state.skipped)
