@@ -202,7 +202,7 @@ def _truncate_log(path: str, step: int) -> None:
 
 def _log_skipped(log, pending, desc: str) -> None:
     """Writes the metrics of every non-finite step among `pending` (step, device metrics), so the first
-    NaN's step, loss and gradient norm are on record even between log lines; the first goes to stderr."""
+    NaN's step, loss and gradient norm are on record even between log lines; each also gets a stderr line."""
     for done, m in pending:
         host = _to_host(m)
         if host["finite"]:
@@ -267,7 +267,7 @@ def run(
                 pending, skipped_seen = [], skipped_now
                 host = _to_host(metrics)
                 host["step"] = done
-                host["skipped_total"] = int(state.skipped)
+                host["skipped_total"] = skipped_now
                 log.write(json.dumps(host) + "\n")
                 log.flush()
                 progress.update(done, host, loop_cfg.batch_size)
