@@ -4,6 +4,9 @@ For each world count B it times, on the device JAX has:
 - depth frames/s of envs.depth (B different forests, one camera each, random poses along the route);
 - physics steps/s: mjx.step under the 100 Hz controller, 50 steps (one replan interval) per call;
 - env steps/s: a full envs.env step (control, physics, collision, render, state vector);
+- envs.depth_pallas's frames/s on the same scenes and its agreement with envs.depth (``--pallas``,
+  default on a GPU), with a speed-up column pallas / xla;
+- optionally (``--profile-dir``) a kernel table of the render (train.trace_summary);
 - optionally (``--warp``) the second backend, MJX's Warp renderer (envs.depth_warp), on the same scenes;
 - the brute-force baseline: every pixel ray-cast with `mjx.ray` against every geom of an MjModel of the
   same scene with capsule trunks (mjx.ray has no cylinders), and our renderer on that identical
@@ -18,6 +21,7 @@ Shape legend: B worlds, P pixels, G geoms.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -28,6 +32,7 @@ from mujoco import mjx
 from envs import controller, depth, env, forest, quadrotor
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
+from train import trace_summary
 
 
 def _time(fn, *args, reps: int):
@@ -88,8 +93,28 @@ def _warp_fps(wcfg, cam, worlds, pos_Bx3, quat_Bx4, reps: int) -> float:
     return pos_Bx3.shape[0] / _time(jax.jit(renderer), worlds, cam_pos, cam_r, reps=reps)
 
 
+def _pallas(cam, worlds, pos_Bx3, quat_Bx4, render_b, reps: int, profile_dir: str) -> dict:
+    """Frames/s of envs.depth_pallas on the same scenes, and its agreement with envs.depth there."""
+    from envs import depth_pallas
+
+    fn = jax.jit(jax.vmap(lambda w, p, q: depth_pallas.render_body(w, p, q, cam)))
+    t = _time(fn, worlds, pos_Bx3, quat_Bx4, reps=reps)
+    if profile_dir:
+        b = pos_Bx3.shape[0]
+        prof = trace_summary.profile(lambda: fn(worlds, pos_Bx3, quat_Bx4), 5, f"{profile_dir}/pallas_{b}")
+        print(trace_summary.format_table(prof, f"pallas depth render, {b} worlds"), flush=True)
+    ours, ref = fn(worlds, pos_Bx3, quat_Bx4), render_b(worlds, pos_Bx3, quat_Bx4)
+    both = (ours > 0) & (ref > 0)
+    err = jnp.max(jnp.where(both, jnp.abs(ours - ref), 0.0))
+    return {
+        "pallas_fps": pos_Bx3.shape[0] / t,
+        "pallas_err": float(err),
+        "pallas_agree": float(jnp.mean((ours > 0) == (ref > 0))),
+    }
+
+
 def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=None, depth_only=False,
-        warp=False):  # fmt: skip
+        warp=False, profile_dir="", pallas=False):  # fmt: skip
     wcfg = forest.WorldConfig(sparsity=sparsity)
     cam = depth.CameraConfig()
     ecfg = env.EnvConfig(world=wcfg, camera=cam)
@@ -112,7 +137,15 @@ def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=No
         worlds = gen_b(keys)
         pos, quat = _poses(jax.random.PRNGKey(b + 1), worlds, wcfg)
         t_render = _time(render_b, worlds, pos, quat, reps=reps)
+        if profile_dir:
+            prof = trace_summary.profile(
+                functools.partial(render_b, worlds, pos, quat), 5, f"{profile_dir}/depth_{b}"
+            )
+            print(trace_summary.format_table(prof, f"depth render, {b} worlds"), flush=True)
         row = {"worlds": b, "depth_fps": b / t_render, "phys_sps": float("nan"), "env_sps": float("nan")}
+        row["pallas_fps"] = row["pallas_err"] = row["pallas_agree"] = float("nan")
+        if pallas:
+            row.update(_pallas(cam, worlds, pos, quat, render_b, reps, profile_dir))
         row["warp_fps"] = _warp_fps(wcfg, cam, worlds, pos, quat, reps) if warp else float("nan")
         if not depth_only:
             d_b = jax.vmap(lambda p: quadrotor.init_data(mx, p))(pos)
@@ -149,6 +182,13 @@ def main(argv=None):
     ap.add_argument("--sparsity", type=float, default=10.0)
     ap.add_argument("--depth-only", action="store_true", help="skip the physics and env columns")
     ap.add_argument("--warp", action="store_true", help="also time envs.depth_warp (needs warp-lang)")
+    ap.add_argument(
+        "--pallas",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="also time envs.depth_pallas (auto: on a GPU; elsewhere it runs interpreted, slowly)",
+    )
+    ap.add_argument("--profile-dir", default="", help="trace each render there and print its kernel table")
     args = ap.parse_args(argv)
     worlds, reps, base_max = args.worlds, args.reps, args.baseline_max
     if args.quick:
@@ -160,18 +200,29 @@ def main(argv=None):
         "(capsule trunks + ground) of the batch's first world"
     )
     head = f"{'worlds':>7} {'depth fr/s':>12} {'physics st/s':>13} {'env st/s':>10} "
-    head += f"{'base worlds':>11} {'base fr/s':>10} {'speed-up':>9} {'warp fr/s':>10}"
+    head += f"{'base worlds':>11} {'base fr/s':>10} {'speed-up':>9} {'warp fr/s':>10} {'pallas fr/s':>11} "
+    head += f"{'pallas/xla':>10} {'pallas max err m':>16} {'hit agree':>9}"
     print(head, flush=True)
 
     def show(r):
         print(
             f"{r['worlds']:>7} {r['depth_fps']:>12.4g} {r['phys_sps']:>13.4g} {r['env_sps']:>10.4g} "
-            f"{r['base_worlds']:>11} {r['base_fps']:>10.4g} {r['ratio']:>8.1f}x {r['warp_fps']:>10.4g}",
+            f"{r['base_worlds']:>11} {r['base_fps']:>10.4g} {r['ratio']:>8.1f}x {r['warp_fps']:>10.4g} "
+            f"{r['pallas_fps']:>11.4g} {r['pallas_fps'] / r['depth_fps']:>9.2f}x {r['pallas_err']:>16.3g} "
+            f"{r['pallas_agree']:>9.6f}",
             flush=True,
         )
 
     rows = run(
-        worlds, reps, base_max, args.sparsity, progress=show, depth_only=args.depth_only, warp=args.warp
+        worlds,
+        reps,
+        base_max,
+        args.sparsity,
+        progress=show,
+        depth_only=args.depth_only,
+        warp=args.warp,
+        profile_dir=args.profile_dir,
+        pallas=args.pallas == "on" or (args.pallas == "auto" and jax.default_backend() == "gpu"),
     )
     return rows
 

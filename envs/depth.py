@@ -48,6 +48,9 @@ class CameraConfig:
     tiles: tuple[int, int] = (1, 8)  # culling tiles (rows, columns): 8 strips of 20 columns
     k_trees: int = 16  # trunks ray-cast per tile before the fallback loop
     k_boxes: int = 12  # boxes ray-cast per tile before the fallback loop
+    # "xla": this module; "pallas": envs.depth_pallas (one Triton kernel per tile, looping over that
+    # tile's own culling survivors; interpreted off a GPU); "auto": pallas on a GPU, xla elsewhere.
+    backend: str = "xla"
 
     def __post_init__(self):
         for name in ("width", "height", "k_trees", "k_boxes"):
@@ -57,6 +60,8 @@ class CameraConfig:
             raise ValueError(f"CameraConfig.hfov_deg={self.hfov_deg!r} must be in (0, 180)")
         if not self.max_range > 0:
             raise ValueError(f"CameraConfig.max_range={self.max_range!r} must be > 0")
+        if self.backend not in ("xla", "pallas", "auto"):
+            raise ValueError(f"CameraConfig.backend={self.backend!r} must be 'xla', 'pallas' or 'auto'")
         ty, tx = self.tiles
         if ty < 1 or tx < 1 or self.height % ty or self.width % tx:
             raise ValueError(
@@ -255,8 +260,17 @@ def _cast(score_N, k, hit_fn, n_pix):
     return t_P, n_vis
 
 
+def use_pallas(cfg: CameraConfig) -> bool:
+    """Whether `render` runs envs.depth_pallas (``cfg.backend``, resolved on the default JAX backend)."""
+    return cfg.backend == "pallas" or (cfg.backend == "auto" and jax.default_backend() == "gpu")
+
+
 def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
     """Depth (H, W) and, per tile, the numbers of trees and boxes that passed culling (T,), (T,)."""
+    if use_pallas(cfg):
+        from envs import depth_pallas
+
+        return depth_pallas.render_with_stats(world, cam_pos_x3, cam_R_3x3, cfg)
     dirs_3xTxP = _world_dirs(cfg, cam_R_3x3)
     n_pix = dirs_3xTxP[0].shape[1]
     pz, dz = cam_pos_x3[2], dirs_3xTxP[2]

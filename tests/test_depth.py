@@ -1,5 +1,6 @@
 """Depth renderer against MuJoCo's C ray caster, closed-form geometry and its own culling."""
 
+import dataclasses
 import functools
 import math
 
@@ -57,25 +58,30 @@ def _compare(world, pos, rot, cfg=CAM):
     return agree, np.abs(ours - ref)[both].max(), ref, gid
 
 
+PALLAS = dataclasses.replace(CAM, backend="pallas")  # envs.depth_pallas, interpreted off a GPU
+
+
+@pytest.mark.parametrize("cam", [CAM, PALLAS], ids=["xla", "pallas"])
 @pytest.mark.parametrize(
     "kwargs", [{"sparsity": 10.0}, {"sparsity": 15.0}, {"layout": "indoor"}], ids=["s10", "s15", "indoor"]
 )
-def test_matches_mujoco_ray_caster(kwargs):
+def test_matches_mujoco_ray_caster(kwargs, cam):
     world = forest.generate(jax.random.PRNGKey(7), forest.WorldConfig(**kwargs))
     pos, rot = _poses(np.random.default_rng(0), world, 8, tilt=0.5)
-    agree, err, ref, gid = _compare(world, pos, rot)
+    agree, err, ref, gid = _compare(world, pos, rot, cam)
     assert agree >= 0.999
     assert err < 1e-3
     obstacle_px = (ref > 0) & (gid > 0)  # geom 0 is the ground: the scenes really contain obstacles
     assert obstacle_px.mean() > 0.05 and (ref == 0).mean() > 0.05
 
 
-def test_tree_tops_from_above_match_mujoco():
+@pytest.mark.parametrize("cam", [CAM, PALLAS], ids=["xla", "pallas"])
+def test_tree_tops_from_above_match_mujoco(cam):
     world = forest.generate(jax.random.PRNGKey(3), forest.WorldConfig(tree_height=3.0))
     rng = np.random.default_rng(1)
     pos = np.column_stack([rng.uniform(10, 40, 6), rng.uniform(-5, 5, 6), np.full(6, 5.0)])
     rot = [Rotation.from_euler("ZYX", [rng.uniform(-3, 3), 1.1, 0.0]).as_matrix() for _ in range(6)]
-    agree, err, ref, gid = _compare(world, pos.astype(np.float32), np.asarray(rot, np.float32))
+    agree, err, ref, gid = _compare(world, pos.astype(np.float32), np.asarray(rot, np.float32), cam)
     assert agree >= 0.999 and err < 1e-3
     assert ((gid > 0) & (ref > 0)).any()  # caps seen
 
@@ -108,6 +114,7 @@ def test_intrinsics_and_bad_config():
         ({"width": 0}, "width=0"),
         ({"height": 0}, "height=0"),
         ({"tiles": (1, 7)}, r"tiles=\(1, 7\)"),
+        ({"backend": "cuda"}, "backend='cuda'"),
     ]:
         with pytest.raises(ValueError, match=msg):
             depth.CameraConfig(**kwargs)
@@ -139,6 +146,23 @@ def test_fallback_chunks_keep_every_obstacle():
     assert int(n_t.max()) > 3 * small.k_trees  # several extra chunks were needed
     agree, err, _, _ = _compare(world, pos, rot, small)
     assert agree >= 0.999 and err < 1e-3
+
+
+def test_pallas_casts_every_survivor_of_a_dense_tile():
+    """envs.depth_pallas has no K: one tile over the whole image, seeing 12 m, holds more trunks than
+    the XLA path's K = 16 slots, and its image is still MuJoCo's and the XLA renderer's."""
+    one_tile = depth.CameraConfig(width=40, height=24, tiles=(1, 1), max_range=12.0)
+    pallas = dataclasses.replace(one_tile, backend="pallas")
+    world = forest.generate(jax.random.PRNGKey(5), forest.WorldConfig(sparsity=5.0))
+    pos, rot = _poses(np.random.default_rng(3), world, 8, tilt=0.7)
+    _, n_t, _ = _renderer(pallas)(world, jnp.asarray(pos), jnp.asarray(rot))
+    assert int(n_t.max()) > one_tile.k_trees
+    agree, err, _, _ = _compare(world, pos, rot, pallas)
+    assert agree >= 0.999 and err < 2e-3  # float32 at 12 m: the XLA path's error is the same 1.02 mm
+    run = (_renderer(c)(world, jnp.asarray(pos), jnp.asarray(rot))[0] for c in (pallas, one_tile))
+    ours, xla = (np.asarray(x) for x in run)
+    assert np.mean((ours > 0) == (xla > 0)) >= 0.9999
+    assert np.abs(ours - xla)[(ours > 0) & (xla > 0)].max() < 1e-4
 
 
 @pytest.mark.slow
