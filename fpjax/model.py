@@ -293,17 +293,27 @@ def modulations(params, cfg: ModelConfig, t_video, t_action):
 
 
 def _block(p, cfg: ModelConfig, xs, mods, ang_NxK2, mask):
-    """One MoT layer: per-stream modulation and projections around one joint attention."""
-    qs, ks, vs = [], [], []
+    """One MoT layer: per-stream modulation and projections around one joint attention.
+
+    The streams' QKV projections are joined once, as (B, N, 3 H K), and the per-stream qk-norm
+    weights become per-token rows: one concatenation per layer instead of one each for q, k and v
+    (each is a kernel of its own, forward and backward, on the GPU)."""
+    qkvs, q_w, k_w = [], [], []
+    sizes = stream_sizes(cfg)
     for s in streams(cfg):
         shift, scale = mods[s][0], mods[s][1]
-        q, k, v = att.project_qkv(
-            p[s]["attn"], nn.modulate(nn.layernorm({}, xs[s]), shift, scale), cfg.n_heads
-        )
-        qs.append(q)
-        ks.append(k)
-        vs.append(v)
-    q, k, v = (jnp.concatenate(t, axis=1) for t in (qs, ks, vs))
+        h = nn.modulate(nn.layernorm({}, xs[s]), shift, scale)
+        qkvs.append(nn.linear(p[s]["attn"]["qkv"], h))
+        if cfg.qk_norm:
+            q_w.append(jnp.broadcast_to(p[s]["attn"]["q_norm"]["weight"], (sizes[s], cfg.head_dim)))
+            k_w.append(jnp.broadcast_to(p[s]["attn"]["k_norm"]["weight"], (sizes[s], cfg.head_dim)))
+    qkv = jnp.concatenate(qkvs, axis=1)
+    B, N, _ = qkv.shape
+    qkv = qkv.reshape(B, N, 3, cfg.n_heads, cfg.head_dim)
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    if cfg.qk_norm:  # att.project_qkv's qk-norm, with each token's own stream weights
+        q = nn.rmsnorm({"weight": jnp.concatenate(q_w)[:, None]}, q)
+        k = nn.rmsnorm({"weight": jnp.concatenate(k_w)[:, None]}, k)
     o = att.attend(att.apply_rope(q, ang_NxK2), att.apply_rope(k, ang_NxK2), v, mask)
     out, start = {}, 0
     for s, n in stream_sizes(cfg).items():
