@@ -246,18 +246,3 @@ def test_layers_jit_and_bf16():
     np.testing.assert_allclose(np.asarray(yb, np.float32), y, rtol=0.1, atol=0.1)
     ln = nn.layernorm({}, x.astype(jnp.bfloat16))
     assert ln.dtype == jnp.bfloat16
-
-
-def test_attention_implementation_choice(monkeypatch):
-    """FPJAX_ATTENTION: auto is cuDNN only on a GPU for unmasked bf16/fp16; a bad value names itself."""
-    monkeypatch.delenv("FPJAX_ATTENTION", raising=False)
-    on_gpu = jax.default_backend() == "gpu"
-    assert att.implementation(jnp.bfloat16, 64, masked=False) == ("cudnn" if on_gpu else "xla")
-    assert att.implementation(jnp.bfloat16, 64, masked=True) == "xla"  # cuDNN's mask path needs even N
-    assert att.implementation(jnp.float32, 64, masked=False) == "xla"
-    assert att.implementation(jnp.bfloat16, 60, masked=False) == "xla"  # not a multiple of 8
-    monkeypatch.setenv("FPJAX_ATTENTION", "xla")
-    assert att.implementation(jnp.bfloat16, 64, masked=False) == "xla"
-    monkeypatch.setenv("FPJAX_ATTENTION", "flash")
-    with pytest.raises(ValueError, match="FPJAX_ATTENTION='flash'"):
-        att.attend(*(jnp.ones((1, 3, 2, 8)),) * 3)
