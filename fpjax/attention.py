@@ -10,13 +10,6 @@ Masks are boolean, True = the query may attend to the key. Masked logits are rep
 the finite MASK_VALUE, never -inf: a fully masked row then softmaxes to a uniform row instead of NaN,
 and the constant is representable in fp16 for the exported model. Softmax runs in float32.
 
-Implementation: ``attend`` runs our own einsum-softmax-einsum ("xla") or cuDNN's fused flash-attention
-kernel through `jax.nn.dot_product_attention` ("cudnn": one kernel forward, one backward, instead of
-a dozen transposes, reductions and matmuls per layer). The environment variable FPJAX_ATTENTION,
-read when a function is traced, picks it: "auto" (default) takes cuDNN on a GPU for bf16/fp16 inputs
-without a mask (Phase 2, inference) and ours everywhere else; "xla" and "cudnn" force one. The two
-agree to rounding (train.bench measures it on the GPU); exports always use ours.
-
 Parameters (torch names): ``qkv`` linear (3 H K, D) with q, k, v stacked in that order, ``proj``
 linear (D, H K), and with qk-norm ``q_norm`` / ``k_norm`` RMSNorm over K (applied before RoPE).
 
@@ -26,7 +19,6 @@ Shape legend: B batch, N tokens, H heads, K head dim, D model width, A position 
 from __future__ import annotations
 
 import math
-import os
 
 import jax
 import jax.numpy as jnp
@@ -75,25 +67,8 @@ def apply_rope(x_BxNxHxK, ang_NxK2):
     return out.reshape(x.shape).astype(x_BxNxHxK.dtype)
 
 
-IMPLS = ("auto", "xla", "cudnn")
-
-
-def implementation(dtype, head_dim: int, masked: bool) -> str:
-    """ "xla" or "cudnn" for these inputs under FPJAX_ATTENTION (see the module docstring)."""
-    choice = os.environ.get("FPJAX_ATTENTION", "auto")
-    if choice not in IMPLS:
-        raise ValueError(f"FPJAX_ATTENTION={choice!r} must be one of {IMPLS}")
-    if choice != "auto":
-        return choice
-    fits = jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and head_dim % 8 == 0 and head_dim <= 128
-    return "cudnn" if fits and not masked and jax.default_backend() == "gpu" else "xla"
-
-
 def attend(q_BxNxHxK, k_BxMxHxK, v_BxMxHxK, mask=None):
     """softmax(q k^T / sqrt(K)) v per head. ``mask``: bool, broadcastable to (B, H, N, M)."""
-    if implementation(q_BxNxHxK.dtype, q_BxNxHxK.shape[-1], mask is not None) == "cudnn":
-        m = None if mask is None else jnp.broadcast_to(mask, (1, 1) + mask.shape[-2:])
-        return jax.nn.dot_product_attention(q_BxNxHxK, k_BxMxHxK, v_BxMxHxK, mask=m, implementation="cudnn")
     scale = 1.0 / math.sqrt(q_BxNxHxK.shape[-1])
     logits = jnp.einsum("bnhk,bmhk->bhnm", q_BxNxHxK, k_BxMxHxK).astype(jnp.float32) * scale
     if mask is not None:

@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax import attention as att
 from fpjax import flow, model_cost, optim
 from fpjax import model as M
 from train import loop, trace_summary
@@ -44,9 +43,6 @@ class BenchConfig:
     sweep: tuple[int, ...] = (1024, 2048)  # further batch sizes, step time and MFU only
     profile_dir: str = ""  # non-empty: trace the step and the plan there, print kernel tables
     plan_only: bool = False  # skip the train step (e.g. to compare XLA_FLAGS on the plan alone)
-    # Where FPJAX_ATTENTION resolves to cuDNN (a GPU, bf16): also time the step with our XLA attention
-    # in the same run (fpjax.attention), beside its loss on the same batches.
-    attention_baseline: bool = True
     out: str = ""
 
 
@@ -129,10 +125,8 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
     xla = compiled.cost_analysis()
     xla = xla[0] if isinstance(xla, list | tuple) else xla
     rows = {"xla_step_gflop": float(xla.get("flops", float("nan"))) / 1e9 if xla else float("nan")}
-    for i in range(max(1, cfg.warmup)):
+    for i in range(cfg.warmup):
         state, m = step(state, batches[i % 3])
-        if i == 0:  # same init and batch in every run: the attention implementations' losses compare
-            rows["first_loss"] = float(m["loss"])
     jax.block_until_ready(m)
     t = []
     for i in range(cfg.steps):
@@ -163,29 +157,6 @@ def _add_mfu(r: dict, peak: float | None, ceiling: float) -> None:
     r["mfu_vs_datasheet"] = r["achieved_tflops"] / peak if peak else float("nan")
     r["mfu_vs_measured_matmul"] = r["achieved_tflops"] / ceiling
     _progress(r)
-
-
-def _attention_baseline(mcfg, cfg: BenchConfig, rows: dict) -> dict:
-    """The train step again with FPJAX_ATTENTION=xla in the same run, and the two steps' losses.
-
-    The plan runs in float32 (train.policy), where "auto" is our XLA attention anyway."""
-    old = os.environ.get("FPJAX_ATTENTION")
-    os.environ["FPJAX_ATTENTION"] = "xla"
-    try:
-        r, holder, _ = time_train_step(mcfg, cfg, cfg.batch_size)
-        del holder
-    finally:
-        if old is None:
-            del os.environ["FPJAX_ATTENTION"]
-        else:
-            os.environ["FPJAX_ATTENTION"] = old
-    out = {
-        "xla_attention_step_ms": r["step_ms"],
-        "cudnn_step_speedup": r["step_ms"] / rows["step_ms"],
-        "xla_attention_first_loss": r["first_loss"],
-    }
-    _progress(out)
-    return out
 
 
 def main(cfg: BenchConfig) -> dict:
@@ -259,13 +230,6 @@ def main(cfg: BenchConfig) -> dict:
             rows[f"{name}_kernels"] = profiles[title]["kernels"]
         if "train_step" in profiles:
             rows["step_kernels"] = profiles["train_step"]["kernels"]
-    if (
-        cfg.attention_baseline
-        and not cfg.plan_only
-        and att.implementation(cfg.dtype, mcfg.head_dim, False) == "cudnn"
-    ):
-        rows["attention"] = "cudnn"
-        rows.update(_attention_baseline(mcfg, cfg, rows))
     # The sweep comes last: its large-batch compiles are the slowest part, and a timeout there
     # should not cost the plan's numbers.
     for batch_size in () if cfg.plan_only else cfg.sweep:
