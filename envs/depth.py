@@ -15,6 +15,9 @@ and the loop runs zero times when K suffices. K = 16 trunks and 12 boxes cover e
 at sparsity 10 and 15 and indoors with roll and pitch up to 0.45 rad; steeper attitudes see deeper
 (the z-depth limit reaches far along rays above a pitched-down axis) and use the fallback.
 
+On a GPU the default ``CameraConfig.backend="auto"`` renders with envs.depth_pallas instead: the same
+culling, then one kernel per tile that casts only that tile's survivors (no K, no fallback loop).
+
 Shape legend: H x W image, T tiles, P pixels (P_t per tile), K selected obstacles, N trees, M boxes;
 ``dirs_3xTxP`` ray direction components (dx, dy, dz), ``t_PxK`` hit parameters, ``R_3x3`` camera to
 world (columns: forward, left, up).
@@ -48,9 +51,10 @@ class CameraConfig:
     tiles: tuple[int, int] = (1, 8)  # culling tiles (rows, columns): 8 strips of 20 columns
     k_trees: int = 16  # trunks ray-cast per tile before the fallback loop
     k_boxes: int = 12  # boxes ray-cast per tile before the fallback loop
-    # "xla": this module; "pallas": envs.depth_pallas (one Triton kernel per tile, looping over that
-    # tile's own culling survivors; interpreted off a GPU); "auto": pallas on a GPU, xla elsewhere.
-    backend: str = "xla"
+    # "auto": envs.depth_pallas on a GPU (one Triton kernel per tile, looping over that tile's own
+    # culling survivors: 8.6x this module's frames/s on an H100), this module elsewhere;
+    # "xla": this module; "pallas": envs.depth_pallas (interpreted off a GPU: slow).
+    backend: str = "auto"
 
     def __post_init__(self):
         for name in ("width", "height", "k_trees", "k_boxes"):
