@@ -219,6 +219,9 @@ def ray_boxes(o_x3, d_P3, center_Kx3, half_Kx3, yaw_K):
     c, s = jnp.cos(yaw_K), jnp.sin(yaw_K)
     rel = o_x3 - center_Kx3
     o_l = (c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2])
+    # Per box, once: without the barrier XLA fuses the cos and sin into the per-pixel loop and
+    # recomputes them for every pixel (20 % of a forest frame on the CPU, with one padded box).
+    c, s, o_l = jax.lax.optimization_barrier((c, s, o_l))
     dx, dy, dz = (d[:, None] for d in d_P3)
     d_l = (c * dx + s * dy, -s * dx + c * dy, dz)
     tiny = 1e-12
