@@ -4,8 +4,9 @@ For each world count B it times, on the device JAX has:
 - depth frames/s of envs.depth (B different forests, one camera each, random poses along the route);
 - physics steps/s: mjx.step under the 100 Hz controller, 50 steps (one replan interval) per call;
 - env steps/s: a full envs.env step (control, physics, collision, render, state vector);
-- envs.depth_pallas's frames/s on the same scenes and its agreement with envs.depth (``--pallas``,
-  default on a GPU), with a speed-up column pallas / xla;
+- depth frames/s of the renderer ``--backend`` picks (CameraConfig.backend, default auto: the Pallas
+  one on a GPU) and, with ``--compare`` (default on a GPU), the other backend's on the same scenes,
+  their ratio, largest difference and hit/miss agreement;
 - optionally (``--profile-dir``) a kernel table of the render (train.trace_summary);
 - optionally (``--warp``) the second backend, MJX's Warp renderer (envs.depth_warp), on the same scenes;
 - the brute-force baseline: every pixel ray-cast with `mjx.ray` against every geom of an MjModel of the
@@ -21,6 +22,7 @@ Shape legend: B worlds, P pixels, G geoms.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import time
 
@@ -93,30 +95,32 @@ def _warp_fps(wcfg, cam, worlds, pos_Bx3, quat_Bx4, reps: int) -> float:
     return pos_Bx3.shape[0] / _time(jax.jit(renderer), worlds, cam_pos, cam_r, reps=reps)
 
 
-def _pallas(cam, worlds, pos_Bx3, quat_Bx4, render_b, reps: int, profile_dir: str) -> dict:
-    """Frames/s of envs.depth_pallas on the same scenes, and its agreement with envs.depth there."""
-    from envs import depth_pallas
-
-    fn = jax.jit(jax.vmap(lambda w, p, q: depth_pallas.render_body(w, p, q, cam)))
+def _other_backend(cam, worlds, pos_Bx3, quat_Bx4, render_b, reps: int, profile_dir: str) -> dict:
+    """Frames/s of the other depth backend (xla <-> pallas) on the same scenes, and its agreement with
+    the main one's images there."""
+    other = dataclasses.replace(cam, backend="xla" if depth.use_pallas(cam) else "pallas")
+    fn = jax.jit(jax.vmap(lambda w, p, q: depth.render_body(w, p, q, other)))
     t = _time(fn, worlds, pos_Bx3, quat_Bx4, reps=reps)
     if profile_dir:
         b = pos_Bx3.shape[0]
-        prof = trace_summary.profile(lambda: fn(worlds, pos_Bx3, quat_Bx4), 5, f"{profile_dir}/pallas_{b}")
-        print(trace_summary.format_table(prof, f"pallas depth render, {b} worlds"), flush=True)
-    ours, ref = fn(worlds, pos_Bx3, quat_Bx4), render_b(worlds, pos_Bx3, quat_Bx4)
+        prof = trace_summary.profile(
+            functools.partial(fn, worlds, pos_Bx3, quat_Bx4), 5, f"{profile_dir}/{other.backend}_{b}"
+        )
+        print(trace_summary.format_table(prof, f"{other.backend} depth render, {b} worlds"), flush=True)
+    ours, ref = render_b(worlds, pos_Bx3, quat_Bx4), fn(worlds, pos_Bx3, quat_Bx4)
     both = (ours > 0) & (ref > 0)
     err = jnp.max(jnp.where(both, jnp.abs(ours - ref), 0.0))
     return {
-        "pallas_fps": pos_Bx3.shape[0] / t,
-        "pallas_err": float(err),
-        "pallas_agree": float(jnp.mean((ours > 0) == (ref > 0))),
+        "other_fps": pos_Bx3.shape[0] / t,
+        "other_err": float(err),
+        "other_agree": float(jnp.mean((ours > 0) == (ref > 0))),
     }
 
 
 def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=None, depth_only=False,
-        warp=False, profile_dir="", pallas=False):  # fmt: skip
+        warp=False, profile_dir="", compare=False, backend="auto"):  # fmt: skip
     wcfg = forest.WorldConfig(sparsity=sparsity)
-    cam = depth.CameraConfig()
+    cam = depth.CameraConfig(backend=backend)
     ecfg = env.EnvConfig(world=wcfg, camera=cam)
     qcfg, ccfg = ecfg.quad, ecfg.control
     mx = quadrotor.put_model(qcfg)
@@ -143,9 +147,9 @@ def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=No
             )
             print(trace_summary.format_table(prof, f"depth render, {b} worlds"), flush=True)
         row = {"worlds": b, "depth_fps": b / t_render, "phys_sps": float("nan"), "env_sps": float("nan")}
-        row["pallas_fps"] = row["pallas_err"] = row["pallas_agree"] = float("nan")
-        if pallas:
-            row.update(_pallas(cam, worlds, pos, quat, render_b, reps, profile_dir))
+        row["other_fps"] = row["other_err"] = row["other_agree"] = float("nan")
+        if compare:
+            row.update(_other_backend(cam, worlds, pos, quat, render_b, reps, profile_dir))
         row["warp_fps"] = _warp_fps(wcfg, cam, worlds, pos, quat, reps) if warp else float("nan")
         if not depth_only:
             d_b = jax.vmap(lambda p: quadrotor.init_data(mx, p))(pos)
@@ -183,33 +187,39 @@ def main(argv=None):
     ap.add_argument("--depth-only", action="store_true", help="skip the physics and env columns")
     ap.add_argument("--warp", action="store_true", help="also time envs.depth_warp (needs warp-lang)")
     ap.add_argument(
-        "--pallas",
+        "--backend", choices=("auto", "xla", "pallas"), default="auto", help="CameraConfig.backend"
+    )
+    ap.add_argument(
+        "--compare",
         choices=("auto", "on", "off"),
         default="auto",
-        help="also time envs.depth_pallas (auto: on a GPU; elsewhere it runs interpreted, slowly)",
+        help="also time the other depth backend on the same scenes (auto: on a GPU; off one, pallas "
+        "runs interpreted, slowly)",
     )
     ap.add_argument("--profile-dir", default="", help="trace each render there and print its kernel table")
     args = ap.parse_args(argv)
     worlds, reps, base_max = args.worlds, args.reps, args.baseline_max
     if args.quick:
         worlds, reps, base_max = [1, 8], 1, min(base_max, 8)
-    cam = depth.CameraConfig()
+    cam = depth.CameraConfig(backend=args.backend)
+    main_be = "pallas" if depth.use_pallas(cam) else "xla"
+    other_be = "xla" if main_be == "pallas" else "pallas"
     print(
         f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); depth {cam.width}x"
-        f"{cam.height}, sparsity {args.sparsity}; baseline: mjx.ray per pixel over every geom "
-        "(capsule trunks + ground) of the batch's first world"
+        f"{cam.height}, sparsity {args.sparsity}, renderer {main_be} (backend={args.backend}); baseline: "
+        "mjx.ray per pixel over every geom (capsule trunks + ground) of the batch's first world"
     )
     head = f"{'worlds':>7} {'depth fr/s':>12} {'physics st/s':>13} {'env st/s':>10} "
-    head += f"{'base worlds':>11} {'base fr/s':>10} {'speed-up':>9} {'warp fr/s':>10} {'pallas fr/s':>11} "
-    head += f"{'pallas/xla':>10} {'pallas max err m':>16} {'hit agree':>9}"
+    head += f"{'base worlds':>11} {'base fr/s':>10} {'speed-up':>9} {'warp fr/s':>10} "
+    head += f"{other_be + ' fr/s':>11} {main_be + '/' + other_be:>10} {'max diff m':>10} {'hit agree':>9}"
     print(head, flush=True)
 
     def show(r):
         print(
             f"{r['worlds']:>7} {r['depth_fps']:>12.4g} {r['phys_sps']:>13.4g} {r['env_sps']:>10.4g} "
             f"{r['base_worlds']:>11} {r['base_fps']:>10.4g} {r['ratio']:>8.1f}x {r['warp_fps']:>10.4g} "
-            f"{r['pallas_fps']:>11.4g} {r['pallas_fps'] / r['depth_fps']:>9.2f}x {r['pallas_err']:>16.3g} "
-            f"{r['pallas_agree']:>9.6f}",
+            f"{r['other_fps']:>11.4g} {r['depth_fps'] / r['other_fps']:>9.2f}x {r['other_err']:>10.3g} "
+            f"{r['other_agree']:>9.6f}",
             flush=True,
         )
 
@@ -222,7 +232,8 @@ def main(argv=None):
         depth_only=args.depth_only,
         warp=args.warp,
         profile_dir=args.profile_dir,
-        pallas=args.pallas == "on" or (args.pallas == "auto" and jax.default_backend() == "gpu"),
+        compare=args.compare == "on" or (args.compare == "auto" and jax.default_backend() == "gpu"),
+        backend=args.backend,
     )
     return rows
 
