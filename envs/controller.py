@@ -25,8 +25,6 @@ from envs.quadrotor import QuadConfig, QuadState
 from fpjax import bernstein as bz
 from fpjax.statevec import quat_to_mat
 
-_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
-
 
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
@@ -75,7 +73,7 @@ def control(state: QuadState, ref: FlatRef, qcfg: QuadConfig, ccfg: ControllerCo
     h_max = fz * math.tan(math.radians(ccfg.max_tilt_deg))
     h = jnp.linalg.norm(f_des[:2])
     f_des = jnp.concatenate([f_des[:2] * jnp.minimum(1.0, h_max / jnp.maximum(h, 1e-9)), fz[None]])
-    thrust = jnp.dot(f_des, r_wb[:, 2], precision=_HI)
+    thrust = jnp.dot(f_des, r_wb[:, 2], precision=bz.HIGHEST)
 
     b3 = _unit(f_des)
     b1c = jnp.array([jnp.cos(ref.yaw), jnp.sin(ref.yaw), 0.0])
@@ -83,12 +81,18 @@ def control(state: QuadState, ref: FlatRef, qcfg: QuadConfig, ccfg: ControllerCo
     b1 = jnp.cross(b2, b3)
     r_d = jnp.stack([b1, b2, b3], axis=1)
     # Desired body rates from the jerk: the thrust direction turns with the jerk's normal part.
-    hw = (m / jnp.linalg.norm(f_des)) * (ref.jerk_x3 - jnp.dot(b3, ref.jerk_x3, precision=_HI) * b3)
-    w_d = jnp.array([-jnp.dot(hw, b2, precision=_HI), jnp.dot(hw, b1, precision=_HI), ref.yaw_rate * b3[2]])
+    hw = (m / jnp.linalg.norm(f_des)) * (ref.jerk_x3 - jnp.dot(b3, ref.jerk_x3, precision=bz.HIGHEST) * b3)
+    w_d = jnp.array(
+        [-jnp.dot(hw, b2, precision=bz.HIGHEST), jnp.dot(hw, b1, precision=bz.HIGHEST), ref.yaw_rate * b3[2]]
+    )
 
     inertia = jnp.asarray(qcfg.inertia)
-    e_r = 0.5 * _vee(jnp.matmul(r_d.T, r_wb, precision=_HI) - jnp.matmul(r_wb.T, r_d, precision=_HI))
-    e_w = state.omega_x3 - jnp.matmul(jnp.matmul(r_wb.T, r_d, precision=_HI), w_d, precision=_HI)
+    e_r = 0.5 * _vee(
+        jnp.matmul(r_d.T, r_wb, precision=bz.HIGHEST) - jnp.matmul(r_wb.T, r_d, precision=bz.HIGHEST)
+    )
+    e_w = state.omega_x3 - jnp.matmul(
+        jnp.matmul(r_wb.T, r_d, precision=bz.HIGHEST), w_d, precision=bz.HIGHEST
+    )
     w = state.omega_x3
     moment = -inertia * (ccfg.kr * e_r + ccfg.kw * e_w) + jnp.cross(w, inertia * w)
     return quadrotor.mix(jnp.concatenate([thrust[None], moment]), qcfg)

@@ -30,8 +30,6 @@ import numpy as np
 from envs import forest
 from fpjax import bernstein as bz
 
-_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
-
 
 @dataclasses.dataclass(frozen=True)
 class ExpertConfig:
@@ -117,7 +115,7 @@ def candidates(p0_x3, v0_x3, a0_x3, goal_x3, speed, cfg: ExpertConfig):
     b7 = p_end_Cx3
     b6 = b7 - T / 7.0 * v_end_Cx3
     fixed_Cx5x3 = jnp.concatenate([jnp.broadcast_to(b012, (b7.shape[0], 3, 3)), b6[:, None], b7[:, None]], 1)
-    b345 = jnp.einsum("ij,cjd->cid", jnp.asarray(_min_jerk_matrices(T)), fixed_Cx5x3, precision=_HI)
+    b345 = jnp.einsum("ij,cjd->cid", jnp.asarray(_min_jerk_matrices(T)), fixed_Cx5x3, precision=bz.HIGHEST)
     return jnp.concatenate([fixed_Cx5x3[:, :3], b345, fixed_Cx5x3[:, 3:]], 1)
 
 

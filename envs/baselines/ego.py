@@ -38,8 +38,6 @@ from envs import expert as expertlib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
 
-_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
-
 BIG = 1.0e8  # squared cells: "no obstacle" in the distance transform
 
 
@@ -109,7 +107,7 @@ def depth_points(depth_HxW, pos_x3, quat_x4, cam: depth.CameraConfig):
     cam_pos, cam_R = depth.camera_pose(pos_x3, quat_x4, cam)
     d = depth_HxW.reshape(-1)
     pts = cam_pos + jnp.matmul(
-        d[:, None] * jnp.asarray(depth.pixel_dirs(cam)).reshape(-1, 3), cam_R.T, precision=_HI
+        d[:, None] * jnp.asarray(depth.pixel_dirs(cam)).reshape(-1, 3), cam_R.T, precision=bz.HIGHEST
     )
     return pts, d > 0
 

@@ -33,8 +33,6 @@ from envs import expert as expertlib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
 
-_HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
-
 FREE = 1.0e3  # m, depth given to pixels without a return and to the padding: never nearer than a point
 
 
@@ -114,7 +112,9 @@ def camera_in_ego(q_ego_x4, cam: depth.CameraConfig):
 
 def classify(table, pts_Px3, cam_pos_x3, cam_R_3x3, radius, cfg: YopoConfig, cam: depth.CameraConfig):
     """Per ego-frame point: (hit, unknown) booleans for a sphere of `radius`, (P,), (P,)."""
-    pc = jnp.matmul(pts_Px3 - cam_pos_x3, cam_R_3x3, precision=_HI)  # (forward, left, up) camera coordinates
+    pc = jnp.matmul(
+        pts_Px3 - cam_pos_x3, cam_R_3x3, precision=bz.HIGHEST
+    )  # (forward, left, up) camera coordinates
     z = pc[:, 0]
     zs = jnp.maximum(z, 1e-3)
     f = cam.focal
