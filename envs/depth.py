@@ -267,6 +267,21 @@ def _cast(score_N, k, hit_fn, n_pix):
     return t_P, n_vis
 
 
+def cull(world: World, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
+    """`_score` of every tree and every box for every tile: (T, N), (T, M), +inf where culled."""
+    trees, zeros = world.trees_Nx3, jnp.zeros_like(world.trees_Nx3[:, 2])
+    score_t = _score(
+        lambda n: _support_cyl(n, trees[:, :2], trees[:, 2], zeros, zeros + world.tree_h),
+        world.tree_valid_N,
+        cam_pos_x3,
+        cam_R_3x3,
+        cfg,
+    )
+    ctr, half, yaw = world.box_center_Mx3, world.box_half_Mx3, world.box_yaw_M
+    score_b = _score(lambda n: _support_box(n, ctr, half, yaw), world.box_valid_M, cam_pos_x3, cam_R_3x3, cfg)
+    return score_t, score_b
+
+
 def use_pallas(cfg: CameraConfig) -> bool:
     """Whether `render` runs envs.depth_pallas (``cfg.backend``, resolved on the default JAX backend)."""
     return cfg.backend == "pallas" or (cfg.backend == "auto" and jax.default_backend() == "gpu")
@@ -284,19 +299,11 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
     t_ground = jnp.where((dz < 0) & (pz > 0), pz / jnp.where(dz < 0, -dz, 1.0), INF)
 
     trees, h = world.trees_Nx3, world.tree_h
-    zeros = jnp.zeros_like(trees[:, 2])
-    score_t = _score(
-        lambda n: _support_cyl(n, trees[:, :2], trees[:, 2], zeros, zeros + h),
-        world.tree_valid_N,
-        cam_pos_x3,
-        cam_R_3x3,
-        cfg,
-    )
+    score_t, score_b = cull(world, cam_pos_x3, cam_R_3x3, cfg)
     t_tree, n_trees = jax.vmap(
         lambda sc, d: _cast(sc, cfg.k_trees, lambda i: ray_cylinders(cam_pos_x3, d, trees[i], h), n_pix)
     )(score_t, dirs_3xTxP)
     ctr, half, yaw = world.box_center_Mx3, world.box_half_Mx3, world.box_yaw_M
-    score_b = _score(lambda n: _support_box(n, ctr, half, yaw), world.box_valid_M, cam_pos_x3, cam_R_3x3, cfg)
     t_box, n_boxes = jax.vmap(
         lambda sc, d: _cast(
             sc, cfg.k_boxes, lambda i: ray_boxes(cam_pos_x3, d, ctr[i], half[i], yaw[i]), n_pix

@@ -126,7 +126,7 @@ def _obstacles(world: World):
 
 
 def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: depth.CameraConfig, *,
-                      interpret: bool | None = None, num_warps: int = 4):  # fmt: skip
+                      interpret: bool | None = None):  # fmt: skip
     """Depth (H, W) and the per-tile culling survivor counts of trees and boxes, as envs.depth's.
     vmap it over worlds (Pallas batches the grid). ``interpret``: None runs Triton on a GPU and the
     interpreter elsewhere."""
@@ -136,24 +136,7 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: depth.CameraConf
     n_tiles, n_pix = dirs.shape[:2]
     p2 = _pow2(n_pix)
     mu, mv = (jnp.asarray(np.pad(dirs[..., k], ((0, 0), (0, p2 - n_pix)))) for k in (1, 2))
-    trees_h = world.tree_h
-    zeros = jnp.zeros_like(world.trees_Nx3[:, 2])
-    score_t = depth._score(
-        lambda n: depth._support_cyl(
-            n, world.trees_Nx3[:, :2], world.trees_Nx3[:, 2], zeros, zeros + trees_h
-        ),
-        world.tree_valid_N,
-        cam_pos_x3,
-        cam_R_3x3,
-        cfg,
-    )
-    score_b = depth._score(
-        lambda n: depth._support_box(n, world.box_center_Mx3, world.box_half_Mx3, world.box_yaw_M),
-        world.box_valid_M,
-        cam_pos_x3,
-        cam_R_3x3,
-        cfg,
-    )
+    score_t, score_b = depth.cull(world, cam_pos_x3, cam_R_3x3, cfg)
     trees, boxes = _obstacles(world)
     torder, tcount = _compact(score_t, trees.shape[0])
     border, bcount = _compact(score_b, boxes.shape[0])
@@ -161,10 +144,10 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: depth.CameraConf
     whole = lambda shape: pl.BlockSpec(shape, lambda t: (0,) * len(shape))  # noqa: E731
     per_tile = lambda width: pl.BlockSpec((1, width), lambda t: (t, 0))  # noqa: E731
     params = None
-    if not interpret:
+    if not interpret:  # Triton's parameters also pick the Triton backend: without them it is Mosaic GPU's
         from jax.experimental.pallas import triton as pl_triton
 
-        params = pl_triton.CompilerParams(num_warps=num_warps)
+        params = pl_triton.CompilerParams(num_warps=4)
     out = pl.pallas_call(
         functools.partial(_kernel, max_range=float(cfg.max_range)),
         out_shape=jax.ShapeDtypeStruct((n_tiles, p2), jnp.float32),
@@ -185,14 +168,3 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: depth.CameraConf
         name="depth_tiles",
     )(_camera_record(world, cam_pos_x3, cam_R_3x3), mu, mv, trees, torder, boxes, border, counts)
     return depth._untile(out[:, :n_pix], cfg), tcount, bcount
-
-
-def render(world: World, cam_pos_x3, cam_R_3x3, cfg: depth.CameraConfig, **kw):
-    """Planar z-depth image (H, W), float32 metres, 0.0 = no return within max_range."""
-    return render_with_stats(world, cam_pos_x3, cam_R_3x3, cfg, **kw)[0]
-
-
-def render_body(world: World, pos_x3, quat_x4, cfg: depth.CameraConfig, **kw):
-    """Depth seen from a drone at pos with attitude quat (body to world), as envs.depth.render_body."""
-    cam_pos, cam_r = depth.camera_pose(pos_x3, quat_x4, cfg)
-    return render(world, cam_pos, cam_r, cfg, **kw)

@@ -178,3 +178,21 @@ def test_bench_baseline_is_a_valid_renderer():
     assert np.mean((np.asarray(ours) > 0) == (ref > 0)) >= 0.999
     both = (np.asarray(ours) > 0) & (ref > 0)
     assert np.abs(np.asarray(ours) - ref)[both].max() < 1e-3
+
+
+def test_pallas_kernel_lowers_to_triton_for_a_gpu():
+    """The kernel lowers for CUDA through Triton on this CPU-only machine, vmapped as the env uses it.
+    Without Triton's compiler parameters Pallas would pick its Mosaic GPU backend, which rejects
+    vmapped grids: this catches that, and any op Triton cannot lower, before a GPU run."""
+    from envs import depth_pallas
+
+    world = forest.generate(jax.random.PRNGKey(0), forest.WorldConfig())
+    worlds = jax.tree.map(lambda x: jnp.stack([x, x]), world)
+    pos, rot = _poses(np.random.default_rng(4), world, 2, tilt=0.3)
+
+    def render(w, p, r):
+        return depth_pallas.render_with_stats(w, p, r, SMALL, interpret=False)[0]
+
+    lowered = jax.jit(jax.vmap(render)).trace(worlds, jnp.asarray(pos), jnp.asarray(rot))
+    text = lowered.lower(lowering_platforms=("cuda",)).as_text()
+    assert "__gpu$xla.gpu.triton" in text
