@@ -95,19 +95,27 @@ def _warp_fps(wcfg, cam, worlds, pos_Bx3, quat_Bx4, reps: int) -> float:
     return pos_Bx3.shape[0] / _time(jax.jit(renderer), worlds, cam_pos, cam_r, reps=reps)
 
 
+def _backends(cam) -> tuple[str, str]:
+    """(the renderer `cam` runs here, the other one), each "xla" or "pallas"."""
+    return ("pallas", "xla") if depth.use_pallas(cam) else ("xla", "pallas")
+
+
+def _profile(fn, args, profile_dir: str, name: str, title: str) -> None:
+    prof = trace_summary.profile(functools.partial(fn, *args), 5, f"{profile_dir}/{name}")
+    print(trace_summary.format_table(prof, title), flush=True)
+
+
 def _other_backend(cam, worlds, pos_Bx3, quat_Bx4, render_b, reps: int, profile_dir: str) -> dict:
     """Frames/s of the other depth backend (xla <-> pallas) on the same scenes, and its agreement with
     the main one's images there."""
-    other = dataclasses.replace(cam, backend="xla" if depth.use_pallas(cam) else "pallas")
+    other = dataclasses.replace(cam, backend=_backends(cam)[1])
     fn = jax.jit(jax.vmap(lambda w, p, q: depth.render_body(w, p, q, other)))
-    t = _time(fn, worlds, pos_Bx3, quat_Bx4, reps=reps)
+    args = (worlds, pos_Bx3, quat_Bx4)
+    t = _time(fn, *args, reps=reps)
     if profile_dir:
         b = pos_Bx3.shape[0]
-        prof = trace_summary.profile(
-            functools.partial(fn, worlds, pos_Bx3, quat_Bx4), 5, f"{profile_dir}/{other.backend}_{b}"
-        )
-        print(trace_summary.format_table(prof, f"{other.backend} depth render, {b} worlds"), flush=True)
-    ours, ref = render_b(worlds, pos_Bx3, quat_Bx4), fn(worlds, pos_Bx3, quat_Bx4)
+        _profile(fn, args, profile_dir, f"{other.backend}_{b}", f"{other.backend} depth render, {b} worlds")
+    ours, ref = render_b(*args), fn(*args)
     both = (ours > 0) & (ref > 0)
     err = jnp.max(jnp.where(both, jnp.abs(ours - ref), 0.0))
     return {
@@ -142,10 +150,7 @@ def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=No
         pos, quat = _poses(jax.random.PRNGKey(b + 1), worlds, wcfg)
         t_render = _time(render_b, worlds, pos, quat, reps=reps)
         if profile_dir:
-            prof = trace_summary.profile(
-                functools.partial(render_b, worlds, pos, quat), 5, f"{profile_dir}/depth_{b}"
-            )
-            print(trace_summary.format_table(prof, f"depth render, {b} worlds"), flush=True)
+            _profile(render_b, (worlds, pos, quat), profile_dir, f"depth_{b}", f"depth render, {b} worlds")
         row = {"worlds": b, "depth_fps": b / t_render, "phys_sps": float("nan"), "env_sps": float("nan")}
         row["other_fps"] = row["other_err"] = row["other_agree"] = float("nan")
         if compare:
@@ -202,8 +207,7 @@ def main(argv=None):
     if args.quick:
         worlds, reps, base_max = [1, 8], 1, min(base_max, 8)
     cam = depth.CameraConfig(backend=args.backend)
-    main_be = "pallas" if depth.use_pallas(cam) else "xla"
-    other_be = "xla" if main_be == "pallas" else "pallas"
+    main_be, other_be = _backends(cam)
     print(
         f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); depth {cam.width}x"
         f"{cam.height}, sparsity {args.sparsity}, renderer {main_be} (backend={args.backend}); baseline: "
