@@ -91,12 +91,16 @@ def mha_init(key, d: int, n_heads: int, head_dim: int, *, d_out: int | None = No
     return p
 
 
+def split_qkv(qkv_BxNx3HK, n_heads: int):
+    """The stacked output of a ``qkv`` linear -> q, k, v heads, each (B, N, H, K)."""
+    B, N, _ = qkv_BxNx3HK.shape
+    qkv = qkv_BxNx3HK.reshape(B, N, 3, n_heads, -1)
+    return qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+
+
 def project_qkv(p, x_BxNxD, n_heads: int):
     """The q, k, v heads of x, each (B, N, H, K), with qk-norm when the params carry it."""
-    qkv = nn.linear(p["qkv"], x_BxNxD)
-    B, N, _ = qkv.shape
-    q, k, v = jnp.split(qkv.reshape(B, N, 3, n_heads, -1), 3, axis=2)
-    q, k, v = q[:, :, 0], k[:, :, 0], v[:, :, 0]
+    q, k, v = split_qkv(nn.linear(p["qkv"], x_BxNxD), n_heads)
     if "q_norm" in p:
         q, k = nn.rmsnorm(p["q_norm"], q), nn.rmsnorm(p["k_norm"], k)
     return q, k, v

@@ -307,16 +307,13 @@ def _block(p, cfg: ModelConfig, xs, mods, ang_NxK2, mask):
         if cfg.qk_norm:
             q_w.append(jnp.broadcast_to(p[s]["attn"]["q_norm"]["weight"], (sizes[s], cfg.head_dim)))
             k_w.append(jnp.broadcast_to(p[s]["attn"]["k_norm"]["weight"], (sizes[s], cfg.head_dim)))
-    qkv = jnp.concatenate(qkvs, axis=1)
-    B, N, _ = qkv.shape
-    qkv = qkv.reshape(B, N, 3, cfg.n_heads, cfg.head_dim)
-    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    q, k, v = att.split_qkv(jnp.concatenate(qkvs, axis=1), cfg.n_heads)
     if cfg.qk_norm:  # att.project_qkv's qk-norm, with each token's own stream weights
         q = nn.rmsnorm({"weight": jnp.concatenate(q_w)[:, None]}, q)
         k = nn.rmsnorm({"weight": jnp.concatenate(k_w)[:, None]}, k)
     o = att.attend(att.apply_rope(q, ang_NxK2), att.apply_rope(k, ang_NxK2), v, mask)
     out, start = {}, 0
-    for s, n in stream_sizes(cfg).items():
+    for s, n in sizes.items():
         _, _, gate1, shift2, scale2, gate2 = mods[s]
         x = xs[s] + gate1[:, None] * att.project_out(p[s]["attn"], o[:, start : start + n])
         h = nn.modulate(nn.layernorm({}, x), shift2, scale2)
