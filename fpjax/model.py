@@ -59,6 +59,7 @@ import numpy as np
 
 from fpjax import attention as att
 from fpjax import bernstein, nn, statevec
+from fpjax import joint_attention as ja
 
 N_FREE = 5  # free Bernstein control points b3..b7
 N_PREV = 8  # control points of the previous plan
@@ -293,32 +294,24 @@ def modulations(params, cfg: ModelConfig, t_video, t_action):
 
 
 def _block(p, cfg: ModelConfig, xs, mods, ang_NxK2, mask):
-    """One MoT layer: per-stream modulation and projections around one joint attention.
-
-    The streams' QKV projections are joined once, as (B, N, 3 H K), and the per-stream qk-norm
-    weights become per-token rows: one concatenation per layer instead of one each for q, k and v
-    (each is a kernel of its own, forward and backward, on the GPU)."""
-    qkvs, q_w, k_w = [], [], []
-    sizes = stream_sizes(cfg)
+    """One MoT layer: per-stream modulation and projections around one joint attention
+    (fpjax.joint_attention: XLA, or one Pallas kernel per head on a GPU)."""
+    qkvs, norms = [], []
     for s in streams(cfg):
         shift, scale = mods[s][0], mods[s][1]
         h = nn.modulate(nn.layernorm({}, xs[s]), shift, scale)
         qkvs.append(nn.linear(p[s]["attn"]["qkv"], h))
         if cfg.qk_norm:
-            q_w.append(jnp.broadcast_to(p[s]["attn"]["q_norm"]["weight"], (sizes[s], cfg.head_dim)))
-            k_w.append(jnp.broadcast_to(p[s]["attn"]["k_norm"]["weight"], (sizes[s], cfg.head_dim)))
-    q, k, v = att.split_qkv(jnp.concatenate(qkvs, axis=1), cfg.n_heads)
-    if cfg.qk_norm:  # att.project_qkv's qk-norm, with each token's own stream weights
-        q = nn.rmsnorm({"weight": jnp.concatenate(q_w)[:, None]}, q)
-        k = nn.rmsnorm({"weight": jnp.concatenate(k_w)[:, None]}, k)
-    o = att.attend(att.apply_rope(q, ang_NxK2), att.apply_rope(k, ang_NxK2), v, mask)
-    out, start = {}, 0
-    for s, n in sizes.items():
+            norms.append((p[s]["attn"]["q_norm"]["weight"], p[s]["attn"]["k_norm"]["weight"]))
+    heads = ja.joint_attention(
+        tuple(qkvs), tuple(norms) if cfg.qk_norm else None, ang_NxK2, mask, cfg.n_heads
+    )
+    out = {}
+    for s, o in zip(streams(cfg), heads, strict=True):
         _, _, gate1, shift2, scale2, gate2 = mods[s]
-        x = xs[s] + gate1[:, None] * att.project_out(p[s]["attn"], o[:, start : start + n])
+        x = xs[s] + gate1[:, None] * nn.linear(p[s]["attn"]["proj"], o)
         h = nn.modulate(nn.layernorm({}, x), shift2, scale2)
         out[s] = x + gate2[:, None] * nn.mlp(p[s]["mlp"], h)
-        start += n
     return out
 
 
@@ -379,7 +372,7 @@ def apply(
         xs["action"] = jnp.concatenate([nn.linear(params["cond_in"], cond_tokens), x_a], axis=1)
 
     ang = att.rope_angles(jnp.asarray(positions(cfg)), cfg.head_dim, cfg.rope_theta)
-    mask = None if mask_mode == "full" else jnp.asarray(attention_mask(cfg, mask_mode))
+    mask = None if mask_mode == "full" else attention_mask(cfg, mask_mode)
     for i in range(cfg.n_layers):
         xs = _block(params["blocks"][str(i)], cfg, xs, mods["blocks"][str(i)], ang, mask)
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax import flow, model_cost, optim
+from fpjax import joint_attention as ja
 from fpjax import model as M
 from train import loop, trace_summary
 
@@ -43,6 +44,8 @@ class BenchConfig:
     sweep: tuple[int, ...] = (1024, 2048)  # further batch sizes, step time and MFU only
     profile_dir: str = ""  # non-empty: trace the step and the plan there, print kernel tables
     plan_only: bool = False  # skip the train step (e.g. to compare XLA_FLAGS on the plan alone)
+    attention: str = "auto"  # fpjax.joint_attention backend of the main rows: auto, xla, pallas
+    compare: bool | None = None  # also time the other attention backend; None: on a GPU
     out: str = ""
 
 
@@ -127,6 +130,8 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
     rows = {"xla_step_gflop": float(xla.get("flops", float("nan"))) / 1e9 if xla else float("nan")}
     for i in range(cfg.warmup):
         state, m = step(state, batches[i % 3])
+        if i == 0:  # the same weights and batch under either attention backend
+            rows["first_loss"] = float(m["loss"])
     jax.block_until_ready(m)
     t = []
     for i in range(cfg.steps):
@@ -159,31 +164,9 @@ def _add_mfu(r: dict, peak: float | None, ceiling: float) -> None:
     _progress(r)
 
 
-def main(cfg: BenchConfig) -> dict:
-    mcfg = M.PRESETS[cfg.model]
-    dev = jax.devices()[0]
-    rows = {"device": f"{jax.device_count()} x {dev.device_kind}", "model": cfg.model}
-    rows["params_M"] = model_cost.param_count(mcfg) / 1e6
-    ceiling = matmul_ceiling(cfg.matmul_n, cfg.dtype)
-    rows["matmul_ceiling_tflops"] = ceiling
-    rows["xla_flags"] = os.environ.get("XLA_FLAGS", "")
-    _progress(rows)
-
-    peak = _peak(cfg.dtype)
-    profiles = {}
-    params = M.init(jax.random.key(0), mcfg)
-    if not cfg.plan_only:
-        r, holder, run_step = time_train_step(mcfg, cfg, cfg.batch_size)
-        _add_mfu(r, peak, ceiling)
-        rows.update(r)
-        if cfg.profile_dir:
-            profiles["train_step"] = trace_summary.profile(run_step, 5, cfg.profile_dir + "/step")
-            print(trace_summary.format_table(profiles["train_step"], "train_step"), flush=True)
-        params = holder["state"].params  # trained a few steps: not the zero-init heads
-        del holder, run_step
-
-    params = jax.device_put(params)  # stays on the device: a host copy would be re-sent every call
-    one = synthetic_batch(mcfg, 1, jax.random.key(7))  # device arrays
+def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profiles: dict, runs_only=False):
+    """Batch-1 latencies of the 3-step plan (folded, as train.policy runs it), the unfolded plan and
+    one model evaluation, traced under the current attention backend -> (rows, the plan's ctrl)."""
     cond = {k: one[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
 
     @jax.jit
@@ -204,36 +187,98 @@ def main(cfg: BenchConfig) -> dict:
 
     pv = one["prev_valid"]
     folded = flow.fold_schedule(params, mcfg, 3)
-    jax.block_until_ready(plan(params, jax.random.key(0), cond, pv, folded))
-    jax.block_until_ready(plan_unfolded(params, jax.random.key(0), cond, pv))
-    jax.block_until_ready(evaluate_once(params, cond, pv))
-    plan_t = call_seconds(lambda: plan(params, jax.random.key(1), cond, pv, folded), cfg.plan_runs)
-    unfolded_t = call_seconds(lambda: plan_unfolded(params, jax.random.key(1), cond, pv), cfg.plan_runs)
-    eval_t = call_seconds(lambda: evaluate_once(params, cond, pv), cfg.plan_runs)
-    rows["plan_3step_ms_median"] = float(np.median(plan_t)) * 1e3
+    key0, key1 = jax.random.key(0), jax.random.key(1)  # made once: a key per call is a dispatch too
+    ctrl = jax.block_until_ready(plan(params, key0, cond, pv, folded))
+    plan_t = call_seconds(lambda: plan(params, key1, cond, pv, folded), cfg.plan_runs, warmup=3)
+    rows = {"plan_3step_ms_median": float(np.median(plan_t)) * 1e3}
     rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
+    if runs_only:
+        return rows, ctrl
+    jax.block_until_ready(plan_unfolded(params, key0, cond, pv))
+    jax.block_until_ready(evaluate_once(params, cond, pv))
+    unfolded_t = call_seconds(lambda: plan_unfolded(params, key1, cond, pv), cfg.plan_runs)
+    eval_t = call_seconds(lambda: evaluate_once(params, cond, pv), cfg.plan_runs)
     rows["plan_3step_unfolded_ms_median"] = float(np.median(unfolded_t)) * 1e3
     rows["one_eval_ms_median"] = float(np.median(eval_t)) * 1e3
     rows["plan_over_3_evals"] = rows["plan_3step_ms_median"] / (3 * rows["one_eval_ms_median"])
-    _progress({k: v for k, v in rows.items() if k.startswith(("plan", "one_eval"))})
+    _progress(rows)
     if cfg.profile_dir:
         # Both plans: on the H100 the folded one ran slower (bench_results, lease 4), and their
         # kernel counts and busy times say whether that is launches or kernels.
         plans = {
-            "plan": lambda: plan(params, jax.random.key(2), cond, pv, folded),
-            "plan_unfolded": lambda: plan_unfolded(params, jax.random.key(2), cond, pv),
+            "plan": lambda: plan(params, key1, cond, pv, folded),
+            "plan_unfolded": lambda: plan_unfolded(params, key1, cond, pv),
         }
         for name, fn in plans.items():
             title = name.replace("plan", "plan_3step", 1)
             profiles[title] = trace_summary.profile(fn, 20, f"{cfg.profile_dir}/{name}")
             print(trace_summary.format_table(profiles[title], title), flush=True)
             rows[f"{name}_kernels"] = profiles[title]["kernels"]
-        if "train_step" in profiles:
-            rows["step_kernels"] = profiles["train_step"]["kernels"]
+    return rows, ctrl
+
+
+def main(cfg: BenchConfig) -> dict:
+    mcfg = M.PRESETS[cfg.model]
+    dev = jax.devices()[0]
+    rows = {"device": f"{jax.device_count()} x {dev.device_kind}", "model": cfg.model}
+    rows["params_M"] = model_cost.param_count(mcfg) / 1e6
+    ceiling = matmul_ceiling(cfg.matmul_n, cfg.dtype)
+    rows["matmul_ceiling_tflops"] = ceiling
+    rows["xla_flags"] = os.environ.get("XLA_FLAGS", "")
+    _progress(rows)
+
+    peak = _peak(cfg.dtype)
+    main_backend = cfg.attention
+    other = "xla" if ja.use_pallas(main_backend) else "pallas"
+    compare = jax.default_backend() == "gpu" if cfg.compare is None else cfg.compare
+    rows["attention"] = "pallas" if ja.use_pallas(main_backend) else "xla"
+    profiles = {}
+    params = M.init(jax.random.key(0), mcfg)
+    if not cfg.plan_only:
+        with ja.use_backend(main_backend):
+            r, holder, run_step = time_train_step(mcfg, cfg, cfg.batch_size)
+        _add_mfu(r, peak, ceiling)
+        rows.update(r)
+        if cfg.profile_dir:  # the step was traced under main_backend; the profile replays it
+            profiles["train_step"] = trace_summary.profile(run_step, 5, cfg.profile_dir + "/step")
+            print(trace_summary.format_table(profiles["train_step"], "train_step"), flush=True)
+        params = holder["state"].params  # trained a few steps: not the zero-init heads
+        del holder, run_step
+
+    params = jax.device_put(params)  # stays on the device: a host copy would be re-sent every call
+    one = synthetic_batch(mcfg, 1, jax.random.key(7))  # device arrays
+    with ja.use_backend(main_backend):
+        plan_rows, ctrl = _time_plans(params, mcfg, cfg, one, profiles)
+    rows.update(plan_rows)
+    if "train_step" in profiles:
+        rows["step_kernels"] = profiles["train_step"]["kernels"]
+    if compare:  # the other attention backend on the same weights, batch and keys
+        with ja.use_backend(other):
+            if not cfg.plan_only:
+                r = time_train_step(mcfg, cfg, cfg.batch_size)[0]
+                _add_mfu(r, peak, ceiling)
+                rows.update({f"{other}_{k}": r[k] for k in ("step_ms", "samples_per_s", "mfu_vs_datasheet")})
+                rows[f"{other}_first_loss"] = r["first_loss"]
+            other_rows, other_ctrl = _time_plans(params, mcfg, cfg, one, {}, runs_only=True)
+        rows.update({f"{other}_{k}": v for k, v in other_rows.items()})
+        rows["plan_ctrl_max_diff_m"] = float(jnp.max(jnp.abs(ctrl - other_ctrl)))
+        if not cfg.plan_only:
+            rows["step_speedup_vs_" + other] = rows[f"{other}_step_ms"] / rows["step_ms"]
+        rows["plan_speedup_vs_" + other] = (
+            rows[f"{other}_plan_3step_ms_median"] / rows["plan_3step_ms_median"]
+        )
+        _progress(
+            {
+                k: v
+                for k, v in rows.items()
+                if k.startswith((other, "plan_ctrl", "step_speedup", "plan_speedup"))
+            }
+        )
     # The sweep comes last: its large-batch compiles are the slowest part, and a timeout there
     # should not cost the plan's numbers.
     for batch_size in () if cfg.plan_only else cfg.sweep:
-        r, holder, run_step = time_train_step(mcfg, cfg, batch_size)
+        with ja.use_backend(main_backend):
+            r, holder, run_step = time_train_step(mcfg, cfg, batch_size)
         _add_mfu(r, peak, ceiling)
         for k in ("step_ms", "samples_per_s", "achieved_tflops", "mfu_vs_datasheet"):
             rows[f"b{batch_size}_{k}"] = r[k]
