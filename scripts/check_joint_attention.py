@@ -55,7 +55,7 @@ def main() -> int:
                 a, r = np.asarray(a, np.float32), np.asarray(r, np.float32)
                 rel = float(np.max(np.abs(a - r)) / max(float(np.max(np.abs(r))), 1e-30))
                 if rel > worst:
-                    worst, where = rel, jax.tree_util.keystr(path[0])
+                    worst, where = rel, jax.tree_util.keystr(path)
             dl = abs(float(la) - float(lr)) / abs(float(lr))
             good = dl < tol and worst < tol
             ok &= good
