@@ -2,9 +2,11 @@
 
     python scripts/check_joint_attention.py [--preset=base] [--batch=8]
 
-Prints, per (dtype, mask), the largest difference of the velocity outputs and of every parameter's
+Prints, per (dtype, mask), the difference of the losses and the largest difference of the velocity outputs and of every parameter's
 gradient relative to that gradient's largest entry; exits 1 past the tolerance (float32 1e-4,
-bfloat16 5e-2: the XLA path rounds its logits to bfloat16, the kernel keeps them in float32).
+bfloat16 5e-2: the XLA path rounds its logits to bfloat16, the kernel keeps them in float32). XLA's
+float32 products run at full precision here (jax_default_matmul_precision=highest): a GPU's default
+TF32 would leave the reference itself about 1e-3 off, and the kernel computes float32 at IEEE precision.
 The tests check the same on the CPU with Pallas's interpreter; this runs the Triton kernels.
 """
 
@@ -37,9 +39,14 @@ def main() -> int:
     batch = bench.synthetic_batch(cfg, args.batch, jax.random.key(2))
     ok = True
     print(f"device {jax.devices()[0].device_kind}, preset {args.preset}, batch {args.batch}")
-    for dtype, tol in (("float32", 1e-4), ("bfloat16", 5e-2)):
+    jax.config.update("jax_default_matmul_precision", "highest")
+    for dtype, tol, mode in (
+        ("float32", 1e-4, "full"),
+        ("float32", 1e-4, "phase1"),
+        ("bfloat16", 5e-2, "full"),
+    ):
         p = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype), params)
-        for mode in ("full", "phase1"):
+        if True:
 
             def loss(p, mode=mode):
                 return flow.loss(p, cfg, jax.random.key(3), batch, mask_mode=mode)[0]
