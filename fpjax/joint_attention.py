@@ -16,8 +16,9 @@ for its output projection:
 
 Numerics: the kernel keeps logits in float32 (the XLA path rounds them to the compute dtype first)
 and follows the XLA path's roundings elsewhere: q and k rounded to the compute dtype after the norm
-and after RoPE, softmax weights rounded before the product with v. float32 products run at IEEE
-precision. RoPE angles and the mask are constants: no gradient flows to them.
+and after RoPE, softmax weights rounded before the product with v. float32 products run at TF32, as
+XLA's do on a GPU by default, or at IEEE precision under ``jax_default_matmul_precision=highest``.
+RoPE angles and the mask are constants: no gradient flows to them.
 
 Selection (``backend``): "auto" is the kernel on a single GPU and XLA elsewhere; ``FPJAX_ATTENTION``
 sets the default, `use_backend` overrides it while tracing. Several devices take XLA under "auto":
@@ -137,11 +138,17 @@ def _rotate(x, cos, sin):
     return jnp.stack([a * cos - b * sin, a * sin + b * cos], axis=-1).reshape(p, k)
 
 
-def _dot(a, b, dt, trans_b=False):
-    """a @ b (or a @ b^T) from inputs rounded to the compute dtype, float32 accumulation."""
+def _dot(a, b, dt, trans_b=False, ieee=False):
+    """a @ b (or a @ b^T) from inputs rounded to the compute dtype, float32 accumulation; float32
+    inputs at TF32 like XLA's GPU default, or at IEEE precision (``ieee``)."""
     b = b.T if trans_b else b
-    prec = jax.lax.Precision.HIGHEST if dt == jnp.float32 else None
+    prec = jax.lax.Precision.HIGHEST if ieee and dt == jnp.float32 else None
     return jnp.dot(a.astype(dt), b.astype(dt), precision=prec, preferred_element_type=jnp.float32)
+
+
+def _full_precision() -> bool:
+    """float32 products at IEEE precision when JAX's default matmul precision asks for it."""
+    return str(jax.config.jax_default_matmul_precision).lower() in ("highest", "float32")
 
 
 def _mask_block(mask_ref, lay, r, s):
@@ -150,7 +157,7 @@ def _mask_block(mask_ref, lay, r, s):
     return mask_ref[pl.ds(int(pstarts[r]), pads[r]), pl.ds(int(pstarts[s]), pads[s])] > 0
 
 
-def _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, lay, dt, eps, scale):
+def _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, *, lay, dt, eps, scale, ieee, has_mask):
     """Recomputes q, k (normed, rotated, rounded), v and the softmax weights of one (b, h)."""
     sizes, pads, starts, qk_norm = lay
     S = len(sizes)
@@ -174,7 +181,7 @@ def _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, lay, dt, eps, sc
     for r in range(S):
         logits = []
         for s in range(S):
-            lg = _dot(qs[r], ks[s], dt, trans_b=True) * scale
+            lg = _dot(qs[r], ks[s], dt, True, ieee) * scale
             if mask_ref is not None:
                 allowed = _mask_block(mask_ref, lay, r, s)
                 lg = jnp.where(allowed, lg, att.MASK_VALUE)
@@ -187,19 +194,20 @@ def _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, lay, dt, eps, sc
     return raw, qs, ks, vs, probs
 
 
-def _fwd_kernel(*refs, lay, dt, eps, scale, has_mask):
+def _fwd_kernel(*refs, lay, dt, eps, scale, has_mask, ieee):
     S = len(lay[0])
     x_refs, cos_refs, sin_refs = refs[:S], refs[S : 2 * S], refs[2 * S : 3 * S]
     w_ref = refs[3 * S]
     mask_ref = refs[3 * S + 1] if has_mask else None
     o_refs = refs[3 * S + 1 + has_mask :]
-    _, _, vs, probs = _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, lay, dt, eps, scale)[1:]
+    kw = dict(lay=lay, dt=dt, eps=eps, scale=scale, ieee=ieee, has_mask=has_mask)
+    _, _, _, vs, probs = _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, **kw)
     for r in range(S):
-        o = functools.reduce(jnp.add, [_dot(probs[r][s], vs[s], dt) for s in range(S)])
+        o = functools.reduce(jnp.add, [_dot(probs[r][s], vs[s], dt, ieee=ieee) for s in range(S)])
         _store_rows(o_refs[r], 0, o, lay[0][r])
 
 
-def _bwd_kernel(*refs, lay, dt, eps, scale, has_mask):
+def _bwd_kernel(*refs, lay, dt, eps, scale, has_mask, ieee):
     sizes, pads, _, qk_norm = lay
     S = len(sizes)
     x_refs, cos_refs, sin_refs = refs[:S], refs[S : 2 * S], refs[2 * S : 3 * S]
@@ -207,13 +215,14 @@ def _bwd_kernel(*refs, lay, dt, eps, scale, has_mask):
     mask_ref = refs[3 * S + 1] if has_mask else None
     i = 3 * S + 1 + has_mask
     do_refs, dx_refs, dw_ref = refs[i : i + S], refs[i + S : i + 2 * S], refs[i + 2 * S]
-    raw, qs, ks, vs, probs = _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, lay, dt, eps, scale)
+    kw = dict(lay=lay, dt=dt, eps=eps, scale=scale, ieee=ieee, has_mask=has_mask)
+    raw, qs, ks, vs, probs = _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, **kw)
     dos = [_rows(do_refs[r], 0, sizes[r], pads[r]) for r in range(S)]
     dq = [jnp.zeros_like(q) for q in qs]
     dk = [jnp.zeros_like(k) for k in ks]
     dv = [jnp.zeros_like(v) for v in vs]
     for r in range(S):
-        dps = [_dot(dos[r], vs[s], dt, trans_b=True) for s in range(S)]
+        dps = [_dot(dos[r], vs[s], dt, True, ieee) for s in range(S)]
         delta = functools.reduce(
             jnp.add, [jnp.sum(probs[r][s] * dps[s], axis=1, keepdims=True) for s in range(S)]
         )
@@ -222,9 +231,9 @@ def _bwd_kernel(*refs, lay, dt, eps, scale, has_mask):
             if mask_ref is not None:  # a masked logit is a constant: no gradient to q or k
                 allowed = _mask_block(mask_ref, lay, r, s)
                 ds = jnp.where(allowed, ds, 0.0)
-            dv[s] = dv[s] + _dot(probs[r][s].T, dos[r], dt)
-            dq[r] = dq[r] + _dot(ds, ks[s], dt) * scale
-            dk[s] = dk[s] + _dot(ds.T, qs[r], dt) * scale
+            dv[s] = dv[s] + _dot(probs[r][s].T, dos[r], dt, ieee=ieee)
+            dq[r] = dq[r] + _dot(ds, ks[s], dt, ieee=ieee) * scale
+            dk[s] = dk[s] + _dot(ds.T, qs[r], dt, ieee=ieee) * scale
     for s in range(S):
         n, p = sizes[s], pads[s]
         cos, sin = _table(cos_refs[s], n, p), _table(sin_refs[s], n, p)
@@ -256,7 +265,7 @@ def _call(kernel, grid, in_specs, out_specs, out_shape, interpret, name):
 
 
 @functools.cache
-def _build(sizes, n_heads, head_dim, dtype_name, qk_norm, mask_key, interpret):
+def _build(sizes, n_heads, head_dim, dtype_name, qk_norm, mask_key, interpret, ieee):
     """The custom-VJP attention of one static layout: f(xs, w, coss, sins) -> per-stream outputs."""
     S, K, H = len(sizes), head_dim, n_heads
     dt = jnp.dtype(dtype_name)
@@ -271,6 +280,7 @@ def _build(sizes, n_heads, head_dim, dtype_name, qk_norm, mask_key, interpret):
         mask = np.zeros((sum(lay[1]),) * 2, bool)
         mask[np.ix_(at, at)] = full[np.ix_(rows, rows)]
     kw = dict(lay=lay, dt=dt, eps=nn.NORM_EPS, scale=1.0 / math.sqrt(K), has_mask=mask is not None)
+    kw["ieee"] = ieee
     per_head = lambda n, j: pl.BlockSpec((None, n, j, None, K), lambda b, h: (b, 0, 0, h, 0))  # noqa: E731
 
     def inputs(xs, w, coss, sins):
@@ -339,6 +349,6 @@ def _pallas(qkvs, norms, ang_NxK2, mask, n_heads: int, interpret: bool):
         if m.shape != (starts[-1],) * 2:
             raise ValueError(f"attention mask shape {m.shape}, expected {(starts[-1],) * 2}")
         mask_key = (m.shape, m.tobytes())
-    f = _build(sizes, n_heads, K, dt.name, norms is not None, mask_key, bool(interpret))
+    f = _build(sizes, n_heads, K, dt.name, norms is not None, mask_key, bool(interpret), _full_precision())
     outs = f(xs, w, coss, sins)
     return tuple(o.reshape(B, n, n_heads * K) for o, n in zip(outs, sizes, strict=True))
