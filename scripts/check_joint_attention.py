@@ -41,9 +41,9 @@ def main() -> int:
     print(f"device {jax.devices()[0].device_kind}, preset {args.preset}, batch {args.batch}")
     jax.config.update("jax_default_matmul_precision", "highest")
     for dtype, tol, mode in (
-        ("float32", 1e-4, "full"),
-        ("float32", 1e-4, "phase1"),
         ("bfloat16", 5e-2, "full"),
+        ("float32", 1e-4, "phase1"),
+        ("float32", 1e-4, "full"),
     ):
         p = jax.tree.map(lambda x, dtype=dtype: x.astype(dtype), params)
 
