@@ -164,3 +164,15 @@ def test_backend_selection():
     with ja.use_backend("pallas"):
         assert ja.use_pallas()
     assert not ja.use_pallas()
+
+
+def test_kernel_under_vmap_matches_xla():
+    """vmap (e.g. over worlds) adds a grid axis to the kernel; outputs as the XLA path's."""
+    qkvs, norms = inputs(seed=4)
+    stacked = tuple(jnp.stack([x, 2.0 * x]) for x in qkvs)
+
+    def run(backend):
+        return jax.vmap(lambda q: ja.joint_attention(q, norms, ANG, PHASE1, H, backend=backend))(stacked)
+
+    for g, w in zip(run("pallas"), run("xla"), strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=2e-5)
