@@ -27,6 +27,7 @@ import numpy as np
 from envs import env as envlib
 from envs import expert as expertlib
 from envs import forest, quadrotor
+from envs import guide as guidelib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
 
@@ -58,8 +59,9 @@ def stateless(plan_fn) -> Planner:
     return Planner(lambda state: (), lambda memory, state, key: (memory, plan_fn(state, key)))
 
 
-def expert_plan_batch(state: envlib.State, key, ecfg: expertlib.ExpertConfig):
-    """The privileged expert for every world of a batch -> (ctrl_Bx8x3 in the ego frame, info)."""
+def expert_plan_batch(state: envlib.State, key, ecfg: expertlib.ExpertConfig, fields=None):
+    """The privileged expert for every world of a batch -> (ctrl_Bx8x3 in the ego frame, info);
+    ``fields``: the worlds' envs.guide fields (batched), needed when ``ecfg.guide``."""
     cfg = state.cfg
     qs = jax.vmap(quadrotor.read_state)(state.data)
     # a0 of the plan being executed at the replan instant, as in the observation (DESIGN.md).
@@ -67,17 +69,24 @@ def expert_plan_batch(state: envlib.State, key, ecfg: expertlib.ExpertConfig):
         state.plan_valid[:, None], bz.acceleration(state.plan_8x3, cfg.replan_dt, cfg.horizon_s), 0.0
     )
     keys = jax.random.split(key, qs.pos_x3.shape[0])
-    plan = jax.vmap(expertlib.plan, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None))
+    plan = jax.vmap(expertlib.plan, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None, None if fields is None else 0))
     ctrl_w, info = plan(
         state.world, qs.pos_x3, qs.vel_x3, a0, state.world.goal_x3, state.speed_cmd,
-        state.plan_8x3, state.plan_valid, keys, ecfg,
+        state.plan_8x3, state.plan_valid, keys, ecfg, fields,
     )  # fmt: skip
     return jax.vmap(sv.world_to_ego_points)(ctrl_w, qs.pos_x3, sv.yaw_of_quat(qs.quat_x4)), info
 
 
 def expert_planner(ecfg: expertlib.ExpertConfig) -> Planner:
-    """The privileged expert as a planner: reads the true state and the world."""
-    return stateless(lambda state, key: expert_plan_batch(state, key, ecfg)[0])
+    """The privileged expert as a planner: reads the true state and the world. With ``ecfg.guide``
+    its memory is each world's envs.guide field, built once per episode."""
+    if not ecfg.guide:
+        return stateless(lambda state, key: expert_plan_batch(state, key, ecfg)[0])
+
+    def init(state):
+        return jax.vmap(guidelib.build, in_axes=(0, None))(state.world, ecfg.guide_grid)
+
+    return Planner(init, lambda fields, state, key: (fields, expert_plan_batch(state, key, ecfg, fields)[0]))
 
 
 def reset_episodes(keys_B, speeds_B, cfg: envlib.EnvConfig) -> envlib.State:

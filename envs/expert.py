@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import forest
+from envs import guide as guidelib
 from fpjax import bernstein as bz
 
 
@@ -58,6 +59,10 @@ class ExpertConfig:
     mode_tolerance: float = 0.05
     refine_steps: int = 3
     refine_lr: float = 0.02
+    # Privileged navigation function (envs.guide): progress by path distance, the fan around its
+    # downhill direction. Off by default: the forest grid's 99-100 % was measured without it.
+    guide: bool = False
+    guide_grid: guidelib.GuideConfig = guidelib.GuideConfig()
 
     def __post_init__(self):
         for name in ("horizon_s", "replan_dt", "drone_radius", "a_max", "brake_acc"):
@@ -91,12 +96,14 @@ def _min_jerk_matrices(horizon_s: float):
     return K.astype(np.float32)
 
 
-def candidates(p0_x3, v0_x3, a0_x3, goal_x3, speed, cfg: ExpertConfig):
-    """The lattice of candidate trajectories -> ctrl_Cx8x3 (world frame)."""
+def candidates(p0_x3, v0_x3, a0_x3, goal_x3, speed, cfg: ExpertConfig, bearing=None):
+    """The lattice of candidate trajectories -> ctrl_Cx8x3 (world frame), fanned around ``bearing``
+    (default: the goal's)."""
     T = cfg.horizon_s
     to_goal = goal_x3 - p0_x3
     dist_xy = jnp.linalg.norm(to_goal[:2]) + 1e-6
-    bearing = jnp.arctan2(to_goal[1], to_goal[0])
+    if bearing is None:
+        bearing = jnp.arctan2(to_goal[1], to_goal[0])
     yaw = bearing + jnp.deg2rad(jnp.linspace(-cfg.max_yaw_deg, cfg.max_yaw_deg, cfg.n_yaw))
     frac = jnp.asarray(cfg.speed_fracs)
     dz = jnp.asarray(cfg.dz)
@@ -137,8 +144,9 @@ def _sample_times(cfg: ExpertConfig):
     return jnp.linspace(cfg.horizon_s / cfg.n_samples, cfg.horizon_s, cfg.n_samples)
 
 
-def cost_terms(ctrl_Cx8x3, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg: ExpertConfig):
-    """Per-candidate (smooth cost, hard infeasibility, min clearance)."""
+def cost_terms(ctrl_Cx8x3, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg: ExpertConfig, field=None):
+    """Per-candidate (smooth cost, hard infeasibility, min clearance); progress along ``field``
+    (envs.guide) when given, else straight toward the goal."""
     T = cfg.horizon_s
     t_M = _sample_times(cfg)
     pos = bz.position(ctrl_Cx8x3, t_M, T)  # CxMx3
@@ -161,8 +169,12 @@ def cost_terms(ctrl_Cx8x3, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg
     d_goal = safe_norm(goal_x3 - pos)  # CxM
     v_des = jnp.minimum(speed, safe_sqrt(2.0 * cfg.brake_acc * d_goal))
     c_speed = jnp.mean((speed_ - v_des) ** 2, -1) / speed**2
-    d0 = jnp.linalg.norm(goal_x3 - ctrl_Cx8x3[:, 0], axis=-1)
-    c_prog = (d_goal[:, -1] - d0) / (speed * T) + 1.0
+    if field is None:
+        d0, d_end = jnp.linalg.norm(goal_x3 - ctrl_Cx8x3[:, 0], axis=-1), d_goal[:, -1]
+    else:
+        d0 = guidelib.cost_at(field, ctrl_Cx8x3[:, 0, :2], cfg.guide_grid)
+        d_end = guidelib.cost_at(field, pos[:, -1, :2], cfg.guide_grid)
+    c_prog = (d_end - d0) / (speed * T) + 1.0
     c_jerk = jnp.mean(jnp.sum(jrk**2, -1), -1)
     c_alt = jnp.mean(jnp.maximum(ground, 0.0) ** 2 + 0.1 * (pos[..., 2] - goal_x3[2]) ** 2, -1)
     t_prev = jnp.minimum(t_M + cfg.replan_dt, T)
@@ -182,11 +194,20 @@ def cost_terms(ctrl_Cx8x3, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg
     return smooth, hard, jnp.min(clear, -1)
 
 
-def plan(world, p0_x3, v0_x3, a0_x3, goal_x3, speed, prev_ctrl_8x3, prev_valid, key, cfg: ExpertConfig):
-    """One replan for one world -> (ctrl_8x3 world frame, info dict)."""
+def plan(world, p0_x3, v0_x3, a0_x3, goal_x3, speed, prev_ctrl_8x3, prev_valid, key, cfg: ExpertConfig,
+         field=None):  # fmt: skip
+    """One replan for one world -> (ctrl_8x3 world frame, info dict). ``field``: the world's
+    envs.guide field, needed when ``cfg.guide``."""
+    if cfg.guide and field is None:
+        raise ValueError("ExpertConfig.guide is set but no guide field was given (envs.guide.build)")
+    field = field if cfg.guide else None
     speed = jnp.maximum(jnp.asarray(speed, jnp.float32), 0.5)
-    ctrl = candidates(p0_x3, v0_x3, a0_x3, goal_x3, speed, cfg)
-    smooth, hard, clear = cost_terms(ctrl, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg)
+    bearing = None
+    if field is not None:
+        down = guidelib.downhill(field, p0_x3[:2], cfg.guide_grid)
+        bearing = jnp.arctan2(down[1], down[0])
+    ctrl = candidates(p0_x3, v0_x3, a0_x3, goal_x3, speed, cfg, bearing)
+    smooth, hard, clear = cost_terms(ctrl, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg, field)
     total = smooth + cfg.w_infeasible * hard
     best = jnp.min(total)
     eligible = total <= best + cfg.mode_tolerance * (1.0 + jnp.abs(best))
@@ -196,7 +217,7 @@ def plan(world, p0_x3, v0_x3, a0_x3, goal_x3, speed, prev_ctrl_8x3, prev_valid, 
 
     def f(free_5x3):
         c = jnp.concatenate([chosen[:3], free_5x3], 0)[None]
-        s, h, _ = cost_terms(c, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg)
+        s, h, _ = cost_terms(c, world, goal_x3, speed, prev_ctrl_8x3, prev_valid, cfg, field)
         return s[0] + cfg.w_infeasible * h[0]
 
     def refine(carry, _):

@@ -75,9 +75,11 @@ def markdown(results: dict) -> str:
         lines += ["## Zero-shot man-made layout (boxes and walls)", ""]
         lines.append("| Planner | Success | Collision | Mean speed (m/s) |")
         lines.append("|---|---|---|---|")
+        guided = results.get("config", {}).get("indoor_guided_expert", False)
         for n, r in results["indoor"].items():
+            label = f"{n} (guided: envs.guide)" if n == "expert" and guided else n
             lines.append(
-                f"| {n} | {r['success_rate']:.0%} | {r['collision_rate']:.0%} | {r['mean_speed'][0]:.2f} |"
+                f"| {label} | {r['success_rate']:.0%} | {r['collision_rate']:.0%} | {r['mean_speed'][0]:.2f} |"
             )
     lines.append("")
     lines.append(f"Device: {results.get('device')}, wall time {results.get('wall_s', float('nan')):.1f} s.")

@@ -54,6 +54,9 @@ class EvalConfig:
     max_time_s: float = 30.0
     indoor: bool = True
     indoor_speed: float = 3.0
+    # Doors off the straight line make indoor routes ~1.7x longer: 30 s at 3 m/s timed them out.
+    indoor_max_time_s: float = 60.0
+    indoor_guided_expert: bool = True  # the indoor expert row plans along envs.guide's field
     figures: bool = True
     latency_runs: int = 50
     out_dir: str = "runs/eval"
@@ -68,7 +71,14 @@ class EvalConfig:
 
 PRESETS = {
     "default": EvalConfig(),
-    "quick": EvalConfig(speeds=(5.0, 8.0), sparsities=(15.0,), trials=2, max_time_s=12.0, latency_runs=5),
+    "quick": EvalConfig(
+        speeds=(5.0, 8.0),
+        sparsities=(15.0,),
+        trials=2,
+        max_time_s=12.0,
+        indoor_max_time_s=12.0,
+        latency_runs=5,
+    ),
 }
 
 
@@ -136,7 +146,7 @@ class Flyer:
         self.key = jax.random.key(cfg.seed + 7)  # the closed loops' replan keys: the same for every planner
 
     def _sig(self, name, state, record):
-        steps = int(round(self.cfg.max_time_s / state.cfg.replan_dt))
+        steps = int(round(state.cfg.max_time / state.cfg.replan_dt))  # the episodes' own time limit
         leaves, tree = jax.tree.flatten(state)
         return (name, record, steps, tree, tuple((a.shape, a.dtype) for a in leaves)), steps
 
@@ -170,7 +180,7 @@ class Flyer:
 
 def indoor_states(cfg: EvalConfig) -> tuple[envlib.State, np.ndarray]:
     """The zero-shot man-made layouts: ``trials`` episodes at ``indoor_speed``."""
-    icfg = envlib.EnvConfig(world=forest.WorldConfig(layout="indoor"), max_time=cfg.max_time_s)
+    icfg = envlib.EnvConfig(world=forest.WorldConfig(layout="indoor"), max_time=cfg.indoor_max_time_s)
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(cfg.seed + 99), i))(jnp.arange(cfg.trials))
     speeds = np.full((cfg.trials,), cfg.indoor_speed, np.float32)
     return closed_loop.reset_episodes(keys, speeds, icfg), speeds
@@ -219,11 +229,14 @@ def main(cfg: EvalConfig) -> dict:
     indoor, indoor_speeds = indoor_states(cfg) if cfg.indoor else (None, None)
     # One flight is recorded for the Fig. 5 figure: FlowPilot's, or the expert's without it.
     recorded = "flowpilot" if "flowpilot" in planners else "expert"
+    indoor_planners = {name: planner for name, (planner, _) in planners.items()}
+    if "expert" in planners and cfg.indoor_guided_expert:
+        indoor_planners["expert"] = closed_loop.expert_planner(expertlib.ExpertConfig(guide=True))
     jobs = []
     for name, (planner, _) in planners.items():
         jobs.append((name, planner, state, name == recorded))
         if indoor is not None:
-            jobs.append((name, planner, indoor, False))
+            jobs.append((name, indoor_planners[name], indoor, False))
     fly.compile_all(jobs)
     results["compile_wall_s"] = fly.compile_wall_s
     print(f"evaluate: {len(jobs)} closed loops compiled in {fly.compile_wall_s:.1f} s "
@@ -253,7 +266,7 @@ def main(cfg: EvalConfig) -> dict:
     ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
     results["latency_ms"] = {n: plan_latency_ms(p, ecfg, cfg.latency_runs) for n, (p, _) in planners.items()}
     if indoor is not None:
-        for name, (planner, _) in planners.items():
+        for name, planner in indoor_planners.items():
             final, _ = fly(name, planner, indoor, False)
             results.setdefault("indoor", {})[name] = closed_loop.summarize(final, indoor_speeds)
     results["wall_s"] = time.perf_counter() - t_all
