@@ -78,9 +78,8 @@ def markdown(results: dict) -> str:
         guided = results.get("config", {}).get("indoor_guided_expert", False)
         for n, r in results["indoor"].items():
             label = f"{n} (guided: envs.guide)" if n == "expert" and guided else n
-            lines.append(
-                f"| {label} | {r['success_rate']:.0%} | {r['collision_rate']:.0%} | {r['mean_speed'][0]:.2f} |"
-            )
+            rates = f"{r['success_rate']:.0%} | {r['collision_rate']:.0%}"
+            lines.append(f"| {label} | {rates} | {r['mean_speed'][0]:.2f} |")
     lines.append("")
     lines.append(f"Device: {results.get('device')}, wall time {results.get('wall_s', float('nan')):.1f} s.")
     return "\n".join(lines) + "\n"
