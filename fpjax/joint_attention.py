@@ -25,7 +25,8 @@ sets the default, `use_backend` overrides it while tracing. Several devices take
 the kernel is a custom call the SPMD partitioner would replicate rather than split.
 
 Triton needs power-of-two blocks: each stream's rows are read and written with row masks, padded to
-the next power of two (at least 16, tl.dot's minimum). Padded keys get weight exactly 0.
+the next power of two (at least 16, tl.dot's minimum). Padded keys get weight exactly 0. The head
+dimension must itself be a power of two of at least 16; "auto" takes XLA for any other.
 
 Shape legend: B batch, N_s a stream's tokens (P_s padded), H heads, K head dim, N joint tokens.
 """
@@ -81,6 +82,11 @@ def joint_attention(qkvs, norms, ang_NxK2, mask, n_heads: int, *, backend=None, 
     (q_weight (K,), k_weight (K,)) per stream, or None without qk-norm; ang_NxK2: RoPE angles of the
     joint sequence; mask: static bool (N, N) numpy or None (all attend). ``interpret``: None runs
     Triton on a GPU and Pallas's interpreter elsewhere."""
+    K = qkvs[0].shape[-1] // (3 * n_heads)
+    if use_pallas(backend) and not _kernel_fits(K):
+        if (backend or _backend[-1][0]) == "pallas":
+            raise ValueError(f"the Pallas attention needs a power-of-two head_dim >= 16, got {K}")
+        backend = "xla"  # auto: this head size has no kernel
     if use_pallas(backend):
         if interpret is None:
             interpret = _backend[-1][1]
@@ -88,6 +94,11 @@ def joint_attention(qkvs, norms, ang_NxK2, mask, n_heads: int, *, backend=None, 
             interpret = jax.default_backend() != "gpu"
         return _pallas(qkvs, norms, ang_NxK2, mask, n_heads, interpret)
     return _xla(qkvs, norms, ang_NxK2, mask, n_heads)
+
+
+def _kernel_fits(head_dim: int) -> bool:
+    """Triton blocks are powers of two, and tl.dot needs 16 or more along every axis."""
+    return head_dim >= 16 and head_dim & (head_dim - 1) == 0
 
 
 def _xla(qkvs, norms, ang_NxK2, mask, n_heads: int):

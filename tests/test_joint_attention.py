@@ -176,3 +176,15 @@ def test_kernel_under_vmap_matches_xla():
 
     for g, w in zip(run("pallas"), run("xla"), strict=True):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=2e-5)
+
+
+def test_head_dims_without_a_kernel():
+    """A head dim Triton cannot block: "auto" keeps XLA's path, "pallas" says why it cannot."""
+    rng = np.random.default_rng(5)
+    qkvs = tuple(jnp.asarray(rng.standard_normal((1, n, 3 * 2 * 12)), jnp.float32) for n in SIZES)
+    ang = att.rope_angles(jnp.asarray(M.positions(CFG)), 12)
+    with ja.use_backend("pallas"):
+        with pytest.raises(ValueError, match="head_dim >= 16, got 12"):
+            ja.joint_attention(qkvs, None, ang, None, 2)
+    out = ja.joint_attention(qkvs, None, ang, None, 2, backend="auto")
+    assert [o.shape for o in out] == [(1, n, 24) for n in SIZES]
