@@ -2,6 +2,8 @@
 reference and against the XLA path's autodiff; the model's Phase-1 mask through the kernel; the
 kernel's Triton lowering for a GPU; backend selection."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -188,3 +190,27 @@ def test_head_dims_without_a_kernel():
             ja.joint_attention(qkvs, None, ang, None, 2)
     out = ja.joint_attention(qkvs, None, ang, None, 2, backend="auto")
     assert [o.shape for o in out] == [(1, n, 24) for n in SIZES]
+
+
+@pytest.mark.slow
+def test_action_only_model_one_stream_matches_xla():
+    """The action-only variant has one stream (V_c tokens in the action stream): same outputs and
+    gradients through the kernel as through XLA."""
+    cfg = dataclasses.replace(CFG, video=False)
+    params = M.init(jax.random.PRNGKey(0), cfg)
+    rng = np.random.default_rng(2)
+    params = jax.tree.map(lambda x: x + 0.2 * rng.standard_normal(x.shape).astype(np.float32), params)
+    batch = {k: v for k, v in _batch().items() if k not in ("noisy_video", "t_video")}
+    a = jnp.asarray(rng.standard_normal((2, 5, 3)), jnp.float32)
+
+    def out(p, backend):
+        with ja.use_backend(backend):
+            _, v = M.apply(p, cfg, **batch, noisy_video=None, t_video=None, noisy_action=a)
+        return jnp.sum(jnp.sin(v))
+
+    np.testing.assert_allclose(float(out(params, "pallas")), float(out(params, "xla")), rtol=1e-5)
+    g_p, g_x = jax.grad(out)(params, "pallas"), jax.grad(out)(params, "xla")
+    for gp, gx in zip(jax.tree.leaves(g_p), jax.tree.leaves(g_x), strict=True):
+        np.testing.assert_allclose(
+            np.asarray(gp), np.asarray(gx), atol=1e-4 * (float(jnp.abs(gx).max()) + 1e-6)
+        )
