@@ -164,9 +164,20 @@ def _add_mfu(r: dict, peak: float | None, ceiling: float) -> None:
     _progress(r)
 
 
+def _perturbed(params, scale: float = 0.02):
+    """Every weight moved off its init: zero-initialised heads and gates would make any two attention
+    implementations plan the same control points."""
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.key(11), len(leaves))
+    return tree.unflatten(
+        [x + scale * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys, strict=True)]
+    )
+
+
 def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profiles: dict, runs_only=False):
     """Batch-1 latencies of the 3-step plan (folded, as train.policy runs it), the unfolded plan and
-    one model evaluation, traced under the current attention backend -> (rows, the plan's ctrl)."""
+    one model evaluation, traced under the current attention backend -> (rows, the plan's ctrl with
+    `_perturbed` weights, for comparing backends)."""
     cond = {k: one[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
 
     @jax.jit
@@ -188,7 +199,8 @@ def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profil
     pv = one["prev_valid"]
     folded = flow.fold_schedule(params, mcfg, 3)
     key0, key1 = jax.random.key(0), jax.random.key(1)  # made once: a key per call is a dispatch too
-    ctrl = jax.block_until_ready(plan(params, key0, cond, pv, folded))
+    probe = _perturbed(params)
+    ctrl = jax.block_until_ready(plan(probe, key0, cond, pv, flow.fold_schedule(probe, mcfg, 3)))
     plan_t = call_seconds(lambda: plan(params, key1, cond, pv, folded), cfg.plan_runs, warmup=3)
     rows = {"plan_3step_ms_median": float(np.median(plan_t)) * 1e3}
     rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
