@@ -82,12 +82,14 @@ def joint_attention(qkvs, norms, ang_NxK2, mask, n_heads: int, *, backend=None, 
     (q_weight (K,), k_weight (K,)) per stream, or None without qk-norm; ang_NxK2: RoPE angles of the
     joint sequence; mask: static bool (N, N) numpy or None (all attend). ``interpret``: None runs
     Triton on a GPU and Pallas's interpreter elsewhere."""
+    name = _check(backend or _backend[-1][0])
     K = qkvs[0].shape[-1] // (3 * n_heads)
-    if use_pallas(backend) and not _kernel_fits(K):
-        if (backend or _backend[-1][0]) == "pallas":
+    kernel = use_pallas(name)
+    if kernel and not _kernel_fits(K):
+        if name == "pallas":
             raise ValueError(f"the Pallas attention needs a power-of-two head_dim >= 16, got {K}")
-        backend = "xla"  # auto: this head size has no kernel
-    if use_pallas(backend):
+        kernel = False  # auto: this head size has no kernel
+    if kernel:
         if interpret is None:
             interpret = _backend[-1][1]
         if interpret is None:
@@ -168,7 +170,7 @@ def _mask_block(mask_ref, lay, r, s):
     return mask_ref[pl.ds(int(pstarts[r]), pads[r]), pl.ds(int(pstarts[s]), pads[s])] > 0
 
 
-def _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, *, lay, dt, eps, scale, ieee, has_mask):
+def _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, *, lay, dt, eps, scale, ieee):
     """Recomputes q, k (normed, rotated, rounded), v and the softmax weights of one (b, h)."""
     sizes, pads, starts, qk_norm = lay
     S = len(sizes)
@@ -205,29 +207,30 @@ def _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, *, lay, dt, eps,
     return raw, qs, ks, vs, probs
 
 
-def _fwd_kernel(*refs, lay, dt, eps, scale, has_mask, ieee):
-    S = len(lay[0])
-    x_refs, cos_refs, sin_refs = refs[:S], refs[S : 2 * S], refs[2 * S : 3 * S]
-    w_ref = refs[3 * S]
+def _split_refs(refs, S: int, has_mask: bool):
+    """The kernels' common inputs (x, cos, sin per stream, the norm weights, the mask or None), then
+    the rest: the kernel's own inputs and outputs."""
+    x_refs, cos_refs, sin_refs, w_ref = refs[:S], refs[S : 2 * S], refs[2 * S : 3 * S], refs[3 * S]
     mask_ref = refs[3 * S + 1] if has_mask else None
-    o_refs = refs[3 * S + 1 + has_mask :]
-    kw = dict(lay=lay, dt=dt, eps=eps, scale=scale, ieee=ieee, has_mask=has_mask)
-    _, _, _, vs, probs = _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, **kw)
+    return (x_refs, cos_refs, sin_refs, w_ref, mask_ref), refs[3 * S + 1 + has_mask :]
+
+
+def _fwd_kernel(*refs, has_mask, lay, dt, eps, scale, ieee):
+    S = len(lay[0])
+    common, o_refs = _split_refs(refs, S, has_mask)
+    _, _, _, vs, probs = _forward_tiles(*common, lay=lay, dt=dt, eps=eps, scale=scale, ieee=ieee)
     for r in range(S):
         o = functools.reduce(jnp.add, [_dot(probs[r][s], vs[s], dt, ieee=ieee) for s in range(S)])
         _store_rows(o_refs[r], 0, o, lay[0][r])
 
 
-def _bwd_kernel(*refs, lay, dt, eps, scale, has_mask, ieee):
+def _bwd_kernel(*refs, has_mask, lay, dt, eps, scale, ieee):
     sizes, pads, _, qk_norm = lay
     S = len(sizes)
-    x_refs, cos_refs, sin_refs = refs[:S], refs[S : 2 * S], refs[2 * S : 3 * S]
-    w_ref = refs[3 * S]
-    mask_ref = refs[3 * S + 1] if has_mask else None
-    i = 3 * S + 1 + has_mask
-    do_refs, dx_refs, dw_ref = refs[i : i + S], refs[i + S : i + 2 * S], refs[i + 2 * S]
-    kw = dict(lay=lay, dt=dt, eps=eps, scale=scale, ieee=ieee, has_mask=has_mask)
-    raw, qs, ks, vs, probs = _forward_tiles(x_refs, cos_refs, sin_refs, w_ref, mask_ref, **kw)
+    common, rest = _split_refs(refs, S, has_mask)
+    _, cos_refs, sin_refs, w_ref, mask_ref = common
+    do_refs, dx_refs, dw_ref = rest[:S], rest[S : 2 * S], rest[2 * S]
+    raw, qs, ks, vs, probs = _forward_tiles(*common, lay=lay, dt=dt, eps=eps, scale=scale, ieee=ieee)
     dos = [_rows(do_refs[r], 0, sizes[r], pads[r]) for r in range(S)]
     dq = [jnp.zeros_like(q) for q in qs]
     dk = [jnp.zeros_like(k) for k in ks]
@@ -290,8 +293,7 @@ def _build(sizes, n_heads, head_dim, dtype_name, qk_norm, mask_key, interpret, i
         at = np.concatenate([np.arange(n) + a for n, a in zip(sizes, pstarts, strict=True)])
         mask = np.zeros((sum(lay[1]),) * 2, bool)
         mask[np.ix_(at, at)] = full[np.ix_(rows, rows)]
-    kw = dict(lay=lay, dt=dt, eps=nn.NORM_EPS, scale=1.0 / math.sqrt(K), has_mask=mask is not None)
-    kw["ieee"] = ieee
+    kw = dict(lay=lay, dt=dt, eps=nn.NORM_EPS, scale=1.0 / math.sqrt(K), ieee=ieee, has_mask=mask is not None)
     per_head = lambda n, j: pl.BlockSpec((None, n, j, None, K), lambda b, h: (b, 0, 0, h, 0))  # noqa: E731
 
     def inputs(xs, w, coss, sins):
