@@ -31,11 +31,7 @@ def main() -> int:
     args = ap.parse_args()
     cfg = M.PRESETS[args.preset]
     params = M.init(jax.random.key(0), cfg)
-    # Zero-initialised heads and gates would hide every attention difference: perturb all weights.
-    leaves, tree = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.key(1), len(leaves))
-    noisy = [x + 0.02 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
-    params = tree.unflatten(noisy)
+    params = bench.perturbed(params, seed=1)  # zero heads and gates would hide every difference
     batch = bench.synthetic_batch(cfg, args.batch, jax.random.key(2))
     ok = True
     print(f"device {jax.devices()[0].device_kind}, preset {args.preset}, batch {args.batch}")

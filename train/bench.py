@@ -164,11 +164,11 @@ def _add_mfu(r: dict, peak: float | None, ceiling: float) -> None:
     _progress(r)
 
 
-def _perturbed(params, scale: float = 0.02):
+def perturbed(params, scale: float = 0.02, seed: int = 11):
     """Every weight moved off its init: zero-initialised heads and gates would make any two attention
-    implementations plan the same control points."""
+    implementations give the same outputs (and no gradient through them)."""
     leaves, tree = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.key(11), len(leaves))
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
     return tree.unflatten(
         [x + scale * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys, strict=True)]
     )
@@ -177,7 +177,7 @@ def _perturbed(params, scale: float = 0.02):
 def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profiles: dict, runs_only=False):
     """Batch-1 latencies of the 3-step plan (folded, as train.policy runs it), the unfolded plan and
     one model evaluation, traced under the current attention backend -> (rows, the plan's ctrl with
-    `_perturbed` weights, for comparing backends)."""
+    `perturbed` weights, for comparing backends)."""
     cond = {k: one[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
 
     @jax.jit
@@ -199,7 +199,7 @@ def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profil
     pv = one["prev_valid"]
     folded = flow.fold_schedule(params, mcfg, 3)
     key0, key1 = jax.random.key(0), jax.random.key(1)  # made once: a key per call is a dispatch too
-    probe = _perturbed(params)
+    probe = perturbed(params)
     ctrl = jax.block_until_ready(plan(probe, key0, cond, pv, flow.fold_schedule(probe, mcfg, 3)))
     plan_t = call_seconds(lambda: plan(params, key1, cond, pv, folded), cfg.plan_runs, warmup=3)
     rows = {"plan_3step_ms_median": float(np.median(plan_t)) * 1e3}
@@ -241,9 +241,9 @@ def main(cfg: BenchConfig) -> dict:
 
     peak = _peak(cfg.dtype)
     main_backend = cfg.attention
-    other = "xla" if ja.use_pallas(main_backend) else "pallas"
-    compare = jax.default_backend() == "gpu" if cfg.compare is None else cfg.compare
     rows["attention"] = "pallas" if ja.use_pallas(main_backend) else "xla"
+    other = "xla" if rows["attention"] == "pallas" else "pallas"
+    compare = jax.default_backend() == "gpu" if cfg.compare is None else cfg.compare
     profiles = {}
     params = M.init(jax.random.key(0), mcfg)
     if not cfg.plan_only:
