@@ -13,6 +13,7 @@ from fpjax import attention as att
 from fpjax import flow, nn
 from fpjax import joint_attention as ja
 from fpjax import model as M
+from tests.test_model import make_inputs, randomize
 
 CFG = M.PRESETS["tiny"]
 SIZES = tuple(M.stream_sizes(CFG).values())  # (45, 10): neither a power of two
@@ -102,46 +103,26 @@ def test_kernel_gradients_match_xla_autodiff(mask):
 
 def test_model_phase1_mask_holds_through_the_kernel():
     """Video outputs have exactly zero gradient w.r.t. the hidden action inputs, as with XLA."""
-    params = M.init(jax.random.PRNGKey(0), CFG)
-    rng = np.random.default_rng(1)
-    params = jax.tree.map(lambda x: x + 0.2 * rng.standard_normal(x.shape).astype(np.float32), params)
-    batch = {k: v[:2] for k, v in _batch().items()}
+    params = randomize(M.init(jax.random.PRNGKey(0), CFG))
+    batch = make_inputs(CFG)
+    del batch["noisy_action"]
 
     def video_sum(noisy_action, backend):
         with ja.use_backend(backend):
             v, _ = M.apply(params, CFG, **batch, noisy_action=noisy_action, mask_mode="phase1")
         return jnp.sum(v * v)
 
-    a = jnp.asarray(rng.standard_normal((2, 5, 3)), jnp.float32)
+    a = jnp.asarray(np.random.default_rng(1).standard_normal((2, 5, 3)), jnp.float32)
     g = jax.grad(video_sum)(a, "pallas")
     assert float(jnp.abs(g).max()) == 0.0
     np.testing.assert_allclose(float(video_sum(a, "pallas")), float(video_sum(a, "xla")), rtol=1e-5)
-
-
-def _batch():
-    rng = np.random.default_rng(0)
-    h, w = CFG.latent_hw
-    state = rng.standard_normal((2, 25)).astype(np.float32)
-    state[:, 12:16] = [1.0, 0.0, 0.0, 0.0]
-    return dict(
-        cond_latent=jnp.asarray(rng.standard_normal((2, h, w, CFG.latent_channels)), jnp.float32),
-        noisy_video=jnp.asarray(
-            rng.standard_normal((2, CFG.future_frames, h, w, CFG.latent_channels)), jnp.float32
-        ),
-        t_video=jnp.asarray([0.3, 0.8], jnp.float32),
-        state_goal=jnp.asarray(state),
-        speed_cmd=jnp.asarray([3.0, 5.0], jnp.float32),
-        prev_ctrl=jnp.asarray(rng.standard_normal((2, 8, 3)), jnp.float32),
-        prev_use=jnp.asarray([True, False]),
-        t_action=jnp.asarray([0.5, 0.9], jnp.float32),
-    )
 
 
 def test_train_step_lowers_the_kernels_to_triton_for_a_gpu():
     """The Phase-2 loss's gradient lowers for CUDA with one forward and one backward Triton kernel
     per layer, on this CPU-only machine: catches ops Triton cannot lower before a GPU run."""
     params = M.init(jax.random.PRNGKey(0), CFG)
-    b = _batch()
+    b = make_inputs(CFG)
     batch = dict(
         cond_latent=b["cond_latent"],
         future_latent=b["noisy_video"],
@@ -197,11 +178,9 @@ def test_action_only_model_one_stream_matches_xla():
     """The action-only variant has one stream (V_c tokens in the action stream): same outputs and
     gradients through the kernel as through XLA."""
     cfg = dataclasses.replace(CFG, video=False)
-    params = M.init(jax.random.PRNGKey(0), cfg)
-    rng = np.random.default_rng(2)
-    params = jax.tree.map(lambda x: x + 0.2 * rng.standard_normal(x.shape).astype(np.float32), params)
-    batch = {k: v for k, v in _batch().items() if k not in ("noisy_video", "t_video")}
-    a = jnp.asarray(rng.standard_normal((2, 5, 3)), jnp.float32)
+    params = randomize(M.init(jax.random.PRNGKey(0), cfg), seed=2)
+    batch = {k: v for k, v in make_inputs(cfg).items() if k not in ("noisy_video", "t_video", "noisy_action")}
+    a = jnp.asarray(np.random.default_rng(2).standard_normal((2, 5, 3)), jnp.float32)
 
     def out(p, backend):
         with ja.use_backend(backend):
