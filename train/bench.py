@@ -130,7 +130,7 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
     rows = {"xla_step_gflop": float(xla.get("flops", float("nan"))) / 1e9 if xla else float("nan")}
     for i in range(cfg.warmup):
         state, m = step(state, batches[i % 3])
-        if i == 0:  # the same weights and batch under either attention backend
+        if i == 0:  # at init: the zero heads make it the same under either attention backend
             rows["first_loss"] = float(m["loss"])
     jax.block_until_ready(m)
     t = []
@@ -270,7 +270,6 @@ def main(cfg: BenchConfig) -> dict:
                 r = time_train_step(mcfg, cfg, cfg.batch_size)[0]
                 _add_mfu(r, peak, ceiling)
                 rows.update({f"{other}_{k}": r[k] for k in ("step_ms", "samples_per_s", "mfu_vs_datasheet")})
-                rows[f"{other}_first_loss"] = r["first_loss"]
             other_rows, other_ctrl = _time_plans(params, mcfg, cfg, one, {}, runs_only=True)
         rows.update({f"{other}_{k}": v for k, v in other_rows.items()})
         rows["plan_ctrl_max_diff_m"] = float(jnp.max(jnp.abs(ctrl - other_ctrl)))
