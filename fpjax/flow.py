@@ -33,6 +33,10 @@ API:
         that static grid (fpjax.model.modulations at batch 1, stacked into an fpjax.packed.Packed),
         computed once per checkpoint; `sample` given them skips the time embeddings and AdaLN
         linears, with the same result.
+    sampling_weights(params) -> the weights as `sample` reads them fastest, once per checkpoint:
+        w1 and w3 joined (fpjax.model.inference_params) and packed into a few stacked arrays, so a
+        jitted plan takes ~34 argument buffers instead of ~200 (each costs the runtime host work
+        per call: 0.24 ms of a 2.2 ms base plan on an H100). `sample` takes either form.
 """
 
 from __future__ import annotations
@@ -160,6 +164,11 @@ def fold_schedule(params, cfg: M.ModelConfig, steps: int = 3, mode: str = "full"
     )
 
 
+def sampling_weights(params) -> Packed:
+    """`params` for `sample`, joined and packed once per checkpoint (see the module docstring)."""
+    return Packed.pack(M.inference_params(params))
+
+
 def sample(
     params,
     cfg: M.ModelConfig,
@@ -179,7 +188,7 @@ def sample(
     """Euler sampler (static ``steps``, ``mode`` and ``shift``); see the module docstring.
     ``folded``: `fold_schedule(params, cfg, steps, mode, shift)`, computed beforehand."""
     times = _step_times(steps, mode, shift)
-    folded = unpacked(folded)
+    params, folded = unpacked(params), unpacked(folded)
     if folded is not None and len(folded) != steps:
         raise ValueError(f"folded holds {len(folded)} steps' modulations, the sampler takes {steps}")
     apply_fn = M.apply if apply_fn is None else apply_fn

@@ -270,10 +270,15 @@ def _whole(shape):
     return pl.BlockSpec(shape, lambda b, h: (0,) * len(shape))
 
 
+# Warps per Triton program, per kernel. Read when a layout is first built (`_build` caches): to try
+# others, set them and call `_build.cache_clear()` before tracing (scripts/step_variants.py).
+NUM_WARPS = {"joint_attention_fwd": 4, "joint_attention_bwd": 4}
+
+
 def _call(kernel, grid, in_specs, out_specs, out_shape, interpret, name):
     params = None
     if not interpret:  # Triton's parameters also pick the Triton backend (not Mosaic GPU)
-        params = plt.CompilerParams(num_warps=4, num_stages=1)
+        params = plt.CompilerParams(num_warps=NUM_WARPS[name], num_stages=1)
     return pl.pallas_call(kernel, grid=grid, in_specs=in_specs, out_specs=out_specs, out_shape=out_shape,
                           interpret=interpret, compiler_params=params, name=name)  # fmt: skip
 

@@ -293,6 +293,18 @@ def modulations(params, cfg: ModelConfig, t_video, t_action):
     return out
 
 
+def inference_params(params):
+    """The weights as a sampler reads them: every SwiGLU's w1 and w3 joined into one matrix
+    (nn.join_swiglu), once per checkpoint rather than in every call; the same outputs as `params`."""
+
+    def block(b):
+        return {
+            s: dict(p, mlp=nn.join_swiglu(p["mlp"]) if "w1" in p["mlp"] else p["mlp"]) for s, p in b.items()
+        }
+
+    return dict(params, blocks={i: block(b) for i, b in params["blocks"].items()})
+
+
 def _block(p, cfg: ModelConfig, xs, mods, ang_NxK2, mask):
     """One MoT layer: per-stream modulation and projections around one joint attention
     (fpjax.joint_attention: XLA, or one Pallas kernel per head on a GPU)."""

@@ -124,10 +124,21 @@ def mlp_init(key, d: int, hidden: int, *, kind: str = "gelu", d_out: int | None 
 
 
 def mlp(p, x_xD):
-    """Applies either MLP kind; the kind is read from the parameter names, so no static flag is needed."""
+    """Applies either MLP kind; the kind is read from the parameter names, so no static flag is needed.
+    A SwiGLU may come with w1 and w3 joined (``w13``, `join_swiglu`): one matmul instead of two."""
+    if "w13" in p:
+        a, b = jnp.split(linear(p["w13"], x_xD), 2, axis=-1)
+        return linear(p["w2"], jax.nn.silu(a) * b)
     if "w1" in p:
         return linear(p["w2"], jax.nn.silu(linear(p["w1"], x_xD)) * linear(p["w3"], x_xD))
     return linear(p["fc2"], jax.nn.gelu(linear(p["fc1"], x_xD), approximate=False))
+
+
+def join_swiglu(p):
+    """A SwiGLU's {w1, w2, w3} -> {w13, w2}, w13 = [w1; w3] stacked on the output axis: the same
+    function as one matmul. For inference: XLA would otherwise join them anew in every call."""
+    w13 = jnp.concatenate([p["w1"]["weight"], p["w3"]["weight"]], axis=0)
+    return {"w13": {"weight": w13}, "w2": p["w2"]}
 
 
 def timestep_sinusoid(t_B, dim: int, *, max_period: float = 10000.0, scale: float = 1000.0):

@@ -243,9 +243,16 @@ def test_folded_modulations_give_the_same_plan(mode):
     assert mods0.shape == (1, CFG.d_action) and float(jnp.abs(mods0).max()) > 1e-3
     fast = jax.jit(lambda f: flow.sample(params, CFG, k[3], **cond, steps=3, mode=mode, folded=f))(folded)
     unpacked = flow.sample(params, CFG, k[3], **cond, steps=3, mode=mode, folded=folded.unpack())
+    # The policy's weights: w1/w3 joined and every leaf packed, passed to jit as a few arguments.
+    weights = flow.sampling_weights(params)
+    assert set(weights.unpack()["blocks"]["1"]["video"]["mlp"]) == {"w13", "w2"}
+    assert len(jax.tree.leaves(weights)) < len(jax.tree.leaves(params)) / 2
+    sample_jit = jax.jit(lambda w, f: flow.sample(w, CFG, k[3], **cond, steps=3, mode=mode, folded=f))
+    served = sample_jit(weights, folded)
     for key in ("free", "ctrl", "future_latent"):
         np.testing.assert_allclose(np.asarray(fast[key]), np.asarray(plain[key]), rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(np.asarray(unpacked[key]), np.asarray(plain[key]), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(served[key]), np.asarray(plain[key]), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="folded"):
         flow.sample(params, CFG, k[3], **cond, steps=2, mode=mode, folded=folded)
 

@@ -104,6 +104,10 @@ def test_mlps_match_reference():
         else:
             h = ref_silu(x @ q["w1"]["weight"].T) * (x @ q["w3"]["weight"].T)
             ref = h @ q["w2"]["weight"].T
+            # w1 and w3 joined into one matrix (the sampler's weights): the same function
+            joined = nn.join_swiglu(p)
+            assert set(joined) == {"w13", "w2"} and joined["w13"]["weight"].shape == (20, 6)
+            np.testing.assert_allclose(nn.mlp(joined, x), ref, **TOL)
         np.testing.assert_allclose(nn.mlp(p, x), ref, **TOL)
 
 

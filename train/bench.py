@@ -3,11 +3,13 @@
 Measured in one run on whatever device JAX has:
   * ceiling: a large matmul in the compute dtype (the baseline every MFU ratio is also given against),
   * train step: the real sharded step (train.loop.make_train_step over fpjax.flow.loss, Phase-2 losses,
-    full attention) on latents of the model's shapes, samples/s, step time, MFU = model FLOPs/s over
+    full attention) on latents of the model's shapes, dispatched back to back as train.loop.run does
+    (step_ms; step_blocking_ms is one step waited on alone), samples/s, step time, MFU = model FLOPs/s over
     the datasheet peak (H100 SXM bf16 dense 989 TFLOP/s; none on CPU) and over the measured ceiling,
   * plan: the jitted 3-step Euler sampler at batch 1 (median of `plan_runs`) as train.policy runs it,
-    with the fixed grid's AdaLN modulations folded once (fpjax.flow.fold_schedule), beside the
-    unfolded sampler and one unfolded model evaluation (3 steps should cost about 3 evaluations).
+    with the fixed grid's AdaLN modulations folded once (fpjax.flow.fold_schedule) and the weights
+    joined and packed once (fpjax.flow.sampling_weights), beside the same plan in bfloat16, with the
+    weights as a plain tree, unfolded, and one unfolded model evaluation.
 Model FLOPs = 3 x forward (fpjax.model_cost), the usual fwd + bwd convention; XLA's own count of the
 compiled step is printed beside it. The VAE encoder is not in the step: the latents of a frozen VAE
 can be computed once per sample (train.common.encode_clip), as the paper's frozen Wan VAE.
@@ -133,18 +135,26 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
         if i == 0:  # at init: the zero heads make it the same under either attention backend
             rows["first_loss"] = float(m["loss"])
     jax.block_until_ready(m)
+    # As train.loop.run steps: dispatched back to back, the host never waiting on the device, so
+    # one step's dispatch overlaps the previous step's kernels. The median of `steps` blocking calls
+    # (dispatch + kernels + sync, serialised) is kept beside it as the latency of one step.
+    t0 = time.perf_counter()
+    for i in range(cfg.steps):
+        state, m = step(state, batches[i % 3])
+    jax.block_until_ready(m["loss"])
+    step_s = (time.perf_counter() - t0) / cfg.steps
     t = []
     for i in range(cfg.steps):
         t0 = time.perf_counter()
         state, m = step(state, batches[i % 3])
         jax.block_until_ready(m["loss"])
         t.append(time.perf_counter() - t0)
-    step_s = float(np.median(t))
     model_flops = 3 * model_cost.flops_per_step(mcfg, batch_size)
     rows.update(
         batch=batch_size,
         dtype=cfg.dtype,
         step_ms=step_s * 1e3,
+        step_blocking_ms=float(np.median(t)) * 1e3,
         samples_per_s=batch_size / step_s,
         model_gflop_per_step=model_flops / 1e9,
         achieved_tflops=model_flops / step_s / 1e12,
@@ -174,16 +184,21 @@ def perturbed(params, scale: float = 0.02, seed: int = 11):
     )
 
 
+def _bf16(tree):
+    return jax.tree.map(lambda x: x.astype(jnp.bfloat16) if x.dtype == jnp.float32 else x, tree)
+
+
 def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profiles: dict, runs_only=False):
-    """Batch-1 latencies of the 3-step plan (folded, as train.policy runs it), the unfolded plan and
-    one model evaluation, traced under the current attention backend -> (rows, the plan's ctrl with
-    `perturbed` weights, for comparing backends)."""
+    """Batch-1 latencies of the 3-step plan as train.policy runs it (AdaLN modulations folded, weights
+    joined and packed: flow.fold_schedule, flow.sampling_weights), the same plan in bfloat16 (the
+    onboard engine runs FP16), with the weights as a plain tree, the unfolded plan and one model
+    evaluation, traced under the current attention backend -> (rows, the plan's ctrl with `perturbed`
+    weights, for comparing backends)."""
     cond = {k: one[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
 
     @jax.jit
-    def plan(params, key, cond, prev_valid, folded):
-        # As train.policy plans: the AdaLN modulations of the fixed grid folded once per checkpoint.
-        return flow.sample(params, mcfg, key, **cond, prev_valid=prev_valid, steps=3, folded=folded)["ctrl"]
+    def plan(weights, key, cond, prev_valid, folded):
+        return flow.sample(weights, mcfg, key, **cond, prev_valid=prev_valid, steps=3, folded=folded)["ctrl"]
 
     @jax.jit
     def plan_unfolded(params, key, cond, prev_valid):
@@ -197,30 +212,35 @@ def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profil
                        noisy_action=jnp.zeros((1, 5, 3)), t_action=jnp.ones(1))[1]  # fmt: skip
 
     pv = one["prev_valid"]
-    folded = flow.fold_schedule(params, mcfg, 3)
+    weights, folded = flow.sampling_weights(params), flow.fold_schedule(params, mcfg, 3)
     key0, key1 = jax.random.key(0), jax.random.key(1)  # made once: a key per call is a dispatch too
     probe = perturbed(params)
-    ctrl = jax.block_until_ready(plan(probe, key0, cond, pv, flow.fold_schedule(probe, mcfg, 3)))
-    plan_t = call_seconds(lambda: plan(params, key1, cond, pv, folded), cfg.plan_runs, warmup=3)
+    ctrl = jax.block_until_ready(
+        plan(flow.sampling_weights(probe), key0, cond, pv, flow.fold_schedule(probe, mcfg, 3))
+    )
+    plan_t = call_seconds(lambda: plan(weights, key1, cond, pv, folded), cfg.plan_runs, warmup=3)
     rows = {"plan_3step_ms_median": float(np.median(plan_t)) * 1e3}
     rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
     if runs_only:
         return rows, ctrl
-    jax.block_until_ready(plan_unfolded(params, key0, cond, pv))
-    jax.block_until_ready(evaluate_once(params, cond, pv))
-    unfolded_t = call_seconds(lambda: plan_unfolded(params, key1, cond, pv), cfg.plan_runs)
-    eval_t = call_seconds(lambda: evaluate_once(params, cond, pv), cfg.plan_runs)
-    rows["plan_3step_unfolded_ms_median"] = float(np.median(unfolded_t)) * 1e3
-    rows["one_eval_ms_median"] = float(np.median(eval_t)) * 1e3
+    half = _bf16(probe)
+    ctrl16 = plan(flow.sampling_weights(half), key0, cond, pv, flow.fold_schedule(half, mcfg, 3))
+    rows["plan_bf16_ctrl_max_diff_m"] = float(jnp.max(jnp.abs(ctrl16 - ctrl)))
+    w16, f16 = flow.sampling_weights(_bf16(params)), flow.fold_schedule(_bf16(params), mcfg, 3)
+    timed = {
+        "plan_3step_bf16": lambda: plan(w16, key1, cond, pv, f16),
+        "plan_3step_tree_weights": lambda: plan(params, key1, cond, pv, folded),
+        "plan_3step_unfolded": lambda: plan_unfolded(params, key1, cond, pv),
+        "one_eval": lambda: evaluate_once(params, cond, pv),
+    }
+    for name, fn in timed.items():
+        jax.block_until_ready(fn())
+        rows[f"{name}_ms_median"] = float(np.median(call_seconds(fn, cfg.plan_runs))) * 1e3
     rows["plan_over_3_evals"] = rows["plan_3step_ms_median"] / (3 * rows["one_eval_ms_median"])
     _progress(rows)
     if cfg.profile_dir:
-        # Both plans: on the H100 the folded one ran slower (bench_results, lease 4), and their
-        # kernel counts and busy times say whether that is launches or kernels.
-        plans = {
-            "plan": lambda: plan(params, key1, cond, pv, folded),
-            "plan_unfolded": lambda: plan_unfolded(params, key1, cond, pv),
-        }
+        plans = {"plan": lambda: plan(weights, key1, cond, pv, folded), "plan_bf16": timed["plan_3step_bf16"],
+                 "plan_unfolded": timed["plan_3step_unfolded"]}  # fmt: skip
         for name, fn in plans.items():
             title = name.replace("plan", "plan_3step", 1)
             profiles[title] = trace_summary.profile(fn, 20, f"{cfg.profile_dir}/{name}")

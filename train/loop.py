@@ -103,6 +103,7 @@ def make_train_step(
     mesh = mesh or data_mesh()
     dtype = jnp.dtype(compute_dtype)
     replicated = NamedSharding(mesh, P())
+    unguarded = dataclasses.replace(optim_cfg, skip_nonfinite=False)
 
     def step_fn(state: TrainState, batch):
         key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
@@ -113,8 +114,11 @@ def make_train_step(
 
         (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         grads = _cast(grads, jnp.float32)
-        new_params, new_opt, opt_metrics = optim.update(grads, state.opt, state.params, optim_cfg)
+        # One guard, below, over loss and gradient norm: optim.update's own (skip_nonfinite) would
+        # select over the same ~800 arrays a second time, each selection a kernel of its own.
+        new_params, new_opt, opt_metrics = optim.update(grads, state.opt, state.params, unguarded)
         finite = jnp.isfinite(loss) & jnp.isfinite(opt_metrics["grad_norm"])
+        opt_metrics["skipped"] = ~finite
         keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
         state = TrainState(
             step=state.step + 1,

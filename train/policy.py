@@ -35,7 +35,7 @@ class Policy:
         self.params, _ = common.latest_params(run_dir, template)
         self.vae = common.FrozenVAE(self.train_cfg.vae_run)
         self.mode, self.steps = mode, steps
-        self._folded = None
+        self._folded = self._weights = None
         self.distill = None
         if distill_run:
             from train.distill import load_encoder
@@ -44,10 +44,11 @@ class Policy:
 
     def consts(self) -> dict:
         """Every array the policy reads: the model's and the encoder's weights, latent statistics."""
-        if self._folded is None:  # the AdaLN modulations of the sampler's fixed grid, once per load
+        if self._folded is None:  # once per load: the AdaLN modulations of the sampler's fixed grid
             self._folded = flow.fold_schedule(self.params, self.cfg, self.steps, self.mode)
+            self._weights = flow.sampling_weights(self.params)  # w1/w3 joined, a few stacked arrays
         return {
-            "model": self.params,
+            "model": self._weights,
             "folded": self._folded,
             "vae": self.vae.params,
             "stats": self.vae.stats,

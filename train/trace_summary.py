@@ -55,6 +55,26 @@ def kernel_kind(name: str) -> str:
     return head or name
 
 
+def host_events(trace: dict) -> list[dict]:
+    """Complete events of every other process (the host threads: dispatch, runtime, launches)."""
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    device = {id(e) for e in _device_events(trace)}
+    return [e for e in events if e.get("ph") == "X" and "dur" in e and id(e) not in device]
+
+
+def host_top(path: str, calls: int = 1, top: int = 25) -> list[dict]:
+    """The host events with the most summed (inclusive: nested events count in each) time per call:
+    where a batch-1 call's wall time goes beyond its kernels."""
+    with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
+        events = host_events(json.load(f))
+    per_name = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        per_name[e["name"]][0] += 1
+        per_name[e["name"]][1] += float(e["dur"])
+    ranked = sorted(per_name.items(), key=lambda kv: -kv[1][1])[:top]
+    return [{"name": n[:90], "count": c / calls, "us": us / calls} for n, (c, us) in ranked]
+
+
 def _union_us(intervals: list[tuple[float, float]]) -> float:
     total, end = 0.0, -float("inf")
     for a, b in sorted(intervals):
