@@ -132,10 +132,21 @@ def init(params: PyTree, cfg: OptimConfig) -> OptState:
 
 
 def update(
-    grads: PyTree, state: OptState, params: PyTree, cfg: OptimConfig
+    grads: PyTree, state: OptState, params: PyTree, cfg: OptimConfig, ok=None
 ) -> tuple[PyTree, OptState, dict[str, jax.Array]]:
-    """One AdamW step. Returns (new_params, new_state, metrics with grad_norm, lr, skipped)."""
+    """One AdamW step. Returns (new_params, new_state, metrics with grad_norm, lr, skipped).
+
+    The step is skipped (params, moments, EMA and step count untouched) where ``ok``, a boolean
+    scalar, is False, or, with ``cfg.skip_nonfinite``, where the gradient norm is not finite. The
+    choice is made element-wise inside each leaf's update, so it fuses into the update's own kernel
+    instead of a selection over every array afterwards.
+    """
     grads, grad_norm = clip_by_global_norm(grads, cfg.clip_norm)
+    guard = ok
+    if cfg.skip_nonfinite:
+        # One bad batch (NaN loss) would otherwise poison the moments for good; skip it instead.
+        finite = jnp.isfinite(grad_norm)
+        guard = finite if guard is None else jnp.logical_and(guard, finite)
     t = state.step + 1
     tf = t.astype(jnp.float32)
     lr = learning_rate(state.step, cfg)
@@ -143,18 +154,23 @@ def update(
     step_size = lr / (1.0 - cfg.b1**tf)
     bc2_sqrt = jnp.sqrt(1.0 - cfg.b2**tf)
     decay = lr * cfg.weight_decay
+    ema_d = ema_decay_at(t, cfg)
 
-    def leaf(g, m, v, p, wd):
+    def leaf(g, m, v, p, e, wd):
         g32 = g.astype(jnp.float32)
-        m = cfg.b1 * m + (1.0 - cfg.b1) * g32
-        v = cfg.b2 * v + (1.0 - cfg.b2) * jnp.square(g32)
+        m_new = cfg.b1 * m + (1.0 - cfg.b1) * g32
+        v_new = cfg.b2 * v + (1.0 - cfg.b2) * jnp.square(g32)
         p32 = p.astype(jnp.float32)
         if wd:
             p32 = p32 * (1.0 - decay)
-        p32 = p32 - step_size * m / (jnp.sqrt(v) / bc2_sqrt + cfg.eps)
-        return p32.astype(p.dtype), m, v
+        p32 = p32 - step_size * m_new / (jnp.sqrt(v_new) / bc2_sqrt + cfg.eps)
+        p_new = p32.astype(p.dtype)
+        e_new = (ema_d * e.astype(jnp.float32) + (1.0 - ema_d) * p_new.astype(jnp.float32)).astype(e.dtype)
+        out = (p_new, m_new, v_new, e_new)
+        if guard is None:
+            return out
+        return tuple(jnp.where(guard, new, old) for new, old in zip(out, (p, m, v, e), strict=True))
 
-    mask = decay_mask(params)
     treedef = jax.tree.structure(params)
     flat = [
         leaf(*args)
@@ -163,35 +179,17 @@ def update(
             treedef.flatten_up_to(state.mu),
             treedef.flatten_up_to(state.nu),
             treedef.flatten_up_to(params),
-            treedef.flatten_up_to(mask),
+            treedef.flatten_up_to(state.ema),
+            treedef.flatten_up_to(decay_mask(params)),
             strict=True,
         )
     ]
-    new_params = treedef.unflatten([f[0] for f in flat])
-    mu = treedef.unflatten([f[1] for f in flat])
-    nu = treedef.unflatten([f[2] for f in flat])
-
-    d = ema_decay_at(t, cfg)
-    ema = jax.tree.map(
-        lambda e, p: (d * e.astype(jnp.float32) + (1.0 - d) * p.astype(jnp.float32)).astype(e.dtype),
-        state.ema,
-        new_params,
-    )
-
-    if cfg.skip_nonfinite:
-        # One bad batch (NaN loss) would otherwise poison the moments for good; skip it instead.
-        ok = jnp.isfinite(grad_norm)
-
-        def keep(new, old):
-            return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
-
-        new_params, mu, nu = keep(new_params, params), keep(mu, state.mu), keep(nu, state.nu)
-        ema = keep(ema, state.ema)
-        t = jnp.where(ok, t, state.step)
-        skipped = jnp.logical_not(ok)
-    else:
+    new_params, mu, nu, ema = (treedef.unflatten([f[i] for f in flat]) for i in range(4))
+    if guard is None:
         skipped = jnp.zeros((), bool)
-
+    else:
+        t = jnp.where(guard, t, state.step)
+        skipped = jnp.logical_not(guard)
     new_state = OptState(step=t, mu=mu, nu=nu, ema=ema)
     metrics = {"grad_norm": grad_norm, "lr": lr, "skipped": skipped}
     return new_params, new_state, metrics

@@ -211,6 +211,17 @@ def test_nonfinite_gradient_is_skipped():
     assert int(s2.step) == 1
     for a, b in zip(jax.tree.leaves((p1, s1)), jax.tree.leaves((p2, s2)), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # A caller's own veto (the train loop's non-finite loss) skips a finite gradient the same way;
+    # ok=True changes nothing against the plain update.
+    p3, s3, m3 = optim.update(grads[1], s1, p1, CFG, ok=jnp.asarray(False))
+    assert bool(m3["skipped"]) and np.isfinite(float(m3["grad_norm"])) and int(s3.step) == 1
+    for a, b in zip(jax.tree.leaves((p1, s1)), jax.tree.leaves((p3, s3)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    p4, s4, _ = optim.update(grads[1], s1, p1, CFG, ok=jnp.asarray(True))
+    p5, s5, _ = optim.update(grads[1], s1, p1, CFG)
+    assert int(s4.step) == 2
+    for a, b in zip(jax.tree.leaves((p4, s4)), jax.tree.leaves((p5, s5)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_low_precision_params_keep_dtype():

@@ -42,3 +42,10 @@ def test_summarize_counts_device_kernels_only(tmp_path):
     assert [r["kind"] for r in s["by_kind"]] == ["matmul", "fusion", "loop_add"]
     assert "by kind: matmul 72%" in trace_summary.format_table(s, "t")
     assert "gemm" in trace_summary.format_table(s, "t")
+
+
+def test_host_top_lists_only_host_events_per_call(tmp_path):
+    p = str(tmp_path / "x.trace.json.gz")
+    _trace(p)
+    top = trace_summary.host_top(p, calls=2)
+    assert top == [{"name": "host work", "count": 0.5, "us": 500.0}]  # no kernel among them

@@ -129,7 +129,11 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
     compiled = step.lower(state, batches[0]).compile()
     xla = compiled.cost_analysis()
     xla = xla[0] if isinstance(xla, list | tuple) else xla
-    rows = {"xla_step_gflop": float(xla.get("flops", float("nan"))) / 1e9 if xla else float("nan")}
+    nan = float("nan")
+    rows = {"xla_step_gflop": float(xla.get("flops", nan)) / 1e9 if xla else nan}
+    # XLA's count of the bytes its own kernels read and write: the element-wise traffic of the step
+    # (library matmuls and the Pallas kernels are custom calls it does not cost in FLOPs).
+    rows["xla_step_gbytes"] = float(xla.get("bytes accessed", nan)) / 1e9 if xla else nan
     for i in range(cfg.warmup):
         state, m = step(state, batches[i % 3])
         if i == 0:  # at init: the zero heads make it the same under either attention backend

@@ -103,7 +103,7 @@ def make_train_step(
     mesh = mesh or data_mesh()
     dtype = jnp.dtype(compute_dtype)
     replicated = NamedSharding(mesh, P())
-    unguarded = dataclasses.replace(optim_cfg, skip_nonfinite=False)
+    guarded = dataclasses.replace(optim_cfg, skip_nonfinite=True)  # the loop always guards
 
     def step_fn(state: TrainState, batch):
         key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
@@ -114,16 +114,16 @@ def make_train_step(
 
         (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         grads = _cast(grads, jnp.float32)
-        # One guard, below, over loss and gradient norm: optim.update's own (skip_nonfinite) would
-        # select over the same ~800 arrays a second time, each selection a kernel of its own.
-        new_params, new_opt, opt_metrics = optim.update(grads, state.opt, state.params, unguarded)
-        finite = jnp.isfinite(loss) & jnp.isfinite(opt_metrics["grad_norm"])
-        opt_metrics["skipped"] = ~finite
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
+        # The guard (loss and gradient norm finite) runs inside the update, element-wise in each
+        # leaf's kernel: a selection over the ~800 state arrays afterwards took ~180 kernels of its own.
+        new_params, new_opt, opt_metrics = optim.update(
+            grads, state.opt, state.params, guarded, ok=jnp.isfinite(loss)
+        )
+        finite = ~opt_metrics["skipped"]
         state = TrainState(
             step=state.step + 1,
-            params=keep(new_params, state.params),
-            opt=keep(new_opt, state.opt),
+            params=new_params,
+            opt=new_opt,
             key=state.key,
             nonfinite_streak=jnp.where(finite, 0, state.nonfinite_streak + 1),
             skipped=state.skipped + (~finite).astype(jnp.int32),
