@@ -272,20 +272,16 @@ def _whole(shape):
 
 # Warps per Triton program, per kernel, read when a layout is first built (`_build` caches: to try
 # others, set them and call `_build.cache_clear()` before tracing, as scripts/step_variants.py does).
-# A grid of fewer than SMALL_GRID programs leaves most SMs idle, and the forward then does better
-# with more warps per program. On an H100 (bench_results, lease 8): the batch-1 plan (8 programs)
-# took 1.72 ms with 8 warps against 1.80 ms with 4; the batch-256 step's forward (2,048 programs)
-# 0.75 ms against 0.42 ms; the backward was no faster with 8 at batch 256.
+# On an H100 (bench_results, lease 8) 8 warps made the batch-256 step's forward 0.75 ms against
+# 0.42 ms and its backward no faster; at batch 1 (8 programs) the forward kernel took 8.1 us per
+# call with 8 warps against 7.5 us with 4 (the plans' wall times differed by less than their noise).
 NUM_WARPS = {"joint_attention_fwd": 4, "joint_attention_bwd": 4}
-NUM_WARPS_SMALL_GRID = {"joint_attention_fwd": 8, "joint_attention_bwd": 4}
-SMALL_GRID = 128
 
 
 def _call(kernel, grid, in_specs, out_specs, out_shape, interpret, name):
     params = None
     if not interpret:  # Triton's parameters also pick the Triton backend (not Mosaic GPU)
-        warps = (NUM_WARPS_SMALL_GRID if math.prod(grid) < SMALL_GRID else NUM_WARPS)[name]
-        params = plt.CompilerParams(num_warps=warps, num_stages=1)
+        params = plt.CompilerParams(num_warps=NUM_WARPS[name], num_stages=1)
     return pl.pallas_call(kernel, grid=grid, in_specs=in_specs, out_specs=out_specs, out_shape=out_shape,
                           interpret=interpret, compiler_params=params, name=name)  # fmt: skip
 

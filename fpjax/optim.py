@@ -138,8 +138,8 @@ def update(
 
     The step is skipped (params, moments, EMA and step count untouched) where ``ok``, a boolean
     scalar, is False, or, with ``cfg.skip_nonfinite``, where the gradient norm is not finite. The
-    choice is made element-wise inside each leaf's update, so it fuses into the update's own kernel
-    instead of a selection over every array afterwards.
+    choice is made element-wise inside each leaf's update (one guard for a caller that has its own
+    reasons to skip, e.g. the train loop's non-finite loss, instead of a second pass over the trees).
     """
     grads, grad_norm = clip_by_global_norm(grads, cfg.clip_norm)
     guard = ok

@@ -55,7 +55,7 @@ def main() -> None:
         weights, folded = flow.sampling_weights(params), flow.fold_schedule(params, mcfg, 3)
         key = jax.random.key(1)
         for fwd in (int(x) for x in args.plan_warps.split(",")):
-            ja.NUM_WARPS_SMALL_GRID.update(joint_attention_fwd=fwd)  # batch 1: 8 programs
+            ja.NUM_WARPS.update(joint_attention_fwd=fwd, joint_attention_bwd=4)
             ja._build.cache_clear()
 
             @jax.jit

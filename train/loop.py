@@ -114,8 +114,9 @@ def make_train_step(
 
         (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         grads = _cast(grads, jnp.float32)
-        # The guard (loss and gradient norm finite) runs inside the update, element-wise in each
-        # leaf's kernel: a selection over the ~800 state arrays afterwards took ~180 kernels of its own.
+        # One guard (loss and gradient norm finite), applied element-wise inside the update rather
+        # than as a second selection over the ~800 state arrays (XLA fused both forms alike: the
+        # H100 step kept its 1,588 kernels; the ~180 loop_select ones are the update's own fusions).
         new_params, new_opt, opt_metrics = optim.update(
             grads, state.opt, state.params, guarded, ok=jnp.isfinite(loss)
         )
