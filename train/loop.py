@@ -116,7 +116,7 @@ def make_train_step(
         grads = _cast(grads, jnp.float32)
         # One guard (loss and gradient norm finite), applied element-wise inside the update rather
         # than as a second selection over the ~800 state arrays (XLA fused both forms alike: the
-        # H100 step kept its 1,588 kernels; the ~180 loop_select ones are the update's own fusions).
+        # H100 step kept its 1,588 kernels; its ~180 loop_select ones are likely the update's own).
         new_params, new_opt, opt_metrics = optim.update(
             grads, state.opt, state.params, guarded, ok=jnp.isfinite(loss)
         )
