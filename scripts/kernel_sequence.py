@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import gzip
-import json
 import os
 
 from train import trace_summary
@@ -30,8 +28,7 @@ def main() -> None:
         if not found:
             raise SystemExit(f"no *.trace.json.gz under {path}")
         path = found[-1]
-    with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
-        events = sorted(trace_summary._device_events(json.load(f)), key=lambda e: float(e["ts"]))
+    events = sorted(trace_summary.device_events(trace_summary.read_trace(path)), key=lambda e: float(e["ts"]))
     if len(events) % args.calls:
         print(f"# {len(events)} events do not split into {args.calls} equal calls; splitting anyway")
     n = len(events) // args.calls

@@ -31,7 +31,13 @@ import re
 import jax
 
 
-def _device_events(trace: dict) -> list[dict]:
+def read_trace(path: str) -> dict:
+    """The Chrome-trace JSON of a ``*.trace.json.gz`` (or plain ``.json``) file."""
+    with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
+        return json.load(f)
+
+
+def device_events(trace: dict) -> list[dict]:
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
     names = {
         e["pid"]: e["args"]["name"]
@@ -58,15 +64,14 @@ def kernel_kind(name: str) -> str:
 def host_events(trace: dict) -> list[dict]:
     """Complete events of every other process (the host threads: dispatch, runtime, launches)."""
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    device = {id(e) for e in _device_events(trace)}
+    device = {id(e) for e in device_events(trace)}
     return [e for e in events if e.get("ph") == "X" and "dur" in e and id(e) not in device]
 
 
 def host_top(path: str, calls: int = 1, top: int = 25) -> list[dict]:
     """The host events with the most summed (inclusive: nested events count in each) time per call:
     where a batch-1 call's wall time goes beyond its kernels."""
-    with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
-        events = host_events(json.load(f))
+    events = host_events(read_trace(path))
     per_name = collections.defaultdict(lambda: [0, 0.0])
     for e in events:
         per_name[e["name"]][0] += 1
@@ -86,8 +91,7 @@ def _union_us(intervals: list[tuple[float, float]]) -> float:
 
 def summarize(path: str, calls: int = 1, top: int = 12) -> dict:
     """Kernel table of one trace file (see the module docstring); times are per call."""
-    with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
-        events = _device_events(json.load(f))
+    events = device_events(read_trace(path))
     out = {"trace": path, "calls": calls, "kernels": len(events) / calls}
     if not events:
         empty = dict(kernel_ms=0.0, busy_ms=0.0, span_ms=0.0, busy_frac=float("nan"), top=[], by_kind=[])
