@@ -27,7 +27,7 @@ def main() -> None:
     cfg = evaluate.EvalConfig(trials=args.trials)
     grid = guidelib.GuideConfig(inflate=args.inflate)
     state, speeds = evaluate.indoor_states(cfg)
-    steps = int(round(cfg.indoor_max_time_s / state.cfg.replan_dt))
+    steps = int(round(state.cfg.max_time / state.cfg.replan_dt))  # the episodes' own limit, as train.evaluate
     for guide in (False, True):
         planner = closed_loop.expert_planner(expertlib.ExpertConfig(guide=guide, guide_grid=grid))
         t0 = time.perf_counter()

@@ -48,9 +48,8 @@ def main() -> None:
     )
 
     @jax.jit
-    def plan(params, key, cond, prev_valid, folded):
-        p = params.unpack() if isinstance(params, Packed) else params
-        return flow.sample(p, cfg, key, **cond, prev_valid=prev_valid, steps=3, folded=folded)["ctrl"]
+    def plan(params, key, cond, prev_valid, folded):  # flow.sample takes a tree or a Packed
+        return flow.sample(params, cfg, key, **cond, prev_valid=prev_valid, steps=3, folded=folded)["ctrl"]
 
     key = jax.random.key(1)
     ref = plan(params, key, cond, pv, folded)

@@ -215,22 +215,24 @@ def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profil
         return M.apply(params, mcfg, **cond, prev_use=prev_valid, noisy_video=z_v, t_video=jnp.ones(1),
                        noisy_action=jnp.zeros((1, 5, 3)), t_action=jnp.ones(1))[1]  # fmt: skip
 
+    def prepared(p):  # as train.policy does once per checkpoint -> (weights, folded)
+        return flow.sampling_weights(p), flow.fold_schedule(p, mcfg, 3)
+
     pv = one["prev_valid"]
-    weights, folded = flow.sampling_weights(params), flow.fold_schedule(params, mcfg, 3)
+    weights, folded = prepared(params)
     key0, key1 = jax.random.key(0), jax.random.key(1)  # made once: a key per call is a dispatch too
     probe = perturbed(params)
-    ctrl = jax.block_until_ready(
-        plan(flow.sampling_weights(probe), key0, cond, pv, flow.fold_schedule(probe, mcfg, 3))
-    )
+    w_probe, f_probe = prepared(probe)
+    ctrl = jax.block_until_ready(plan(w_probe, key0, cond, pv, f_probe))
     plan_t = call_seconds(lambda: plan(weights, key1, cond, pv, folded), cfg.plan_runs, warmup=3)
     rows = {"plan_3step_ms_median": float(np.median(plan_t)) * 1e3}
     rows["plan_3step_ms_max"] = float(np.max(plan_t)) * 1e3
     if runs_only:
         return rows, ctrl
-    half = _bf16(probe)
-    ctrl16 = plan(flow.sampling_weights(half), key0, cond, pv, flow.fold_schedule(half, mcfg, 3))
+    w_probe16, f_probe16 = prepared(_bf16(probe))
+    ctrl16 = plan(w_probe16, key0, cond, pv, f_probe16)
     rows["plan_bf16_ctrl_max_diff_m"] = float(jnp.max(jnp.abs(ctrl16 - ctrl)))
-    w16, f16 = flow.sampling_weights(_bf16(params)), flow.fold_schedule(_bf16(params), mcfg, 3)
+    w16, f16 = prepared(_bf16(params))
     timed = {
         "plan_3step_bf16": lambda: plan(w16, key1, cond, pv, f16),
         "plan_3step_tree_weights": lambda: plan(params, key1, cond, pv, folded),
