@@ -30,6 +30,7 @@ from envs.depth import CameraConfig
 
 _HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
 
+_ZNEAR_M = 1.0e-3  # m, the renderer's near plane: below any camera-to-obstacle distance we fly at
 _BURIED_Z = -1.0e3  # m, where padding slots go: below the ground plane, invisible from above it
 # MuJoCo cameras look along their -z with +y up, so camera x = -left, y = up, z = -forward.
 _OURS_TO_MJ = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]], np.float32).T
@@ -51,7 +52,13 @@ def scene_xml(wcfg: forest.WorldConfig, cam: CameraConfig) -> str:
     geoms += [f'<geom name="box{i}" type="box" size="0.5 0.5 0.5" pos="0 0 {_BURIED_Z}"/>' for i in
               range(wcfg.n_boxes)]  # fmt: skip
     body = "\n    ".join(geoms)
+    # The Warp renderer clips depth to [znear, zfar] * stat.extent, and the extent MuJoCo computes
+    # here is set by the buried padding slots (about 1 km), which would hide everything nearer than
+    # ~10 m: give it a unit extent and metric near/far planes instead.
+    zfar = 4.0 * cam.max_range
     return f"""<mujoco model="depth_warp">
+  <statistic extent="1" center="0 0 0"/>
+  <visual><map znear="{_ZNEAR_M!r}" zfar="{zfar!r}"/></visual>
   <worldbody>
     {body}
     <body name="camera" mocap="true">
@@ -86,7 +93,11 @@ class WarpDepthRenderer:
         self._data = jax.vmap(lambda _: data)(jnp.arange(n_worlds))  # one Data per world
 
     def _geoms(self, worlds: forest.World):
-        """Per-world geom positions, rotations and sizes, (B, G, 3), (B, G, 3, 3), (B, G, 3)."""
+        """Per-world geom positions, rotations (as matrices and as quaternions) and sizes.
+
+        Shapes (B, G, 3), (B, G, 3, 3), (B, G, 4), (B, G, 3). MuJoCo 4.1's renderer reads the
+        orientation from the quaternion (`Data._impl.geom_xquat`); the matrix is kept consistent.
+        """
         b = worlds.trees_Nx3.shape[0]
         h = jnp.broadcast_to(worlds.tree_h, (b,))
         half_h_BxN = jnp.broadcast_to(h[:, None] / 2, worlds.trees_Nx3.shape[:2])
@@ -104,16 +115,21 @@ class WarpDepthRenderer:
         eye = jnp.broadcast_to(jnp.eye(3), (b, 1 + n_tree, 3, 3))
         ground = jnp.zeros((b, 1, 3))
         plane_size = jnp.broadcast_to(jnp.asarray(self.mjm.geom_size[0], jnp.float32), (b, 1, 3))
+        half = 0.5 * worlds.box_yaw_M
+        box_quat = jnp.stack([jnp.cos(half), z, z, jnp.sin(half)], -1)  # (w, x, y, z), a yaw about z
+        unit_quat = jnp.broadcast_to(jnp.array([1.0, 0.0, 0.0, 0.0]), (b, 1 + n_tree, 4))
         pos = jnp.concatenate([ground, tree_pos, box_pos], 1)
         rot = jnp.concatenate([eye, box_rot], 1)
+        quat = jnp.concatenate([unit_quat, box_quat], 1)
         size = jnp.concatenate([plane_size, tree_size, worlds.box_half_Mx3], 1)
-        return pos.astype(jnp.float32), rot.astype(jnp.float32), size.astype(jnp.float32)
+        f32 = jnp.float32
+        return pos.astype(f32), rot.astype(f32), quat.astype(f32), size.astype(f32)
 
     def __call__(self, worlds: forest.World, cam_pos_Bx3, cam_R_Bx3x3):
         b = cam_pos_Bx3.shape[0]
         if b != self.n_worlds:
             raise ValueError(f"WarpDepthRenderer was built for {self.n_worlds} worlds, got a batch of {b}")
-        pos, rot, size = self._geoms(worlds)
+        pos, rot, quat, size = self._geoms(worlds)
         model = self.model.replace(geom_size=size)
         cam_xmat = jnp.einsum(
             "bij,jk->bik", cam_R_Bx3x3.astype(jnp.float32), jnp.asarray(_OURS_TO_MJ), precision=_HI
@@ -124,6 +140,7 @@ class WarpDepthRenderer:
             cam_xpos=cam_pos_Bx3.astype(jnp.float32)[:, None],
             cam_xmat=cam_xmat[:, None],
         )
+        data = data.tree_replace({"_impl.geom_xquat": quat})
         handle = self.ctx.pytree()
         data = mjx.refit_bvh(model, data, handle)
         _, depth, _ = mjx.render(model, data, handle)
