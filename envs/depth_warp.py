@@ -44,6 +44,14 @@ def available() -> bool:
     return True
 
 
+def _quiet_warp() -> None:
+    """Warnings and errors only: warp's start-up banner and per-module 'load took N ms' lines are info."""
+    import warp
+
+    if hasattr(warp, "LOG_WARNING"):
+        warp.config.log_level = max(warp.config.log_level, warp.LOG_WARNING)
+
+
 def scene_xml(wcfg: forest.WorldConfig, cam: CameraConfig) -> str:
     """The shared MJCF: ground, tree and box slots (placeholder sizes), a mocap camera."""
     geoms = ['<geom name="ground" type="plane" size="0 0 1"/>']
@@ -77,6 +85,7 @@ class WarpDepthRenderer:
             raise ImportError("envs.depth_warp needs warp-lang: pip install -e '.[warp]'")
         if n_worlds < 1:
             raise ValueError(f"WarpDepthRenderer n_worlds={n_worlds!r} must be >= 1")
+        _quiet_warp()
         self.wcfg, self.cam, self.n_worlds = wcfg, cam, n_worlds
         self.mjm = mujoco.MjModel.from_xml_string(scene_xml(wcfg, cam))
         self.ctx = mjx.create_render_context(
@@ -140,7 +149,8 @@ class WarpDepthRenderer:
             cam_xpos=cam_pos_Bx3.astype(jnp.float32)[:, None],
             cam_xmat=cam_xmat[:, None],
         )
-        data = data.tree_replace({"_impl.geom_xquat": quat})
+        if hasattr(data._impl, "geom_xquat"):  # MJX 4.1 renders from it; 3.x read geom_xmat
+            data = data.tree_replace({"_impl.geom_xquat": quat})
         handle = self.ctx.pytree()
         data = mjx.refit_bvh(model, data, handle)
         _, depth, _ = mjx.render(model, data, handle)

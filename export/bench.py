@@ -117,6 +117,7 @@ def bench_ort(planner, x: dict, runs: int, warmup: int, providers, threads: int 
     with torch.no_grad():
         z = planner.encode(t[0]).numpy()
     opts = ort.SessionOptions()
+    opts.log_severity_level = 3  # errors only: the constant-folding warnings mean nothing here
     if threads:
         opts.intra_op_num_threads = threads
     with tempfile.TemporaryDirectory() as d:

@@ -129,6 +129,9 @@ def ort_session(path: str, providers=None):
 
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Errors only: the optimizer's "can't constant fold Gemm" warnings (a dozen per session) concern
+    # weights it leaves as Gemm inputs on purpose and mean nothing to the user.
+    opts.log_severity_level = 3
     return ort.InferenceSession(path, opts, providers=providers or ["CPUExecutionProvider"])
 
 

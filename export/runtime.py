@@ -19,7 +19,9 @@ Per depth frame (the node's image callback) ``OnboardPlanner.plan`` does:
 ``reference(t)`` then samples the newest plan for a 100 Hz controller: position, velocity,
 acceleration, jerk, yaw along the velocity and yaw rate (envs.controller.bernstein_ref), clamped to
 the horizon. Bad input raises ``PlannerInputError`` naming the field: wrong image shape or dtype,
-non-finite or zero-norm state, negative speed.
+non-finite or zero-norm state, negative speed. Input the planner can fly with but should not be
+trusted is flagged in ``Plan.warnings``: a commanded speed outside the trained range (clamped into
+it) and a frame with (almost) no valid depth.
 
 The host math is numpy, float64: the Bernstein curve (fpjax.bernstein; derivatives are Bernstein
 polynomials of the differenced control points) and the yaw-only ego frame and state-goal vector
@@ -187,7 +189,9 @@ class OrtBackend:
     def __init__(self, path: str, providers=None):
         import onnxruntime as ort
 
-        self.session = ort.InferenceSession(path, providers=providers or ["CPUExecutionProvider"])
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3  # errors only: constant-folding warnings mean nothing onboard
+        self.session = ort.InferenceSession(path, opts, providers=providers or ["CPUExecutionProvider"])
         meta = json.loads(self.session.get_modelmeta().custom_metadata_map["flowpilot_config"])
         self.model_cfg = spec.from_dict(spec.MoTConfig, meta["model_config"], f"{path} metadata")
         self.names = [i.name for i in self.session.get_inputs()]
@@ -203,6 +207,15 @@ class RuntimeConfig:
     max_prev_age_s: float = 0.5  # an older plan is not fed back as T_p
     yaw_speed_min: float = 0.5  # m/s, below this the reference yaw is held (envs.controller)
     seed: int = 0
+    # m/s, the commanded speeds the model was trained on (envs.env.EnvConfig.speed_range's default,
+    # the data generator's); a command outside is clamped into it and the plan says so
+    speed_range: tuple[float, float] = (3.0, 8.0)
+    min_valid_fraction: float = 0.02  # a frame with fewer valid pixels is flagged in the plan
+
+    def __post_init__(self):
+        lo, hi = self.speed_range
+        if not 0.0 <= lo <= hi:
+            raise ValueError(f"RuntimeConfig.speed_range={self.speed_range!r} must satisfy 0 <= lo <= hi")
 
 
 class Plan(NamedTuple):
@@ -212,6 +225,7 @@ class Plan(NamedTuple):
     origin: np.ndarray  # (3,) drone position at t0
     yaw: float  # drone heading at t0
     timing_ms: dict  # preprocess, inference, host
+    warnings: tuple[str, ...] = ()  # e.g. speed_cmd clamped, a frame without valid depth
 
 
 def _vector(name: str, x, n: int) -> np.ndarray:
@@ -282,12 +296,25 @@ class OnboardPlanner:
         speed = _scalar("speed_cmd", speed_cmd)
         if speed < 0:
             raise PlannerInputError(f"speed_cmd must be >= 0, got {speed}")
+        warnings = []
+        lo, hi = self.cfg.speed_range
+        if not lo <= speed <= hi:
+            # Outside the trained range the speed token is out of distribution and the length scale
+            # L = speed * T puts the control points wherever it says (1e6 m/s: 350 km away).
+            warnings.append(f"speed_cmd {speed:g} m/s clamped to the trained range [{lo:g}, {hi:g}]")
+            speed = min(max(speed, lo), hi)
         a_exec, j_exec = self._executing(t)
         a = a_exec if acc is None else _vector("acc", acc, 3)
         j = j_exec if jerk is None else _vector("jerk", jerk, 3)
         vg = None if goal_vel is None else _vector("goal_vel", goal_vel, 3)
         ag = None if goal_acc is None else _vector("goal_acc", goal_acc, 3)
         depth = self.preprocess(raw_depth)
+        valid, least = float(np.mean(depth > 0)), self.cfg.min_valid_fraction
+        if valid < least:
+            warnings.append(
+                f"depth frame has {100 * valid:.1f} % valid pixels (< {100 * least:g} %):"
+                " the planner sees no obstacles; check the camera"
+            )
         t_pre = time.perf_counter()
 
         s = state_goal(p, v, a, j, q, g, vg, ag)
@@ -315,7 +342,7 @@ class OnboardPlanner:
         ctrl_world = ego_to_world_points(ctrl_ego, p, np.asarray(yaw))
         host_s = (t_in - t_pre) + (time.perf_counter() - t_inf)  # state, T_p and noise; completion
         ms = {"preprocess": 1e3 * (t_pre - tic), "inference": 1e3 * (t_inf - t_in), "host": 1e3 * host_s}
-        self.last = Plan(t, ctrl_world, ctrl_ego, p, yaw, ms)
+        self.last = Plan(t, ctrl_world, ctrl_ego, p, yaw, ms, tuple(warnings))
         return self.last
 
     def reference(self, t: float) -> FlatRef:

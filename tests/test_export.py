@@ -20,7 +20,7 @@ from export import names, runtime, spec  # noqa: E402
 from export import onnx as eo  # noqa: E402
 from export import torch as et  # noqa: E402
 from export.bench import d455_frame  # noqa: E402
-from export.runtime import OnboardPlanner, OrtBackend, PlannerInputError, TorchBackend  # noqa: E402
+from export.runtime import OnboardPlanner, OrtBackend, PlannerInputError, RuntimeConfig, TorchBackend  # noqa: E402
 from export.torch_layers import attend  # noqa: E402
 from fpjax import attention, bernstein, checkpoint, distill, flow, nn, optim, statevec  # noqa: E402
 from fpjax import model as M  # noqa: E402
@@ -360,6 +360,27 @@ def test_runtime_loop_bookkeeping_and_bad_input(bundle, tmp_path):
             rt.plan(**(good | change))
     metres = rt.preprocess(raw.astype(np.float32) / 1000.0)
     np.testing.assert_allclose(metres, rt.preprocess(raw), rtol=1e-6)
+
+
+def test_runtime_clamps_speed_and_flags_blind_frames(bundle):
+    """speed_cmd=1e6 once put the control points 350 km away: it is clamped to the trained range (the
+    plan equals the one at the range's top, same noise) and flagged; an all-invalid frame is flagged."""
+    spy = Spy(TorchBackend(et.build(bundle)))
+    raw = d455_frame()
+    q = np.array([1.0, 0, 0, 0])
+    pos, vel, goal = np.zeros(3), np.array([3.0, 0, 0]), np.array([30.0, 0, 1.5])
+    hi = RuntimeConfig().speed_range[1]
+    fast = OnboardPlanner(spy).plan(0.0, raw, pos, vel, q, goal, 1e6)
+    assert spy.calls[-1]["speed_cmd"][0] == hi
+    assert any("clamped to the trained range" in w for w in fast.warnings)
+    top = OnboardPlanner(spy).plan(0.0, raw, pos, vel, q, goal, hi)
+    np.testing.assert_array_equal(fast.ctrl_world, top.ctrl_world)
+    assert top.warnings == ()
+    assert np.max(np.abs(fast.ctrl_world - pos)) < 2 * hi * et.build(bundle).model_cfg.horizon_s
+    blind = OnboardPlanner(spy).plan(0.0, np.zeros_like(raw), pos, vel, q, goal, 3.0)
+    assert any("0.0 % valid pixels" in w for w in blind.warnings)
+    with pytest.raises(ValueError, match="speed_range"):
+        RuntimeConfig(speed_range=(5.0, 1.0))
 
 
 def test_onboard_runtime_imports_without_jax():
