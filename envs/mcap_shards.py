@@ -14,12 +14,25 @@ One shard `shard-p{process:05d}-{index:06d}.mcap` (MCAP profile ros2, ros2msg sc
 32FC1 rather than 16UC1 mm because DESIGN's depth is float32 metres and a read must return the
 generator's arrays bit for bit; millimetres would quantize them. Shards are written under a hidden
 temp name in the same directory, fsynced and os.replace()d, so a visible shard is always complete.
+
+Time: one clock per shard, as rosbag2 would record a fleet flying at once under sim time. Every
+message's log time, publish time and header stamp are the simulation time since the shard's segment
+was reset (envs.generate: replan step i at i * replan_dt, all worlds in lockstep). A depth frame
+carries the time it was rendered, so frame k of a sample is stamped at the sample's stamp plus k frame
+intervals; frames are shared by content and render time together. Per-world time offsets were not
+chosen: every chunk would then span the whole shard's time range, and a player could not stream it.
+Within each topic log times never decrease in file order as long as the stamps of successive add()
+calls do not decrease (envs.generate's do not): a call's samples are written sorted by time, and frames
+newer than the newest sample wait in a reorder buffer (about one horizon of frames) until a later
+sample passes them or the shard closes. Sequence numbers stay what readers index by: the sample's
+position in the shard in add() order, the frame's number in first-use order.
 """
 
 from __future__ import annotations
 
 import glob
 import hashlib
+import heapq
 import json
 import os
 import re
@@ -37,6 +50,7 @@ from fpjax import statevec as sv
 FORMAT_VERSION = "1"
 METADATA_NAME = "flowpilot"
 FRAME_DT_S = 0.2  # DESIGN: future frames 0.2 s apart
+FRAME_DT_NS = round(FRAME_DT_S * 1e9)  # stamps are integer ns, so shared frames match exactly
 DEPTH_FRAME_ID = "flowpilot/camera"
 EGO_FRAME_ID = "flowpilot/ego"
 BODY_FRAME_ID = "flowpilot/base_link"
@@ -144,24 +158,39 @@ class _OpenShard:
         ]:
             schema_id = self.mcap.register_schema(name, "ros2msg", text.encode())
             self.channels[topic] = self.mcap.register_channel(topic, "cdr", schema_id)
-        self.frame_of_digest: dict[bytes, int] = {}
+        self.frame_of_key: dict[tuple[bytes, int], int] = {}
+        self.held: list[tuple[int, int, bytes]] = []  # heap of (stamp_ns, frame no., CDR) not yet written
+        self.newest_sample_ns = -1
         self.num_samples = 0
 
     def write(self, topic: str, stamp_ns: int, seq: int, data: bytes):
         self.mcap.add_message(self.channels[topic], stamp_ns, data, stamp_ns, sequence=seq)
 
     def frame(self, depth_HxW: np.ndarray, digest: bytes, stamp_ns: int) -> int:
-        """Frame number of this exact image (by content digest), writing it if it is new here."""
-        number = self.frame_of_digest.get(digest)
+        """Frame number of this exact image rendered at stamp_ns, holding it back if it is new here.
+
+        The key includes the render time so that every reference's stamp is that frame's own time
+        (an all-invalid image, say, recurs at other times)."""
+        number = self.frame_of_key.get((digest, stamp_ns))
         if number is None:
-            number = self.frame_of_digest[digest] = len(self.frame_of_digest)
+            number = self.frame_of_key[(digest, stamp_ns)] = len(self.frame_of_key)
             data = msgs.encode_image(stamp_ns, DEPTH_FRAME_ID, depth_HxW)
-            self.write(TOPIC_DEPTH, stamp_ns, number, data)
+            heapq.heappush(self.held, (stamp_ns, number, data))
         return number
 
+    def release_frames(self, upto_ns: int | None = None):
+        """Write the held frames stamped <= upto_ns (all of them if None), oldest first.
+
+        A later sample's frames are never older than that sample, so once a sample at upto_ns is
+        written no frame older than upto_ns can still turn up (given non-decreasing calls)."""
+        while self.held and (upto_ns is None or self.held[0][0] <= upto_ns):
+            stamp_ns, number, data = heapq.heappop(self.held)
+            self.write(TOPIC_DEPTH, stamp_ns, number, data)
+
     def finish(self, meta: dict[str, str]):
+        self.release_frames()
         meta = {**meta, "num_samples": str(self.num_samples)}
-        meta["num_frames"] = str(len(self.frame_of_digest))
+        meta["num_frames"] = str(len(self.frame_of_key))
         self.mcap.add_metadata(METADATA_NAME, meta)
         self.mcap.finish()
         self.file.flush()
@@ -178,6 +207,16 @@ class _OpenShard:
         self.file.close()
         if os.path.exists(self.tmp_path):
             os.remove(self.tmp_path)
+
+
+def _encode_row(t_ns: int, seq: list[int], row: dict, derived: dict, i: int) -> list[tuple[str, bytes]]:
+    """The sample, odometry and plan messages of one row."""
+    p0, q, v_body, ctrl = (derived[k][i] for k in ("p0", "q", "v_body", "ctrl"))
+    return [
+        (TOPIC_SAMPLE, msgs.encode_sample(t_ns, EGO_FRAME_ID, seq, row)),
+        (TOPIC_ODOM, msgs.encode_odometry(t_ns, EGO_FRAME_ID, BODY_FRAME_ID, p0, q, v_body)),
+        (TOPIC_PLAN, msgs.encode_trajectory(t_ns, EGO_FRAME_ID, bz.HORIZON_S, ctrl, 3)),
+    ]
 
 
 class ShardWriter:
@@ -197,14 +236,15 @@ class ShardWriter:
         process_index: int = 0,
         *,
         chunk_size: int = 4 << 20,
-        sample_dt_s: float = 0.1,
+        frame_dt_ns: int = FRAME_DT_NS,
+        sample_dt_ns: int = 100_000_000,
     ):
         missing = {"config", "seed", "level"} - set(metadata)
         if missing or shard_size < 1:
             raise ValueError(f"metadata lacks {sorted(missing)} or shard_size {shard_size} < 1")
         os.makedirs(out_dir, exist_ok=True)
         self.out_dir, self.shard_size, self.process_index = out_dir, shard_size, process_index
-        self.chunk_size, self.sample_dt_s = chunk_size, sample_dt_s
+        self.chunk_size, self.frame_dt_ns, self.sample_dt_ns = chunk_size, int(frame_dt_ns), int(sample_dt_ns)
         self.level = int(metadata["level"])
         config = metadata["config"]
         self._meta = {k: json.dumps(v, sort_keys=True) for k, v in metadata.items()}
@@ -217,7 +257,7 @@ class ShardWriter:
         self.next_shard_index = 0 if last is None else last[0] + 1
         self.written: list[str] = []
         self._shard: _OpenShard | None = None
-        self._next_stamp_s = 0.0
+        self._clock_ns = 0  # the default stamps' clock (add() without stamp_ns)
         self._workers = min(8, os.cpu_count() or 1)
         self._pool = ThreadPoolExecutor(max_workers=self._workers)
 
@@ -231,42 +271,68 @@ class ShardWriter:
         self.written.append(self._shard.final_path)
         self._shard, self.next_shard_index = None, self.next_shard_index + 1
 
-    def add(self, batch: dict, stamp_s=None):
-        """Append B samples (dict of arrays, leading dim B, DESIGN keys). stamp_s: the samples'
-        times in seconds (scalar or (B,)), used only as ROS stamps; default one `sample_dt_s`
-        step per add() call, since a batch is usually many worlds at one simulation time."""
+    def _stamps(self, stamp_ns, size: int) -> np.ndarray:
+        """Per-sample int64 stamps; default: this writer's clock, one `sample_dt_ns` per sample, as
+        for one world's consecutive replans."""
+        if stamp_ns is None:
+            stamps = self._clock_ns + self.sample_dt_ns * np.arange(size, dtype=np.int64)
+            self._clock_ns += self.sample_dt_ns * size
+            return stamps
+        arr = np.asarray(stamp_ns)
+        if arr.dtype.kind not in "iu":  # float seconds would round differently per message
+            raise TypeError(f"stamp_ns must be integer nanoseconds, got dtype {arr.dtype}")
+        if arr.size and arr.min() < 0:
+            raise ValueError(f"stamp_ns must be >= 0 (MCAP log times are unsigned), got {arr.min()}")
+        return np.broadcast_to(arr.astype(np.int64), (size,))
+
+    def add(self, batch: dict, stamp_ns=None):
+        """Append B samples (dict of arrays, leading dim B, DESIGN keys). stamp_ns: the samples'
+        simulation times in integer nanoseconds (scalar or (B,)); frame k of sample i is stamped
+        stamp_ns[i] + k * frame_dt_ns. Used only as ROS times: the rows read back do not depend on it."""
         arrays, size = validate_batch(batch)
         if np.any(arrays["level"] != self.level):
             raise ValueError(f"batch levels {np.unique(arrays['level'])} != shard level {self.level}")
-        if stamp_s is None:
-            stamp_s, self._next_stamp_s = self._next_stamp_s, self._next_stamp_s + self.sample_dt_s
-        stamp_B = np.broadcast_to(np.asarray(stamp_s, np.float64), (size,))
-        stamps_ns = np.rint(stamp_B * 1e9).astype(np.int64)
-        frame_ns = stamps_ns[:, None] + np.rint(np.arange(9) * FRAME_DT_S * 1e9).astype(np.int64)
+        stamps_ns = self._stamps(stamp_ns, size)
+        frame_ns = stamps_ns[:, None] + self.frame_dt_ns * np.arange(9, dtype=np.int64)
         sg = arrays["state_goal"].astype(np.float64)
         p0, v0, a0, q = sg[:, sv.P0], sg[:, sv.V0], sg[:, sv.A0], sg[:, sv.Q]
-        ctrl_Bx8x3 = np.asarray(bz.full_points(p0, v0, a0, arrays["label_free"]))
-        v_body_Bx3 = np.einsum("bji,bj->bi", quat_to_rot(q), v0)
+        derived = {
+            "p0": p0,
+            "q": q,
+            "ctrl": np.asarray(bz.full_points(p0, v0, a0, arrays["label_free"])),
+            "v_body": np.einsum("bji,bj->bi", quat_to_rot(q), v0),
+        }
         # Content digests find frames shared between samples; hashlib drops the GIL on big buffers,
         # so the pool hashes on several cores.
         parts = np.array_split(arrays["depth"].reshape(-1, 96, 160), self._workers)
         digests = [d for part in self._pool.map(_digests, parts) for d in part]
-        for i in range(size):  # per sample: a handful of message encodes, no per-pixel work
+        start = 0
+        while start < size:  # one run of samples per shard they land in
             if self._shard is None:
                 self._shard = self._open()
-            sh, t_ns = self._shard, int(stamps_ns[i])
+            stop = min(size, start + self.shard_size - self._shard.num_samples)
+            self._write_run(range(start, stop), arrays, derived, digests, stamps_ns, frame_ns)
+            start = stop
+            if self._shard.num_samples == self.shard_size:
+                self._finish_shard()
+
+    def _write_run(self, idx: range, arrays, derived, digests, stamps_ns, frame_ns):
+        """Samples `idx` of a batch into the open shard, written in time order; sequence numbers
+        follow the batch order."""
+        sh, out = self._shard, []
+        for i in idx:  # per sample: a handful of message encodes, no per-pixel work
+            t_ns, n = int(stamps_ns[i]), sh.num_samples + (i - idx.start)
             d = arrays["depth"][i]
             seq = [sh.frame(d[j], digests[i * 9 + j], int(frame_ns[i, j])) for j in range(9)]
             row = {k: v[i] for k, v in arrays.items()}
-            n = sh.num_samples
-            sh.write(TOPIC_SAMPLE, t_ns, n, msgs.encode_sample(t_ns, EGO_FRAME_ID, seq, row))
-            odom = msgs.encode_odometry(t_ns, EGO_FRAME_ID, BODY_FRAME_ID, p0[i], q[i], v_body_Bx3[i])
-            sh.write(TOPIC_ODOM, t_ns, n, odom)
-            plan = msgs.encode_trajectory(t_ns, EGO_FRAME_ID, bz.HORIZON_S, ctrl_Bx8x3[i], 3)
-            sh.write(TOPIC_PLAN, t_ns, n, plan)
-            sh.num_samples += 1
-            if sh.num_samples == self.shard_size:
-                self._finish_shard()
+            out += [(t_ns, topic, n, data) for topic, data in _encode_row(t_ns, seq, row, derived, i)]
+        out.sort(key=lambda m: m[0])  # stable: equal times keep the batch order
+        for t_ns, topic, n, data in out:
+            sh.write(topic, t_ns, n, data)
+        sh.num_samples += len(idx)
+        if len(idx):
+            sh.newest_sample_ns = max(sh.newest_sample_ns, int(stamps_ns[idx.start : idx.stop].max()))
+        sh.release_frames(sh.newest_sample_ns)
 
     def close(self) -> list[str]:
         """Finish the open partial shard (if any); returns every shard this writer wrote."""

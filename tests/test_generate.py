@@ -10,6 +10,7 @@ import pytest
 
 from envs import closed_loop, forest, generate, mcap_shards
 from envs import env as envlib
+from tests.test_mcap_shards import META, check_sim_time, episode_batch
 from train.loop import data_mesh
 
 CFG = dataclasses.replace(
@@ -40,10 +41,16 @@ def test_generate_then_read_identical_and_resume(tmp_path):
     def chunk_fn(n):
         return fns.setdefault(n, generate.make_chunk_fn(cfg.expert, n))
 
+    def fly(seg):  # -> [(rows, stamp_ns)] per batch
+        calls = []
+        generate.run_segment(cfg, seg, chunk_fn, mesh, lambda *a: calls.append(a), lambda c: None)
+        return calls
+
+    stamps = []
     for seg in range(2):
-        rows = []
-        generate.run_segment(cfg, seg, chunk_fn, mesh, rows.append, lambda c: None)
-        captured.append({k: np.concatenate([r[k] for r in rows]) for k in rows[0]})
+        calls = fly(seg)
+        captured.append({k: np.concatenate([r[k] for r, _ in calls]) for k in calls[0][0]})
+        stamps.append(np.concatenate([t for _, t in calls]))
     summary = generate.main(cfg)
     assert summary["samples"] == sum(len(c["level"]) for c in captured)
     shards = mcap_shards.list_complete_shards(out, 0)
@@ -53,6 +60,19 @@ def test_generate_then_read_identical_and_resume(tmp_path):
         assert set(got) == set(ref)
         for k in ref:
             np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+    # Simulation time, read back independently: every sample at its replan step, frames 0.2 s apart.
+    assert cfg.step_ns == 100_000_000 and cfg.frame_dt_ns == 200_000_000
+    for path, ref, want_ns in zip(shards, captured, stamps, strict=True):
+        got_ns = check_sim_time(path, cfg.frame_dt_ns)
+        np.testing.assert_array_equal(got_ns, want_ns)
+        assert np.all(got_ns % (cfg.sample_every * cfg.step_ns) == 0)
+        for ep in np.unique(ref["episode_id"]):  # an episode's samples: every sample_every steps
+            t = got_ns[ref["episode_id"] == ep]
+            assert np.all(np.diff(t) == cfg.sample_every * cfg.step_ns)
+        # Every world starts its segment with an episode at t = 0; the last sample is the last step
+        # with a whole window after it.
+        assert got_ns.min() == 0 and np.sum(got_ns == 0) == cfg.worlds
+        assert got_ns.max() <= (cfg.segment_steps - 1 - cfg.window) * cfg.step_ns
     # Samples are self-consistent: the label starts from the sample's own state (p0 = 0 in ego).
     s = captured[0]
     assert np.allclose(s["state_goal"][:, 0:3], 0.0, atol=1e-5)
@@ -67,6 +87,39 @@ def test_generate_then_read_identical_and_resume(tmp_path):
     again = generate.main(cfg)
     assert again["samples"] == len(captured[1]["level"])
     np.testing.assert_array_equal(mcap_shards.read_shard(shards[-1])["label_free"], captured[1]["label_free"])
+
+
+def test_rerun_with_another_config_is_refused(tmp_path):
+    out = str(tmp_path / "sim")
+    cfg = dataclasses.replace(CFG, out_dir=out)
+    generate.check_out_dir(cfg)  # no directory yet: fine
+    meta = {**META, "config": generate.config_json(cfg)}
+    with mcap_shards.ShardWriter(out, 8, meta) as w:
+        w.add(episode_batch(np.random.default_rng(0), 2))
+    # Extending the dataset and bookkeeping are allowed, from any spelling of the directory.
+    generate.check_out_dir(dataclasses.replace(cfg, segments=9, write=False))
+    generate.check_out_dir(dataclasses.replace(cfg, out_dir=out + "/"))
+    world = dataclasses.replace(cfg.env.world, sparsity=15.0)
+    other = dataclasses.replace(cfg, seed=3, segments=9, env=dataclasses.replace(cfg.env, world=world))
+    with pytest.raises(generate.OutDirMismatch) as err:
+        generate.main(other)
+    msg = str(err.value)
+    assert out in msg and "another --out_dir" in msg and "delete" in msg
+    assert "seed: 0 -> 3" in msg and "env.world.sparsity: 10.0 -> 15.0" in msg
+    assert "segments" not in msg
+    assert os.listdir(out) == [mcap_shards.shard_name(0, 0)]  # nothing was added
+    with pytest.raises(generate.OutDirMismatch, match="chunk_steps: 13 -> 26"):
+        generate.check_out_dir(dataclasses.replace(cfg, chunk_steps=26))
+
+
+def test_config_changes_names_absent_fields():
+    old = {"a": 1, "env": {"b": [1, 2], "gone": True}, "segments": 1}
+    new = {"a": 1, "env": {"b": [1, 3], "new": 0.5}, "segments": 4}
+    assert generate.config_changes(old, new) == [
+        "env.b: [1, 2] -> [1, 3]",
+        "env.gone: true -> (absent)",
+        "env.new: (absent) -> 0.5",
+    ]
 
 
 def test_bad_config_names_the_field():

@@ -84,7 +84,7 @@ def test_files_are_ros2_mcap_decodable_by_mcap_ros2(tmp_path):
     rng = np.random.default_rng(1)
     batch = episode_batch(rng, 3)
     with ms.ShardWriter(str(tmp_path), shard_size=10, metadata=META) as w:
-        w.add(batch, stamp_s=np.array([1.0, 1.1, 1.2]))
+        w.add(batch, stamp_ns=np.array([1_000_000_000, 1_100_000_000, 1_200_000_000]))
     header, summary, topics = _decode_all(w.written[0])
     assert header.profile == "ros2"
     assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
@@ -175,6 +175,110 @@ def test_bad_batches_are_rejected(tmp_path):
         w.add({**batch, "prev_ctrl": batch["prev_ctrl"][:, :5]})
     with pytest.raises(ValueError, match="level"):
         w.add({**batch, "level": np.ones(2, np.int8)})
+    with pytest.raises(TypeError, match="stamp_ns"):
+        w.add(batch, stamp_ns=np.array([0.1, 0.2]))  # float seconds
+    with pytest.raises(ValueError, match="stamp_ns"):
+        w.add(batch, stamp_ns=np.array([-1, 0]))
     # Lossless casts are fine (JAX without x64 hands out int32 ids).
     w.add({**batch, "episode_id": batch["episode_id"].astype(np.int32)})
     assert ms.read_shard(w.close()[0])["episode_id"].dtype == np.int64
+
+
+# --- simulation time -----------------------------------------------------------------------------
+
+STEP_NS = 100_000_000
+
+
+def read_times(path):
+    """Independent read (mcap + mcap_ros2, file order): per topic, [(log_time, stamp_ns, seq, msg)];
+    asserts log time == publish time == header stamp for every message."""
+    out = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            stamp = decoded.header.stamp.sec * 1_000_000_000 + decoded.header.stamp.nanosec
+            assert message.log_time == message.publish_time == stamp, channel.topic
+            out.setdefault(channel.topic, []).append((message.log_time, stamp, message.sequence, decoded))
+    return out
+
+
+def check_sim_time(path, frame_dt_ns):
+    """log time == stamp, monotonic per topic in file order, and frame k of every sample stamped at
+    the sample's stamp + k * frame_dt_ns. -> sample stamps in sequence (read_shard) order."""
+    topics = read_times(path)
+    for topic, msgs in topics.items():
+        t = np.array([m[0] for m in msgs])
+        assert np.all(np.diff(t) >= 0), f"{topic} log times go back in file order"
+    frame_ns = {seq: t for t, _, seq, _ in topics[ms.TOPIC_DEPTH]}
+    assert len(frame_ns) == len(topics[ms.TOPIC_DEPTH])  # frame numbers are unique
+    samples = sorted((seq, t, m) for t, _, seq, m in topics[ms.TOPIC_SAMPLE])
+    for seq, t, m in samples:
+        got = [frame_ns[s] for s in m.depth_seq]
+        assert got == [t + k * frame_dt_ns for k in range(9)], f"sample {seq}"
+    for topic in (ms.TOPIC_ODOM, ms.TOPIC_PLAN):  # same times as the sample of the same sequence
+        assert sorted((q, t) for t, _, q, _ in topics[topic]) == [(q, t) for q, t, _ in samples]
+    assert [q for q, _, _ in samples] == list(range(len(samples)))
+    return np.array([t for _, t, _ in samples])
+
+
+def lockstep_fleet(rng, steps=40, worlds=3):
+    """Frames (steps, worlds) and episode numbers of a fleet flying in lockstep, as envs.generate sees
+    it: world 1 resets at step 12, and world 2 sees nothing (an all-invalid frame) at steps 5 and 9."""
+    frames = rng.uniform(0.3, 6.0, size=(steps, worlds, 96, 160)).astype(np.float32)
+    frames[[5, 9], 2] = 0.0
+    episode = np.zeros((steps, worlds), np.int64)
+    episode[12:, 1] = 1
+    return frames, episode
+
+
+def fleet_samples(frames, episode, lo, hi):
+    """Samples at steps [lo, hi) whose 16-step window lies in one episode, in envs.generate's order
+    (by step, then world), with their stamps and (step, world) pairs."""
+    rows = np.arange(lo, hi)
+    i, b = np.nonzero(episode[rows + 16] == episode[rows])
+    i = rows[i]
+    n = len(i)
+    batch = episode_batch(np.random.default_rng(int(lo)), n)
+    batch["depth"] = frames[i[:, None] + 2 * np.arange(9), b[:, None]]
+    batch["episode_id"] = episode[i, b] * 10 + b
+    batch["world_id"] = batch["episode_id"]
+    return batch, i * STEP_NS, np.stack([i, b], -1)
+
+
+def test_stamps_are_simulation_time_and_monotonic_per_topic(tmp_path):
+    """Two add() calls like two of envs.generate's chunks: the second brings world 1's new episode,
+    whose first frames (from 1.2 s) are older than frames the first call already needed (to 1.9 s)."""
+    frames, episode = lockstep_fleet(np.random.default_rng(5))
+    calls = [fleet_samples(frames, episode, 0, 4), fleet_samples(frames, episode, 4, 24)]
+    assert len(calls[0][0]["level"]) == 8 and len(calls[1][0]["level"]) == 52
+    with ms.ShardWriter(str(tmp_path), shard_size=40, metadata=META) as w:  # shard 1 starts mid-call
+        for batch, stamp_ns, _ in calls:
+            w.add(batch, stamp_ns=stamp_ns)
+    assert len(w.written) == 2
+    want = concat([c[0] for c in calls])
+    want_ns = np.concatenate([c[1] for c in calls])
+    steps_worlds = np.concatenate([c[2] for c in calls])
+    got_ns = np.concatenate([check_sim_time(p, ms.FRAME_DT_NS) for p in w.written])
+    np.testing.assert_array_equal(got_ns, want_ns)
+    assert_rows_identical(concat([ms.read_shard(p) for p in w.written]), want)
+    # Each frame message holds the image rendered at its stamp: the all-invalid frames of world 2 at
+    # 0.5 s and 0.9 s are two messages, each at its own time.
+    topics = read_times(w.written[0])
+    depth = {seq: (t, img) for t, _, seq, img in topics[ms.TOPIC_DEPTH]}
+    for _, _, n, m in topics[ms.TOPIC_SAMPLE]:
+        step, world = steps_worlds[n]
+        for k, seq in enumerate(m.depth_seq):
+            frame_t, img = depth[seq]
+            assert frame_t == (step + 2 * k) * STEP_NS
+            got = np.frombuffer(img.data, "<f4").reshape(96, 160)
+            np.testing.assert_array_equal(got, frames[step + 2 * k, world])
+    zero_frames = [t for t, _, _, img in topics[ms.TOPIC_DEPTH] if not any(img.data)]
+    assert zero_frames == [5 * STEP_NS, 9 * STEP_NS]
+
+
+def test_default_stamps_are_one_step_per_sample(tmp_path):
+    rng = np.random.default_rng(6)
+    with ms.ShardWriter(str(tmp_path), shard_size=10, metadata=META) as w:
+        w.add(episode_batch(rng, 3))
+        w.add(episode_batch(rng, 2, episode=12))
+    np.testing.assert_array_equal(check_sim_time(w.written[0], ms.FRAME_DT_NS), np.arange(5) * STEP_NS)
