@@ -11,16 +11,25 @@ Layout of ``run_dir/ckpt/step_00001000/``:
   RNG keys); arrays inside them are tagged ``{"__ndarray__": ...}`` and come back as arrays.
 
 A save is written to ``ckpt/.tmp-*`` and renamed into place, so a crash mid-save leaves the
-previous checkpoint intact and no half-written step is ever listed.
+previous checkpoint intact and no half-written step is ever listed. A file damaged later (a
+truncated copy, a full disk) raises CheckpointCorruptError naming it; ``restore_latest`` then falls
+back to the newest intact step.
+
+One run per run directory: ``RunLock`` holds an exclusive ``flock`` on ``run_dir/.lock`` for the
+whole run, and sweeps the temporaries of killed writers when taken.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import datetime
+import fcntl
 import json
 import os
 import re
 import shutil
+import socket
+import sys
 import uuid
 import zipfile
 from pathlib import Path
@@ -36,10 +45,19 @@ ARRAYS, MANIFEST, CONFIG, EXTRA = "arrays.npz", "manifest.json", "config.json", 
 FORMAT, VERSION = "fpjax-ckpt", 1
 _STEP_RE = re.compile(r"^step_(\d{8,})$")
 _TMP = ".tmp-"
+LOCK_FILE = ".lock"
 
 
 class CheckpointMismatchError(ValueError):
     """The template tree does not match the checkpoint's structure, shapes or dtypes."""
+
+
+class CheckpointCorruptError(ValueError):
+    """A checkpoint file is unreadable: truncated, garbled or missing."""
+
+
+class RunDirLockedError(RuntimeError):
+    """Another live process holds the run directory's lock."""
 
 
 class Meta(NamedTuple):
@@ -174,7 +192,9 @@ def _restore_leaf(t, node: dict, z, key: str):
     if "stored_as" in node:
         arr = arr.view(jnp.dtype(node["dtype"]))
     if list(arr.shape) != node["shape"]:
-        raise CheckpointMismatchError(f"array {key!r} is corrupt: shape differs from manifest")
+        raise CheckpointCorruptError(
+            f"{z.path}: array {key!r} has shape {arr.shape}, the manifest says {node['shape']}"
+        )
     want_key = _is_prng_key(t)
     # eval_shape, so ShapeDtypeStruct templates of typed keys work too.
     t_shape = tuple(jax.eval_shape(jax.random.key_data, t).shape if want_key else np.shape(t))
@@ -249,8 +269,30 @@ def _write_json(path: Path, obj) -> None:
 
 
 def _read_json(path: Path):
-    with open(path) as f:
-        return json.load(f, object_hook=_from_json_hook)
+    try:
+        with open(path) as f:
+            return json.load(f, object_hook=_from_json_hook)
+    except FileNotFoundError:
+        raise CheckpointCorruptError(f"{path} is missing") from None
+    except (ValueError, KeyError, TypeError) as err:  # JSONDecodeError, bad UTF-8, a garbled array tag
+        raise CheckpointCorruptError(f"{path} is corrupt ({type(err).__name__}: {err})") from None
+
+
+class _Arrays:
+    """The members of an open arrays.npz by key; an unreadable one raises CheckpointCorruptError."""
+
+    def __init__(self, path: Path, npz):
+        self.path, self._npz = path, npz
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        try:
+            return self._npz[key]
+        except KeyError:
+            raise CheckpointCorruptError(f"{self.path} has no array {key!r}") from None
+        except (zipfile.BadZipFile, EOFError, ValueError, OSError) as err:  # bad CRC, short member
+            raise CheckpointCorruptError(
+                f"{self.path}: array {key!r} is unreadable ({type(err).__name__}: {err})"
+            ) from None
 
 
 def _fsync_dir(path: Path) -> None:
@@ -324,7 +366,9 @@ def save(run_dir, step: int, tree: PyTree, *, config=None, extra=None, keep: int
         if d.name.startswith(_TMP) and d.is_dir():
             shutil.rmtree(d, ignore_errors=True)
     if keep is not None:
-        for old in list_steps(run_dir)[:-keep]:
+        # Steps past this one (a newer step found corrupt on resume, replaced once the run gets there)
+        # neither count nor go: counting them would prune the intact steps, this one included.
+        for old in [s for s in list_steps(run_dir) if s <= int(step)][:-keep]:
             _remove(step_dir(run_dir, old))
     return final
 
@@ -333,8 +377,12 @@ def _read_manifest(path: Path) -> dict:
     if not (path / MANIFEST).is_file():
         raise FileNotFoundError(f"{path} is not a complete checkpoint (no {MANIFEST})")
     manifest = _read_json(path / MANIFEST)
-    if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
-        raise ValueError(f"{path} is not a {FORMAT} v{VERSION} checkpoint")
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a {FORMAT} checkpoint")
+    if manifest.get("version") != VERSION:
+        raise ValueError(f"{path} is a {FORMAT} v{manifest.get('version')} checkpoint, not v{VERSION}")
+    if not isinstance(manifest.get("step"), int) or not isinstance(manifest.get("tree"), dict):
+        raise CheckpointCorruptError(f"{path / MANIFEST} is corrupt: no step or tree")
     return manifest
 
 
@@ -347,38 +395,93 @@ def load_meta(path) -> Meta:
 
 def load(path, target_tree: PyTree) -> PyTree:
     """Arrays of checkpoint ``path`` in the structure of ``target_tree`` (arrays or
-    ShapeDtypeStructs). Raises CheckpointMismatchError naming the first differing key."""
+    ShapeDtypeStructs). Raises CheckpointMismatchError naming the first differing key, and
+    CheckpointCorruptError naming the damaged file."""
     path = Path(path)
     manifest = _read_manifest(path)
-    with np.load(path / ARRAYS, allow_pickle=False) as z:
-        return _restore(target_tree, manifest["tree"], z, ())
+    arrays = path / ARRAYS
+    try:
+        f = open(arrays, "rb")
+    except FileNotFoundError:
+        raise CheckpointCorruptError(f"{arrays} is missing") from None
+    with f:
+        try:
+            npz = np.load(f, allow_pickle=False)
+        except (zipfile.BadZipFile, EOFError, ValueError, OSError) as err:
+            raise CheckpointCorruptError(
+                f"{arrays} is corrupt, truncated or not an npz ({type(err).__name__}: {err})"
+            ) from None
+        with npz:
+            return _restore(target_tree, manifest["tree"], _Arrays(arrays, npz), ())
 
 
-def restore_latest(run_dir, target_tree: PyTree) -> tuple[PyTree, Meta] | None:
-    """(tree, meta) of the newest complete checkpoint, or None when there is none."""
-    step = latest_step(run_dir)
-    if step is None:
-        return None
-    path = step_dir(run_dir, step)
-    return load(path, target_tree), load_meta(path)
+def restore_latest(run_dir, target_tree: PyTree, check=None) -> tuple[PyTree, Meta] | None:
+    """(tree, meta) of the newest intact checkpoint, or None when there is none.
+
+    A corrupt step is reported on stderr and the next older one tried; when every step is corrupt,
+    CheckpointCorruptError. ``check(meta)`` runs before any arrays are read, so a caller can refuse
+    on the config before a changed model shows up as an array mismatch."""
+    corrupt = []
+    for step in reversed(list_steps(run_dir)):
+        path = step_dir(run_dir, step)
+        try:
+            meta = load_meta(path)
+            if check is not None:
+                check(meta)
+            tree = load(path, target_tree)
+        except CheckpointCorruptError as err:
+            print(f"checkpoint step {step} in {path} is corrupt, skipped: {err}", file=sys.stderr)
+            corrupt.append(f"step {step}: {err}")
+            continue
+        if corrupt:
+            print(f"resuming from step {step} ({path}), the newest intact checkpoint", file=sys.stderr)
+        return tree, meta
+    if corrupt:
+        raise CheckpointCorruptError(
+            f"every checkpoint in {Path(run_dir) / CKPT_SUBDIR} is corrupt: {corrupt}"
+        )
+    return None
 
 
-def prepare_run_dir(path, resume: bool = False, overwrite: bool = False) -> Path:
-    """Create the run directory; an existing non-empty one needs ``resume`` or ``overwrite``."""
+def _rm(path: Path) -> None:
+    """Delete a file or tree; one already gone (another process of the run was first) is fine."""
+    try:
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+    except FileNotFoundError:
+        pass
+
+
+def _run_files(path: Path) -> list[Path]:
+    """What a run directory holds besides the lock file (which the lock's holder keeps open)."""
+    return [p for p in path.iterdir() if p.name != LOCK_FILE]
+
+
+def _check_is_dir(path: Path) -> None:
+    if path.exists() and not path.is_dir():
+        raise FileExistsError(f"run directory {path} exists and is not a directory")
+
+
+def prepare_run_dir(path, resume: bool = False, overwrite: bool = False, flag_prefix: str = "loop.") -> Path:
+    """Create the run directory; an existing non-empty one needs ``resume`` or ``overwrite``.
+
+    ``flag_prefix`` is the command-line section of those two fields (``wam.loop.`` for train.phase2),
+    so the refusal names the flag to type."""
     if resume and overwrite:
         raise ValueError("pass at most one of resume and overwrite")
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise FileExistsError(f"run directory {path} exists and is not a directory")
-    if path.is_dir() and any(path.iterdir()):
+    _check_is_dir(path)
+    if path.is_dir() and _run_files(path):
         if resume:
             return path
         if not overwrite:
             last = latest_step(path)
             what = f"latest checkpoint: step {last}" if last is not None else "no checkpoints"
             raise FileExistsError(
-                f"run directory {path} already exists ({what}); resume it with resume=True "
-                "or delete it and start over with overwrite=True"
+                f"run directory {path} already exists ({what}); resume it with --{flag_prefix}resume=true "
+                f"or delete it and start over with --{flag_prefix}overwrite=true"
             )
         resolved = path.resolve()
         # overwrite deletes a whole tree: never one that is clearly not a run directory.
@@ -386,6 +489,117 @@ def prepare_run_dir(path, resume: bool = False, overwrite: bool = False) -> Path
             raise ValueError(f"refusing to overwrite {resolved}")
         if (resolved / ".git").exists():
             raise ValueError(f"refusing to overwrite {resolved}: it is a git checkout")
-        shutil.rmtree(path)
+        for p in _run_files(path):  # not the lock: this run holds it
+            _rm(p)
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+# ------------------------------------------------------------------ one run per directory
+def remove_checkpoint_temps(run_dir) -> list[Path]:
+    """Remove every ``ckpt/.tmp-*`` (saves and deletes cut short). Only for the run lock's holder:
+    it is the one writer, so none of them is in progress."""
+    root = Path(run_dir) / CKPT_SUBDIR
+    removed = [p for p in (root.iterdir() if root.is_dir() else []) if p.name.startswith(_TMP)]
+    for p in removed:
+        _rm(p)
+    return removed
+
+
+def _holder(fd: int) -> str:
+    try:
+        info = json.loads(os.pread(fd, 4096, 0) or b"null")
+        return f"pid {info['pid']}@{info['host']} since {info['since']}"
+    except (ValueError, TypeError, KeyError):
+        return "a process that has not written its name yet"
+
+
+class RunLock:
+    """An exclusive, non-blocking ``flock`` on ``run_dir/.lock`` for the whole of a run (a context
+    manager). A second run on the directory is refused at once, naming the holder. The kernel drops
+    the lock when its holder dies, however it dies, so a leftover lock file never blocks a run.
+    Taking it removes the checkpoint temporaries that killed writers left."""
+
+    def __init__(self, run_dir):
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / LOCK_FILE
+        self._fd = None
+
+    def acquire(self) -> RunLock:
+        if self._fd is not None:
+            raise RuntimeError(f"{self.path} is already held by this RunLock")
+        _check_is_dir(self.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        while self._fd is None:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _holder(fd)
+                os.close(fd)
+                raise RunDirLockedError(
+                    f"run directory {self.run_dir} is in use by {holder} (lock file {self.path}); "
+                    "wait for that run to end, or train in another run_dir"
+                ) from None
+            if self._same_file(fd):
+                self._fd = fd
+            else:  # locked a file its holder unlinked on release: it guards nothing, take the new one
+                os.close(fd)
+        try:
+            since = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+            holder = {"pid": os.getpid(), "host": socket.gethostname(), "since": since}
+            os.ftruncate(self._fd, 0)
+            os.pwrite(self._fd, json.dumps(holder).encode(), 0)
+            remove_checkpoint_temps(self.run_dir)
+        except BaseException:
+            self.release()
+            raise
+        return self
+
+    def _same_file(self, fd: int) -> bool:
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return False
+        own = os.fstat(fd)
+        return (st.st_dev, st.st_ino) == (own.st_dev, own.st_ino)
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        # Unlink while still holding it: a waiter that opened this file sees it gone and retries.
+        self.path.unlink(missing_ok=True)
+        fcntl.flock(self._fd, fcntl.LOCK_UN)
+        os.close(self._fd)
+        self._fd = None
+
+    def __enter__(self) -> RunLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+# ------------------------------------------------------------------ config drift on resume
+ABSENT = "<absent>"
+
+
+def _plain(x):
+    """JSON form, so a config in memory (tuples, arrays) compares equal to its saved copy."""
+    return json.loads(json.dumps(_to_json(x)))
+
+
+def _diff(old, new, parts: tuple, out: list) -> None:
+    if isinstance(old, dict) and isinstance(new, dict):
+        for k in {**old, **new}:
+            _diff(old.get(k, ABSENT), new.get(k, ABSENT), (*parts, str(k)), out)
+    elif not (old == new or (old != old and new != new)):  # NaN equals NaN here
+        out.append((".".join(parts), old, new))
+
+
+def config_changes(saved, current, allowed=frozenset()) -> list[tuple[str, Any, Any]]:
+    """(dotted path, saved value, current value) of every differing field of two configs (dicts or
+    dataclasses), fields in ``allowed`` left out; a field one side lacks has the value ABSENT there."""
+    out = []
+    _diff(_plain(saved), _plain(current), (), out)
+    return [c for c in out if c[0] not in allowed]

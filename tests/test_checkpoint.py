@@ -1,6 +1,9 @@
 """fpjax.checkpoint: bitwise round trips, crash safety, mismatch errors, run dirs, numpy-only reads."""
 
 import dataclasses
+import json
+import os
+import socket
 import subprocess
 import sys
 import textwrap
@@ -244,3 +247,148 @@ def test_numpy_and_torch_read_without_jax(tmp_path):
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr.decode()
     assert proc.stdout.decode().startswith("ok numpy")
+
+
+# ------------------------------------------------------------------ corrupt checkpoints
+def _two_steps(run):
+    ckpt.save(run, 10, {"w": jnp.full(3, 1.0)}, config={"a": 1})
+    ckpt.save(run, 20, {"w": jnp.full(3, 2.0)}, config={"a": 1})
+    return ckpt.step_dir(run, 20)
+
+
+def test_truncated_arrays_fall_back_to_the_older_step(tmp_path, capsys):
+    newest = _two_steps(tmp_path)
+    arrays = newest / "arrays.npz"
+    arrays.write_bytes(arrays.read_bytes()[:100])
+    with pytest.raises(ckpt.CheckpointCorruptError, match=f"{arrays}.*corrupt, truncated"):
+        ckpt.load(newest, {"w": jnp.zeros(3)})
+    tree, meta = ckpt.restore_latest(tmp_path, {"w": jnp.zeros(3)})
+    assert meta.step == 10 and float(tree["w"][0]) == 1.0
+    err = capsys.readouterr().err
+    assert f"step 20 in {newest} is corrupt" in err and "resuming from step 10" in err
+    # The intact step survives the next saves: pruning does not count the corrupt newer one.
+    ckpt.save(tmp_path, 11, {"w": jnp.zeros(3)}, keep=1)
+    assert ckpt.list_steps(tmp_path) == [11, 20]
+    ckpt.save(tmp_path, 20, {"w": jnp.zeros(3)}, keep=1)  # reaching it again replaces it
+    assert ckpt.list_steps(tmp_path) == [20] and ckpt.load(newest, {"w": jnp.zeros(3)})["w"][0] == 0.0
+
+
+def _flip_a_data_byte(step):
+    blob = bytearray((step / "arrays.npz").read_bytes())
+    blob[blob.index(b"\x93NUMPY") + 128] ^= 0xFF  # the first byte after the 128-byte .npy header
+    (step / "arrays.npz").write_bytes(bytes(blob))
+
+
+@pytest.mark.parametrize(
+    ("damage", "pattern"),
+    [
+        (
+            lambda d: (d / "manifest.json").write_text('{"format": "fpjax-ckpt", "ver'),
+            r"manifest.json is corrupt",
+        ),
+        (lambda d: (d / "config.json").write_bytes(b"\xff\xfe{"), r"config.json is corrupt"),
+        (lambda d: (d / "extra.json").unlink(), r"extra.json is missing"),
+        (lambda d: (d / "arrays.npz").unlink(), r"arrays.npz is missing"),
+        (lambda d: (d / "arrays.npz").write_bytes(b""), r"arrays.npz is corrupt"),
+        (_flip_a_data_byte, r"arrays.npz: array 'w' is unreadable.*CRC"),
+        (lambda d: ckpt._write_arrays(d / "arrays.npz", {"v": np.zeros(3)}), r"arrays.npz has no array 'w'"),
+    ],
+)
+def test_each_kind_of_damage_names_the_file(tmp_path, damage, pattern):
+    newest = _two_steps(tmp_path)
+    damage(newest)
+    with pytest.raises(ckpt.CheckpointCorruptError, match=pattern):
+        ckpt.load_meta(newest)
+        ckpt.load(newest, {"w": jnp.zeros(3)})
+    assert ckpt.restore_latest(tmp_path, {"w": jnp.zeros(3)})[1].step == 10
+
+
+def test_every_step_corrupt_raises_rather_than_starting_over(tmp_path):
+    newest = _two_steps(tmp_path)
+    for d in (newest, ckpt.step_dir(tmp_path, 10)):
+        (d / "arrays.npz").write_bytes(b"PK")
+    with pytest.raises(ckpt.CheckpointCorruptError, match="every checkpoint"):
+        ckpt.restore_latest(tmp_path, {"w": jnp.zeros(3)})
+
+
+def test_restore_latest_checks_meta_before_the_arrays(tmp_path):
+    _two_steps(tmp_path)
+    seen = []
+
+    def check(meta):
+        seen.append(meta.step)
+        raise ValueError("config changed")
+
+    with pytest.raises(ValueError, match="config changed"):
+        ckpt.restore_latest(tmp_path, {"wrong": jnp.zeros(1)}, check=check)  # no array mismatch first
+    assert seen == [20]
+
+
+# ------------------------------------------------------------------ run lock, leftovers, config drift
+def test_run_lock_refuses_a_second_holder_and_releases(tmp_path):
+    run = tmp_path / "run"
+    with ckpt.RunLock(run) as held:
+        assert json.loads(held.path.read_text())["pid"] == os.getpid()
+        with pytest.raises(
+            ckpt.RunDirLockedError, match=rf"pid {os.getpid()}@{socket.gethostname()} since .*\.lock"
+        ):
+            ckpt.RunLock(run).acquire()
+        ckpt.prepare_run_dir(run)  # the lock file alone does not make the directory taken
+    assert not (run / ".lock").exists()
+    with pytest.raises(RuntimeError, match="boom"), ckpt.RunLock(run):
+        raise RuntimeError("boom")
+    ckpt.RunLock(run).acquire().release()  # released on the exception too
+
+
+LOCK_SCRIPT = """
+import sys, time
+from fpjax import checkpoint as ckpt
+lock = ckpt.RunLock(sys.argv[1]).acquire()
+print("held", flush=True)
+time.sleep(60)
+"""
+
+
+def test_run_lock_across_processes_and_after_kill_9(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", LOCK_SCRIPT, str(tmp_path)], cwd=REPO,
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        with pytest.raises(ckpt.RunDirLockedError, match=f"pid {proc.pid}@"):
+            ckpt.RunLock(tmp_path).acquire()
+    finally:
+        proc.kill()
+        proc.wait()
+    (tmp_path / "ckpt" / ".tmp-step_00000060-123-abcd").mkdir(parents=True)
+    with ckpt.RunLock(tmp_path):  # the dead holder's lock file is left, its lock is not
+        assert not list((tmp_path / "ckpt").iterdir())  # a killed save's leftover is swept
+
+
+def test_prepare_run_dir_names_the_flags(tmp_path):
+    ckpt.save(tmp_path, 1, {"w": jnp.ones(1)})
+    with pytest.raises(FileExistsError, match=r"--wam\.loop\.resume=true .*--wam\.loop\.overwrite=true"):
+        ckpt.prepare_run_dir(tmp_path, flag_prefix="wam.loop.")
+
+
+def test_config_changes_lists_dotted_paths(tmp_path):
+    @dataclasses.dataclass(frozen=True)
+    class Loop:
+        steps: int = 10
+        batch_size: int = 8
+
+    @dataclasses.dataclass(frozen=True)
+    class Cfg:
+        loop: Loop = Loop()
+        paths: tuple = ("a", "b")
+        lr: float = float("nan")
+
+    ckpt.save(tmp_path, 1, {"w": jnp.ones(1)}, config=Cfg())
+    saved = ckpt.load_meta(ckpt.step_dir(tmp_path, 1)).config  # tuples come back as lists
+    assert ckpt.config_changes(saved, dataclasses.asdict(Cfg())) == []
+    new = dataclasses.asdict(Cfg(loop=Loop(steps=20, batch_size=16), paths=("a",)))
+    new["extra"] = 1
+    assert ckpt.config_changes(saved, new, allowed={"loop.steps"}) == [
+        ("loop.batch_size", 8, 16),
+        ("paths", ["a", "b"], ["a"]),
+        ("extra", ckpt.ABSENT, 1),
+    ]
