@@ -2,7 +2,12 @@
 skipping bad files."""
 
 import dataclasses
+import errno
+import glob
 import os
+import subprocess
+import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -10,6 +15,7 @@ import pytest
 from envs import mcap_shards as ms
 from tests.test_mcap_shards import concat, episode_batch
 from tests.test_rosbag import bag_config, write_bag
+from train import cli, common
 from train import data as td
 from train import rosbag as rb
 
@@ -84,8 +90,111 @@ def test_skip_bad_warns_counts_and_keeps_the_rest(tmp_path):
     with pytest.warns(UserWarning, match=os.path.basename(shards[1])):
         ds = td.PyramidDataset(dataclasses.replace(cfg, skip_bad=True), 2)
     assert len(ds.bad_files) == 1 and len(ds) == 4
+    assert ds.skipped_files == [{"path": shards[1], "reason": ds.bad_files[0][1]}]
+    assert os.path.basename(shards[1]) in ds.skipped_files[0]["reason"]
     for step in range(20):  # a whole "epoch" of batches from the good shard
         assert ds.batch_at(step)["depth"].shape == (2, 9, 96, 160)
+
+
+def sim_config(tmp_path, n=12):
+    write_level(tmp_path / "sim", 0, n, np.random.default_rng(4))
+    src = (td.Source((str(tmp_path / "sim"),), 0),)
+    return td.PyramidConfig(
+        sources=src, level_weights=(1, 0, 0), cache_dir=str(tmp_path / "c"), skip_bad=True
+    )
+
+
+def test_a_corrupt_cache_entry_is_rebuilt_and_never_blamed_on_its_file(tmp_path, monkeypatch, capsys):
+    cfg = sim_config(tmp_path)  # 3 shards of 4 samples
+    want = td.PyramidDataset(cfg, 2).gather(np.arange(12))
+    entries = sorted(os.path.dirname(p) for p in glob.glob(str(tmp_path / "c" / "*" / "complete.json")))
+    assert len(entries) == 3
+    flipped, cut, garbled = (
+        os.path.join(e, f)
+        for e, f in zip(entries, ["frames.npy", "state_goal.npy", "depth_idx.npy"], strict=True)
+    )
+    with open(flipped, "r+b") as f:  # same size, a few bytes of the data changed
+        f.seek(os.path.getsize(flipped) // 2)
+        f.write(b"\xff" * 8)
+    with open(cut, "r+b") as f:
+        f.truncate(os.path.getsize(cut) - 4)
+    with open(garbled, "r+b") as f:
+        f.write(b"garbage!")
+    calls = []
+    real = td.read_shard_frames
+    monkeypatch.setattr(td, "read_shard_frames", lambda p: calls.append(p) or real(p))
+    capsys.readouterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "skipping bad input" warning
+        ds = td.PyramidDataset(cfg, 2)
+    err = capsys.readouterr().err
+    assert ds.bad_files == [] and len(ds) == 12 and len(calls) == 3
+    for path in (flipped, cut, garbled):
+        assert f"data cache: {path}: " in err
+    assert err.count("the cache is at fault") == 3
+    got = ds.gather(np.arange(12))
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    td.PyramidDataset(cfg, 2)  # the rebuilt entries pass
+    assert len(calls) == 3 and "data cache" not in capsys.readouterr().err
+
+
+def test_a_cache_that_cannot_be_written_is_an_error_even_with_skip_bad(tmp_path, monkeypatch):
+    cfg = sim_config(tmp_path, n=4)
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(td.np, "save", full)
+    with pytest.raises(td.CacheError, match="cannot write the cache entry .*No space left"):
+        td.PyramidDataset(cfg, 2)
+    assert os.listdir(tmp_path / "c") == []
+
+
+def dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_stale_temporaries_of_dead_writers_are_removed_on_start(tmp_path):
+    cfg = sim_config(tmp_path, n=4)
+    os.makedirs(cfg.cache_dir)
+    dead, key = dead_pid(), "0" * 24
+    names = {
+        f"{key}.tmp-{td.HOST}-{dead}-7": False,  # this host, writer gone
+        f"{key}.tmp-{dead}-7": False,  # an older version's name (no host)
+        f"{key}.tmp-{td.HOST}-{os.getpid()}-7": True,  # a live writer
+        f"{key}.tmp-other-host-{dead}-7": True,  # another host's: its pid says nothing here
+    }
+    for name in names:
+        os.makedirs(os.path.join(cfg.cache_dir, name, "sub"))
+    td.PyramidDataset(cfg, 2)
+    left = set(os.listdir(cfg.cache_dir))
+    assert {n for n in names if names[n]} <= left
+    assert not {n for n in names if not names[n]} & left
+
+
+def test_bag_fields_from_the_command_line(tmp_path):
+    bag = str(tmp_path / "cam.mcap")
+    write_bag(bag, hw=(120, 212))  # not the D455's 480x848
+    args = [("real", bag), ("depth_topic", "/camera/depth"), ("odom_topic", "/vins/odometry")]
+    args += [("level_weights", "0,0,1"), ("cache_dir", str(tmp_path / "c"))]
+    base = cli.apply_overrides(common.DataConfig(), args)
+    with pytest.raises(rb.DataError, match=r"cam.mcap: .*image 120x212, want 480x848 .*--data.image_hw"):
+        common.build_dataset(base, 2, 0)
+    ds = common.build_dataset(cli.apply_overrides(base, [("image_hw", "120,212")]), 2, 0)
+    assert len(ds) > 0 and ds.level_counts[2] == len(ds)
+    assert len(common.build_dataset(cli.apply_overrides(base, [("image_hw", "")]), 2, 0)) == len(ds)
+    metres = cli.apply_overrides(base, [("image_hw", ""), ("depth_scale", "1")])  # mm counts read as m
+    with pytest.raises(rb.DataError, match="cam.mcap: .*looks like millimetres: set --data.depth_scale="):
+        common.build_dataset(metres, 2, 0)
+    missing = str(tmp_path / "missing.mcap")
+    skip = cli.apply_overrides(base, [("image_hw", ""), ("real", f"{bag},{missing}"), ("skip_bad", "true")])
+    with pytest.warns(UserWarning, match="missing.mcap"):
+        ds = common.build_dataset(skip, 2, 0)
+    (skipped,) = ds.skipped_files
+    assert skipped["path"] == missing and "missing.mcap" in skipped["reason"]
 
 
 def mixed_dataset(tmp_path, weights, levels=(0, 1, 2), batch=64):
@@ -148,3 +257,17 @@ def test_prefetch_passes_errors_to_the_caller():
         p(2)
     assert p(3) == {"step": 3}
     p.close()
+
+
+def test_npy_digest_of_a_large_file_sees_lost_pages(tmp_path):
+    path = str(tmp_path / "big.npy")
+    np.save(path, np.random.default_rng(5).random((1 << 20,)))  # 8 MiB: strided blocks, not the whole file
+    digest = td.npy_digest(path)
+    assert td.npy_problem(path, digest) is None
+    with open(path, "r+b") as f:  # a 512 KiB run of zeros, as pages lost in a crash read
+        f.seek(3 << 20)
+        f.write(bytes(1 << 19))
+    assert "blake2b differ" in td.npy_problem(path, digest)
+    with open(path, "r+b") as f:
+        f.truncate(5 << 20)
+    assert "its header ((1048576,), float64) needs" in td.npy_problem(path)

@@ -164,7 +164,11 @@ def depth_frame_mm(n, hw=(480, 848)):
     return img
 
 
-def write_bag(path, *, encoding="16UC1", hw=(480, 848), duration=DURATION, depth_topic="/camera/depth"):
+def write_bag(
+    path, *, encoding="16UC1", hw=(480, 848), duration=DURATION, depth_topic="/camera/depth",
+    frame_mm=depth_frame_mm, mm_per_float=1000.0,
+):  # fmt: skip
+    """The analytic flight; depth frames `frame_mm(n, hw)` in mm, as 32FC1 divided by `mm_per_float`."""
     with open(path, "wb") as f:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="ros2", library="test")
@@ -189,8 +193,8 @@ def write_bag(path, *, encoding="16UC1", hw=(480, 848), duration=DURATION, depth
         itemsize = 4 if encoding == "32FC1" else 2
         for n in range(int((duration - DEPTH_T0) * FPS) + 1):
             ns = BASE_NS + round((DEPTH_T0 + n / FPS) * 1e9)
-            raw = depth_frame_mm(n, hw)
-            data = (raw.astype("<f4") / 1000).tobytes() if encoding == "32FC1" else raw.tobytes()
+            raw = frame_mm(n, hw)
+            data = (raw.astype("<f4") / mm_per_float).tobytes() if encoding == "32FC1" else raw.tobytes()
             c = _Cdr()
             c.header(ns, "camera_depth_optical_frame")
             c.put("II", hw[0], hw[1], align=4)
@@ -370,3 +374,72 @@ def test_bad_bags_raise_errors_naming_file_and_topic(tmp_path, bag):
     with pytest.raises(rb.DataError, match="size.mcap: topic /camera/depth: .*image 48x80"):
         rb.read_bag(size, bag_config(), 2, out)
     assert sorted(os.listdir(tmp_path)) == ["cut.mcap", "enc.mcap", "flip.mcap", "size.mcap"]  # no temp
+
+
+def test_missing_topic_lists_the_bags_topics_with_types(tmp_path):
+    path = small_bag(str(tmp_path / "topics.mcap"), hw=(48, 80))
+    listing = r"/camera/depth \(sensor_msgs/msg/Image, 9 msgs\), /vins/odometry \(nav_msgs/msg/Odometry, 61"
+    with pytest.raises(
+        rb.DataError, match=r"topics.mcap: topic /nope: .*topic missing; the bag has " + listing
+    ):
+        rb.read_bag(path, bag_config(depth_topic="/nope", expected_hw=None), 2, str(tmp_path / "f.npy"))
+
+
+def test_wrong_image_size_names_the_cli_field(tmp_path):
+    path = small_bag(str(tmp_path / "size.mcap"), hw=(48, 80))
+    with pytest.raises(rb.DataError, match=r"image 48x80, want 480x848 \(HxW\) \(set --data.image_hw=H,W"):
+        rb.read_bag(path, bag_config(), 2, str(tmp_path / "f.npy"))
+
+
+@pytest.mark.parametrize(
+    "encoding, mm_per_float, scale, nums, hint",
+    [  # the frames are a wall at ~1 m (1000 + n mm) with a box and sky: the median is ~1000 units
+        ("32FC1", 1.0, None, r"0.000, median valid depth 10\d\d m at 1 m", "looks like millimetres"),
+        ("16UC1", 1000.0, 1.0, r"0.000, median valid depth 10\d\d m at 1 m", "looks like millimetres"),
+        # 1 mm is within range, so nearly every pixel is "valid": only the median tells
+        ("16UC1", 1000.0, 1e-6, r"0.995, median valid depth 0.0010\d\d m at 1e-06 m", "looks off by 1e3"),
+    ],
+)
+def test_depth_in_the_wrong_unit_is_refused_with_numbers_and_the_fix(
+    tmp_path, encoding, mm_per_float, scale, nums, hint
+):
+    path = small_bag(str(tmp_path / "unit.mcap"), encoding=encoding, hw=(48, 80), mm_per_float=mm_per_float)
+    want = rf"unit.mcap: topic /camera/depth: .*valid fraction {nums} .*{hint}: set --data.depth_scale=0.001$"
+    with pytest.raises(rb.DataError, match=want):
+        rb.read_bag(path, bag_config(expected_hw=None, depth_scale_m=scale), 2, str(tmp_path / "f.npy"))
+    assert os.listdir(tmp_path) == ["unit.mcap"]  # nothing half written left behind
+
+
+def test_mostly_invalid_depth_is_refused_unless_the_threshold_allows_it(tmp_path):
+    def sky(n, hw):  # 7 m everywhere (beyond the 6 m range) but a 4% patch at 2 m
+        img = np.full(hw, 7000, np.uint16)
+        img[: hw[0] // 5, : hw[1] // 5] = 2000
+        return img
+
+    path = small_bag(str(tmp_path / "sky.mcap"), hw=(50, 80), frame_mm=sky)
+    out = str(tmp_path / "f.npy")
+    want = (
+        r"sky.mcap: topic /camera/depth: .*valid fraction 0.040, median valid depth 7 m .*min_valid_frac 0.1"
+    )
+    with pytest.raises(rb.DataError, match=want):
+        rb.read_bag(path, bag_config(expected_hw=None), 2, out)
+    # Allowed, it passes the depth check and fails only for being too short to sample.
+    with pytest.raises(rb.DataError, match="no sample has 8 future frames"):
+        rb.read_bag(path, bag_config(expected_hw=None, min_valid_frac=0.03), 2, out)
+
+
+def test_millimetre_floats_with_depth_scale_read_like_the_integer_bag(tmp_path):
+    frames = {}
+    for name, enc, mm_per_float, scale in [
+        ("u16", "16UC1", 1000.0, None),
+        ("metres", "32FC1", 1000.0, None),
+        ("mm", "32FC1", 1.0, 0.001),
+    ]:
+        path = str(tmp_path / f"{name}.mcap")
+        write_bag(path, encoding=enc, hw=(96, 160), mm_per_float=mm_per_float)
+        cfg = bag_config(expected_hw=(96, 160), depth_scale_m=scale)
+        f, idx, _ = rb.read_bag(path, cfg, 2, str(tmp_path / f"{name}.npy"))
+        frames[name] = np.asarray(f)[idx]
+    assert frames["u16"].shape[0] > 0 and (frames["u16"] > 0).mean() > 0.7
+    np.testing.assert_allclose(frames["metres"], frames["u16"], rtol=1e-6, atol=0)
+    np.testing.assert_array_equal(frames["mm"], frames["u16"])

@@ -12,20 +12,31 @@ probability `level_weights` (renormalized over levels that have data), then a un
 level, with replacement. A batch is a pure function of (seed, step), so a resumed run sees exactly
 the data order it would have seen, and `batch_at(step)` returns this process's slice of it.
 
-Bad files (truncated/corrupt MCAP, missing topic, wrong encoding or size) raise a DataError naming
-the file and topic while the index is built, before training starts; with `skip_bad` they are
-skipped with a warning and listed in `bad_files`, so nothing can fail in the middle of an epoch.
+Bad files (truncated/corrupt MCAP, missing topic, wrong encoding or size, implausible depth) raise a
+DataError naming the file and topic while the index is built, before training starts; with `skip_bad`
+they are skipped with a warning and listed in `bad_files` (`skipped_files` for a run's summary.json), so
+nothing can fail in the middle of an epoch.
+
+A cache entry's fault is never its file's: `complete.json` records each array's digest (`npy_digest`:
+header, size and a hash of strided blocks), checked on every load; an entry that fails it is rebuilt
+from its file with a note on stderr, and a cache that cannot be written raises CacheError, which
+`skip_bad` does not skip. Temporaries of killed writers (their pid gone) are removed on start.
 """
 
 from __future__ import annotations
 
+import errno
 import glob
 import hashlib
 import json
+import math
 import os
 import queue
+import re
 import resource
 import shutil
+import socket
+import sys
 import threading
 import warnings
 from collections.abc import Callable
@@ -36,12 +47,23 @@ import numpy as np
 from envs.mcap_shards import SAMPLE_SPEC, ShardError, read_shard_frames
 from train.rosbag import BagConfig, DataError, DepthConfig, preprocess_depth, read_bag
 
-__all__ = ["BagConfig", "DataError", "DepthConfig", "PyramidConfig", "PyramidDataset"]
+__all__ = ["BagConfig", "CacheError", "DataError", "DepthConfig", "PyramidConfig", "PyramidDataset"]
 __all__ += ["Prefetcher", "Source", "preprocess_depth"]
 
 CACHE_VERSION = "1"
 NUM_LEVELS = 3
 _FIELDS = [k for k in SAMPLE_SPEC if k != "depth"]
+_ARRAYS = ["frames", "depth_idx", *_FIELDS]  # the .npy files of a cache entry
+# Temp names carry host and pid so that a later start can tell a dead writer's leftovers apart
+# from a live one's, also where several hosts share the cache directory.
+HOST = re.sub(r"[^A-Za-z0-9_.-]", "_", socket.gethostname()) or "host"
+_ENTRY_TMP = re.compile(r"^[0-9a-f]{24}\.tmp-(?:(?P<host>.+)-)?(?P<pid>\d+)-\d+$")
+_HASH_BLOCK, _HASH_BLOCKS = 1 << 16, 32  # at most 2 MiB read per array, however large
+_FULL_DISK = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
+
+
+class CacheError(RuntimeError):
+    """The cache, not the input, is at fault (unwritable, or corrupt again right after a rebuild)."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +110,104 @@ def _cache_key(path: str, source: Source) -> str:
     return hashlib.sha1(json.dumps(ident).encode()).hexdigest()[:24]
 
 
+def _npy_layout(path: str) -> tuple[tuple, np.dtype, int]:
+    """(shape, dtype, data offset) from a .npy header; ValueError if it is none."""
+    with open(path, "rb") as f:
+        major, _ = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, _, dtype = read(f)
+        return shape, dtype, f.tell()
+
+
+def _block_offsets(size: int) -> list[int]:
+    if size <= _HASH_BLOCK * _HASH_BLOCKS:
+        return list(range(0, size, _HASH_BLOCK))
+    return np.linspace(0, size - _HASH_BLOCK, _HASH_BLOCKS).astype(np.int64).tolist()
+
+
+def npy_digest(path: str) -> dict:
+    """Identity of a complete .npy, cheap for a large memory-mapped one: its shape, dtype, size and a
+    hash of the whole file up to 2 MiB, else of 32 strided 64 KiB blocks (first and last included)."""
+    shape, dtype, _ = _npy_layout(path)
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        for off in _block_offsets(size):
+            f.seek(off)
+            h.update(f.read(_HASH_BLOCK))
+    return {"shape": list(shape), "dtype": dtype.str, "bytes": size, "blake2b": h.hexdigest()}
+
+
+def npy_problem(path: str, want: dict | None = None) -> str | None:
+    """Why `path` is not a complete .npy (with the digest `want`, if given), or None. Names the file."""
+    try:
+        shape, dtype, offset = _npy_layout(path)
+        size = os.path.getsize(path)
+    except (OSError, ValueError) as e:
+        return f"{path}: no readable .npy header ({type(e).__name__}: {e})"
+    need = offset + math.prod(shape) * dtype.itemsize
+    if size != need:
+        return f"{path}: {size} bytes, its header ({shape}, {dtype}) needs {need}"
+    if want is not None:
+        got = npy_digest(path)
+        if got != want:
+            keys = [k for k in sorted(set(got) | set(want)) if got.get(k) != want.get(k)]
+            return f"{path}: {', '.join(keys)} differ from the digest recorded when it was written"
+    return None
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's live process
+    except (OverflowError, ValueError):
+        return False  # no such pid can exist
+    return True
+
+
+def remove_stale_temps(directory: str, pattern: re.Pattern) -> list[str]:
+    """Delete the temporaries in `directory` (names matching `pattern`, with groups host and pid)
+    whose writer is dead: a pid of this host (or of an unnamed one) that no longer runs."""
+    try:
+        names = sorted(os.listdir(directory))
+    except FileNotFoundError:
+        return []
+    removed = []
+    for name in names:
+        m = pattern.match(name)
+        if m is None or m["host"] not in (None, HOST) or pid_alive(int(m["pid"])):
+            continue
+        path = os.path.join(directory, name)
+        print(f"removing stale temporary {path} (its writer, pid {m['pid']}, is gone)", file=sys.stderr)
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            try:
+                os.remove(path)
+            except FileNotFoundError:
+                pass  # another process cleaned it first
+        removed.append(path)
+    return removed
+
+
+def _tmp_name(final: str) -> str:
+    return f"{final}.tmp-{HOST}-{os.getpid()}-{threading.get_ident()}"
+
+
+def _disk_full(e: BaseException | None) -> bool:
+    """Whether `e` (or what caused it) is the cache's disk refusing a write, not a fault of the input."""
+    for _ in range(8):  # the cause chain is short; bounded in case it loops
+        if e is None:
+            return False
+        if isinstance(e, OSError) and e.errno in _FULL_DISK:
+            return True
+        e = e.__cause__ or e.__context__
+    return False
+
+
 def _build_entry(path: str, source: Source, out_dir: str):
     frames_path = os.path.join(out_dir, "frames.npy")
     if source.kind == "shard":
@@ -102,37 +222,89 @@ def _build_entry(path: str, source: Source, out_dir: str):
     np.save(os.path.join(out_dir, "depth_idx.npy"), depth_idx)
     for key in _FIELDS:
         np.save(os.path.join(out_dir, f"{key}.npy"), fields[key])
+    digests = {f"{k}.npy": npy_digest(os.path.join(out_dir, f"{k}.npy")) for k in _ARRAYS}
     with open(os.path.join(out_dir, "complete.json"), "w") as f:
-        json.dump({"path": os.path.abspath(path), "samples": len(depth_idx)}, f)
+        json.dump({"path": os.path.abspath(path), "samples": len(depth_idx), "files": digests}, f)
+
+
+def _build_into(final: str, path: str, source: Source):
+    """Build the entry of `path` under a temp name and rename it to `final` (or keep a rival's)."""
+    shutil.rmtree(final, ignore_errors=True)  # a copied or foreign partial entry
+    tmp = _tmp_name(final)
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        os.makedirs(tmp)
+    except OSError as e:
+        raise CacheError(f"cannot create the cache entry {tmp} for {path}: {e}") from e
+    try:
+        _build_entry(path, source, tmp)
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if _disk_full(e):
+            raise CacheError(f"cannot write the cache entry {tmp} for {path}: {e}") from e
+        raise
+    try:
+        os.replace(tmp, final)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not os.path.exists(os.path.join(final, "complete.json")):
+            raise
+        # else another process built the same entry first; use theirs
+
+
+def _open_entry(final: str):
+    """-> (arrays, None), or (None, why the entry at `final` is unusable, naming the cache file)."""
+    marker = os.path.join(final, "complete.json")
+    try:
+        with open(marker) as f:
+            digests = json.load(f).get("files", {})  # entries of older versions have none
+    except (OSError, ValueError, AttributeError) as e:
+        return None, f"{marker}: {type(e).__name__}: {e}"
+    for k in _ARRAYS:
+        why = npy_problem(os.path.join(final, f"{k}.npy"), digests.get(f"{k}.npy"))
+        if why:
+            return None, why
+    try:  # only the frames are memory-mapped; the small per-sample arrays are concatenated into RAM
+        out = {k: np.load(os.path.join(final, f"{k}.npy")) for k in ["depth_idx", *_FIELDS]}
+        out["frames"] = np.load(os.path.join(final, "frames.npy"), mmap_mode="r")
+    except (OSError, ValueError) as e:
+        return None, f"{final}: {type(e).__name__}: {e}"
+    idx, n = out["depth_idx"], len(out["depth_idx"])
+    short = [k for k in _FIELDS if len(out[k]) != n]
+    if short or idx.ndim != 2 or (n and not 0 <= idx.min() <= idx.max() < len(out["frames"])):
+        return None, f"{final}: its arrays disagree (rows of {short or 'depth_idx'} vs the frames)"
+    return out, None
+
+
+def _discard(final: str):
+    """Move a bad entry aside in one rename (no reader sees it half deleted), then delete it."""
+    trash = _tmp_name(final)
+    try:
+        os.replace(final, trash)
+    except FileNotFoundError:
+        return  # another process discarded it first
+    shutil.rmtree(trash, ignore_errors=True)
 
 
 def load_entry(path: str, source: Source, cache_dir: str) -> dict[str, np.ndarray]:
-    """Memory-mapped cache entry of one file, built first if missing or stale."""
+    """Memory-mapped cache entry of one file, built first if missing or stale, rebuilt if corrupt."""
     try:
         final = os.path.join(cache_dir, _cache_key(path, source))
     except OSError as e:
         raise DataError(f"{path}: cannot stat ({e})") from e
-    if not os.path.exists(os.path.join(final, "complete.json")):
-        shutil.rmtree(final, ignore_errors=True)  # a copied or foreign partial entry
-        tmp = f"{final}.tmp-{os.getpid()}-{threading.get_ident()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        os.makedirs(tmp)
-        try:
-            _build_entry(path, source, tmp)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        try:
-            os.replace(tmp, final)
-        except OSError:
-            shutil.rmtree(tmp, ignore_errors=True)
-            if not os.path.exists(os.path.join(final, "complete.json")):
-                raise
-            # else another process built the same entry first; use theirs
-    # Only the frames are memory-mapped; the small per-sample arrays are concatenated into RAM.
-    out = {k: np.load(os.path.join(final, f"{k}.npy")) for k in ["depth_idx", *_FIELDS]}
-    out["frames"] = np.load(os.path.join(final, "frames.npy"), mmap_mode="r")
-    return out
+    marker = os.path.join(final, "complete.json")
+    if os.path.exists(marker):
+        entry, why = _open_entry(final)
+        if entry is not None:
+            return entry
+        print(f"data cache: {why}; the cache is at fault, not {path}: rebuilding its entry", file=sys.stderr)
+        _discard(final)
+    if not os.path.exists(marker):  # (a rival process may have rebuilt it meanwhile)
+        _build_into(final, path, source)
+    entry, why = _open_entry(final)
+    if entry is None:
+        raise CacheError(f"cache entry {final} of {path} is unusable right after its build: {why}")
+    return entry
 
 
 def _allow_open_files(n: int):
@@ -155,12 +327,15 @@ class PyramidDataset:
         self.bad_files: list[tuple[str, str]] = []
         entries, paths = [], []
         os.makedirs(cfg.cache_dir, exist_ok=True)
+        remove_stale_temps(cfg.cache_dir, _ENTRY_TMP)
         files = [(path, source) for source in cfg.sources for path in _resolve(source)]
         _allow_open_files(len(files))
         for path, source in files:
             try:
                 entries.append(load_entry(path, source, cfg.cache_dir))
                 paths.append(path)
+            except CacheError:
+                raise  # the cache's fault is never a reason to skip its (intact) input
             except Exception as e:
                 known = isinstance(e, DataError | ShardError)  # these already name file and topic
                 err = e if known else DataError(f"{path}: {type(e).__name__}: {e}")
@@ -197,6 +372,11 @@ class PyramidDataset:
 
     def __len__(self) -> int:
         return len(self._depth_idx)
+
+    @property
+    def skipped_files(self) -> list[dict[str, str]]:
+        """The files `skip_bad` left out, as [{path, reason}] for a run's summary.json."""
+        return [{"path": p, "reason": r} for p, r in self.bad_files]
 
     def sample_rows(self, step: int) -> np.ndarray:
         """Global batch of row indices for `step`, a pure function of (seed, step)."""

@@ -1,7 +1,10 @@
 """Recorded flights (ROS 2 MCAP bags) -> training samples in DESIGN.md's format.
 
-A bag needs a depth topic (sensor_msgs/msg/Image, 16UC1/mono16 at `depth_scale_m` per count, e.g. a
-RealSense D455 at 848x480 in mm, or 32FC1 metres) and an odometry topic (nav_msgs/msg/Odometry).
+A bag needs a depth topic (sensor_msgs/msg/Image, 16UC1/mono16 or 32FC1 at `depth_scale_m` metres per
+unit: by default 0.001 for the integer encodings, e.g. a RealSense D455 at 848x480 in mm, and 1 for
+32FC1) and an odometry topic (nav_msgs/msg/Odometry). A bag whose depth cannot be metres at that scale
+(median valid depth outside `median_range_m`, or less than `min_valid_frac` of the preprocessed pixels
+valid) is refused with its numbers and the likely cause, rather than training on blank frames.
 
 Depth is preprocessed as onboard (`preprocess_depth`):
   1. metres; non-finite, <= 0, < min_range or > max_range (6 m, the D455's useful range) -> 0 invalid;
@@ -58,8 +61,10 @@ class DataError(ValueError):
 class BagConfig:
     depth_topic: str = "/camera/depth/image_rect_raw"
     odom_topic: str = "/odometry"
-    depth_scale_m: float = 0.001  # metres per count of an integer encoding (D455: mm)
+    depth_scale_m: float | None = None  # m per unit; None: 0.001 for 16UC1/mono16 (D455: mm), 1 for 32FC1
     expected_hw: tuple[int, int] | None = (480, 848)  # None: any size, but constant in a bag
+    min_valid_frac: float = 0.1  # of the preprocessed pixels over the bag, else the bag is refused
+    median_range_m: tuple[float, float] = (0.1, 20.0)  # plausible median of the valid raw depth
     stamp: str = "header"  # "header" (sensor time) | "log"
     twist_frame: str = "child"  # REP 105 body twist; "parent" for world-frame twist (VINS-Fusion)
     sample_dt_s: float = 0.1
@@ -161,13 +166,79 @@ def _stamp_ns(message, decoded, cfg: BagConfig) -> int:
     return decoded.header.stamp.sec * 1_000_000_000 + decoded.header.stamp.nanosec
 
 
+def depth_scale(cfg: BagConfig, dtype: np.dtype) -> float:
+    """Metres per unit of a decoded depth image of `dtype`."""
+    if cfg.depth_scale_m is not None:
+        return cfg.depth_scale_m
+    return 0.001 if dtype.kind == "u" else 1.0
+
+
+@dataclass
+class DepthStats:
+    """What a bag's depth looks like: preprocessed pixels valid, and a strided sample of the raw depth."""
+
+    valid_px: int = 0
+    total_px: int = 0
+    raw_m: list = field(default_factory=list)  # finite, > 0 raw depths in metres, some frames
+
+    def add(self, raw_HxW: np.ndarray, scale: float, out_hxw: np.ndarray, sample: bool):
+        self.valid_px += int(np.count_nonzero(out_hxw > 0))
+        self.total_px += out_hxw.size
+        if sample:  # every 8th pixel of a few hundred frames pins the median well enough
+            d = raw_HxW[::8, ::8].astype(np.float64) * scale
+            self.raw_m.append(d[np.isfinite(d) & (d > 0)])
+
+    def problem(self, cfg: BagConfig, scale: float) -> str | None:
+        """Why this depth cannot be metres at `scale` m per unit, or None if it looks plausible."""
+        raw = np.concatenate(self.raw_m) if self.raw_m else np.zeros(0)
+        frac = self.valid_px / max(self.total_px, 1)
+        if raw.size == 0:
+            return f"valid fraction {frac:.3f}: no raw pixel is finite and > 0 (an empty depth stream?)"
+        med, (lo, hi) = float(np.median(raw)), cfg.median_range_m
+        nums = f"valid fraction {frac:.3f}, median valid depth {med:.4g} m at {scale:g} m per unit"
+        if not lo <= med <= hi:
+            span = f"outside the plausible {lo:g}..{hi:g} m (--data.depth_median_m)"
+            return f"{nums}, {span}: {_unit_hint(med, scale, lo, hi)}"
+        if frac < cfg.min_valid_frac:
+            d = cfg.depth
+            return (
+                f"{nums}, below min_valid_frac {cfg.min_valid_frac:g}: most pixels are invalid or outside "
+                f"{d.min_range_m:g}..{d.max_range_m:g} m (sky, a blocked lens?); lower --data.min_valid_frac "
+                "to keep it"
+            )
+        return None
+
+
+def _unit_hint(median_m: float, scale: float, lo: float, hi: float) -> str:
+    """The likely unit mistake: the power of ten that moves the median nearest the middle of lo..hi."""
+    mid = np.log10(lo * hi) / 2
+    fits = [e for e in range(-6, 7) if e and lo <= median_m * 10.0**e <= hi]
+    if not fits:
+        return "set --data.depth_scale to the depth's metres per unit"
+    e = min(fits, key=lambda e: abs(np.log10(median_m) + e - mid))
+    unit = {-3: "looks like millimetres", -2: "looks like centimetres"}.get(e, f"looks off by 1e{e}")
+    return f"{unit}: set --data.depth_scale={scale * 10.0**e:g}"
+
+
+def _topics_listing(summary) -> str:
+    """The bag's topics with their message types and counts, for a 'topic missing' error."""
+    counts = summary.statistics.channel_message_counts
+    rows = []
+    for c in sorted(summary.channels.values(), key=lambda c: c.topic):
+        schema = summary.schemas.get(c.schema_id)
+        rows.append(f"{c.topic} ({schema.name if schema else '?'}, {counts.get(c.id, 0)} msgs)")
+    return ", ".join(rows) or "none"
+
+
 def _decode_depth(m, cfg: BagConfig, shape: list) -> np.ndarray:
     if m.encoding not in _DEPTH_DTYPES:
         raise DataError(f"encoding {m.encoding!r}, want one of {sorted(_DEPTH_DTYPES)}")
     if (cfg.expected_hw and (m.height, m.width) != tuple(cfg.expected_hw)) or (
         shape and (m.height, m.width) != shape[0]
     ):
-        raise DataError(f"image {m.height}x{m.width}, want {cfg.expected_hw or shape[0]} (HxW)")
+        want = cfg.expected_hw or shape[0]
+        hint = " (set --data.image_hw=H,W, or empty for any)" if cfg.expected_hw else " (it changed mid-bag)"
+        raise DataError(f"image {m.height}x{m.width}, want {want[0]}x{want[1]} (HxW){hint}")
     shape[:] = [(m.height, m.width)]
     dtype = np.dtype(_DEPTH_DTYPES[m.encoding]).newbyteorder(">" if m.is_bigendian else "<")
     if m.step % dtype.itemsize or m.step < m.width * dtype.itemsize or len(m.data) < m.height * m.step:
@@ -189,7 +260,7 @@ def _read_streams(path: str, cfg: BagConfig, frames_path: str):
             for topic, want in [(cfg.depth_topic, _IMAGE), (cfg.odom_topic, _ODOMETRY)]:
                 chans = [c for c in summary.channels.values() if c.topic == topic]
                 if not chans:
-                    raise DataError("topic missing")
+                    raise DataError(f"topic missing; the bag has {_topics_listing(summary)}")
                 schema = summary.schemas.get(chans[0].schema_id)
                 if schema is None or schema.name != want:
                     raise DataError(f"schema {schema and schema.name!r}, want {want}")
@@ -201,6 +272,7 @@ def _read_streams(path: str, cfg: BagConfig, frames_path: str):
             shape_Fxhxw = (counts[cfg.depth_topic], h, w)
             frames = np.lib.format.open_memmap(frames_path, "w+", np.float32, shape_Fxhxw)
             stamps, odom, shape = [], [], []
+            stats, every = DepthStats(), max(1, len(frames) // 256)
             topics = [cfg.depth_topic, cfg.odom_topic]
             factory = DecoderFactory()
             # Decode here rather than in iter_decoded_messages so that an error while reading a
@@ -214,8 +286,10 @@ def _read_streams(path: str, cfg: BagConfig, frames_path: str):
                 m = decode(message.data)
                 if topic == cfg.depth_topic:
                     raw = _decode_depth(m, cfg, shape)
-                    scale = cfg.depth_scale_m if raw.dtype.kind == "u" else 1.0
-                    frames[len(stamps)] = preprocess_depth(raw, scale, cfg.depth)
+                    scale = depth_scale(cfg, raw.dtype)
+                    i = len(stamps)
+                    frames[i] = out = preprocess_depth(raw, scale, cfg.depth)
+                    stats.add(raw, scale, out, sample=i % every == 0)
                     stamps.append(_stamp_ns(message, m, cfg))
                 else:
                     pp, tw = m.pose.pose, m.twist.twist.linear
@@ -225,6 +299,10 @@ def _read_streams(path: str, cfg: BagConfig, frames_path: str):
                 topic = f"{topics[0]} or {topics[1]} (reading chunks)"
         if len(stamps) != len(frames):
             raise DataError(f"{len(stamps)} depth messages, the summary counts {len(frames)}")
+        topic = cfg.depth_topic
+        why = stats.problem(cfg, scale)
+        if why:
+            raise DataError(why)
         return np.asarray(stamps, np.int64), frames, odom
     except Exception as e:
         raise DataError(f"{path}: topic {topic}: {type(e).__name__}: {e}") from e
