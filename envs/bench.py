@@ -34,7 +34,7 @@ from mujoco import mjx
 from envs import controller, depth, env, forest, quadrotor
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
-from train import trace_summary
+from train import cli, trace_summary
 
 
 def _time(fn, *args, reps: int):
@@ -203,6 +203,8 @@ def main(argv=None):
     )
     ap.add_argument("--profile-dir", default="", help="trace each render there and print its kernel table")
     args = ap.parse_args(argv)
+    if args.warp:  # now, not after the first rows' timings
+        cli.require_extra("warp", "--warp")
     worlds, reps, base_max = args.worlds, args.reps, args.baseline_max
     if args.quick:
         worlds, reps, base_max = [1, 8], 1, min(base_max, 8)
@@ -243,4 +245,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main, prog="envs.bench")

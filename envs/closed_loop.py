@@ -232,6 +232,6 @@ def main(cfg: ExpertEvalConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train.cli import parse
+    from train import cli
 
-    main(parse(ExpertEvalConfig, {"default": ExpertEvalConfig()}, prog="envs.closed_loop"))
+    cli.run_main(main, ExpertEvalConfig, {"default": ExpertEvalConfig()}, prog="envs.closed_loop")

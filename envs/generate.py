@@ -8,7 +8,11 @@ so nothing written is redone or lost, and the data are identical to an uninterru
 A sample at replan step i (DESIGN.md table) is the observation at i, the expert's plan at i (its
 free points b3..b7 in the ego frame are the label), and the depth frames at i + 2k, k = 1..8 (0.2 s
 apart over the 1.6 s horizon). It is kept only when those steps belong to the same episode; one in
-every `sample_every` steps is kept.
+every `sample_every` steps is kept. Its ROS time in the shard is its step's simulation time since the
+segment's reset, i * replan_dt, shared by all worlds (envs.mcap_shards explains the clock).
+
+An out_dir holds one dataset: a rerun whose config differs from its shards' in a field that changes
+the data (anything outside RESUMABLE_FIELDS) is refused rather than appended.
 
 Worlds are sharded over all local devices with the training mesh (train.loop.data_mesh); across hosts
 each process writes its own shards (process index in the seed and the file names).
@@ -20,7 +24,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -67,6 +70,23 @@ class GenerateConfig:
     @property
     def window(self) -> int:
         return FUTURE * self.frame_stride
+
+    @property
+    def step_ns(self) -> int:
+        """One replan step in integer nanoseconds: stamps are whole multiples, so a frame shared by
+        two samples gets the same stamp from both."""
+        return round(self.env.replan_dt * 1e9)
+
+    @property
+    def frame_dt_ns(self) -> int:
+        return self.frame_stride * self.step_ns
+
+
+# Fields a rerun may change against the shards already in out_dir, because they do not change what
+# any shard holds: `segments` is how many shards to make (more extends the dataset), `out_dir` where
+# they live (moved, or spelled relative vs absolute), `write` bookkeeping (False writes nothing).
+# Everything else changes the data, `chunk_steps` included (it sets the expert's per-chunk keys).
+RESUMABLE_FIELDS = frozenset({"segments", "out_dir", "write"})
 
 
 PRESETS = {
@@ -139,8 +159,8 @@ def _shard_worlds(tree, mesh):
 
 
 def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress):
-    """Fly one segment; `on_samples(rows)` receives sample batches (None: only count them).
-    Returns episode counts."""
+    """Fly one segment; `on_samples(rows, stamp_ns)` receives sample batches and each sample's
+    simulation time in ns (None: only count them). Returns episode counts."""
     key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), jax.process_index()), segment)
     k_reset, k_run = jax.random.split(key)
     state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
@@ -170,7 +190,8 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
         if len(pairs):
             counts["samples"] += len(pairs)
             if on_samples is not None:  # None: count only (write=False); assembly is the writer's cost
-                on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds))
+                stamp_ns = (buf_start + pairs[:, 0]) * cfg.step_ns  # pairs are sorted by step
+                on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds), stamp_ns)
         # Steps whose future window is not complete yet carry over to the next chunk.
         cut = max(buf["episode"].shape[0] - cfg.window, 0)
         buf = {k: v[cut:] for k, v in buf.items()}
@@ -183,7 +204,7 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
 
 
 class _Background:
-    """Calls fn(batch) in order on one worker thread, at most `depth` batches queued, so shard writing
+    """Calls fn(*args) in order on one worker thread, at most `depth` batches queued, so shard writing
     (zstd and SHA-1, which release the GIL) overlaps the next chunk's fetch and assembly. The first
     error is raised in the caller's thread at the next call or at join()."""
 
@@ -195,9 +216,9 @@ class _Background:
         while len(self._pending) > keep:
             self._pending.pop(0).result()
 
-    def __call__(self, batch):
+    def __call__(self, *args):
         self._reap(self._depth - 1)
-        self._pending.append(self._pool.submit(self._fn, batch))
+        self._pending.append(self._pool.submit(self._fn, *args))
 
     def join(self, raise_errors: bool = True):
         try:
@@ -219,7 +240,60 @@ def _steady(marks: dict, steps: int, dt: float) -> float:
     return (steps - s1) * dt / 3600 / max((time.perf_counter() - t1) / 60, 1e-9)
 
 
+class OutDirMismatch(ValueError):
+    """out_dir already holds shards generated with a different config."""
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    """Nested config dict -> {dotted field name (as on the command line): value}."""
+    flat = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def config_json(cfg: GenerateConfig) -> str:
+    """The config as the shards' metadata records it."""
+    return json.dumps(dataclasses.asdict(cfg), sort_keys=True)
+
+
+_ABSENT = object()  # a field only one side has (another code version): counts as a change
+
+
+def _shown(value) -> str:
+    return "(absent)" if value is _ABSENT else json.dumps(value)
+
+
+def config_changes(old: dict, new: dict) -> list[str]:
+    """'field: old -> new' for each field outside RESUMABLE_FIELDS that differs (JSON values)."""
+    a, b = _flatten(old), _flatten(new)
+    return [
+        f"{k}: {_shown(a.get(k, _ABSENT))} -> {_shown(b.get(k, _ABSENT))}"
+        for k in sorted(a.keys() | b.keys())
+        if k not in RESUMABLE_FIELDS and a.get(k, _ABSENT) != b.get(k, _ABSENT)
+    ]
+
+
+def check_out_dir(cfg: GenerateConfig):
+    """Raise OutDirMismatch if cfg.out_dir holds shards written with a config that differs from cfg
+    in a field that changes the data. One shard stands for all: each run checks before it writes."""
+    shards = mcap_shards.list_complete_shards(cfg.out_dir)
+    if not shards:
+        return
+    old = json.loads(mcap_shards.read_shard_metadata(shards[0])["config"])
+    changes = config_changes(old, json.loads(config_json(cfg)))
+    if changes:
+        raise OutDirMismatch(
+            f"{cfg.out_dir} holds shards generated with another config (e.g. {shards[0]}); "
+            f"changed: {'; '.join(changes)}. Choose another --out_dir or delete {cfg.out_dir}."
+        )
+
+
 def main(cfg: GenerateConfig) -> dict:
+    from train import cli
     from train.loop import data_mesh, maybe_initialize_distributed
 
     maybe_initialize_distributed()
@@ -230,6 +304,8 @@ def main(cfg: GenerateConfig) -> dict:
             f"GenerateConfig.worlds={cfg.worlds} is not divisible by {jax.local_device_count()} devices"
         )
     pid = jax.process_index()
+    if cfg.write:
+        check_out_dir(cfg)
     first = len(mcap_shards.list_complete_shards(cfg.out_dir, pid)) if cfg.write else 0
     if first >= cfg.segments:
         print(
@@ -246,13 +322,15 @@ def main(cfg: GenerateConfig) -> dict:
     t0 = time.perf_counter()
     marks: dict = {}
     meta = {
-        "config": json.dumps(dataclasses.asdict(cfg), sort_keys=True),
+        "config": config_json(cfg),
         "seed": cfg.seed,
         "level": cfg.level,
     }
     for segment in range(first, cfg.segments):
         writer = (
-            mcap_shards.ShardWriter(cfg.out_dir, 1 << 40, {**meta, "segment": segment}, pid)
+            mcap_shards.ShardWriter(
+                cfg.out_dir, 1 << 40, {**meta, "segment": segment}, pid, frame_dt_ns=cfg.frame_dt_ns
+            )
             if cfg.write
             else None
         )
@@ -266,12 +344,9 @@ def main(cfg: GenerateConfig) -> dict:
                 cfg.segments - first, 1
             )
             bar = "#" * int(24 * frac) + "." * (24 - int(24 * frac))
-            print(
-                f"\rgenerate [{bar}] segment {segment + 1}/{cfg.segments} {rate:,.0f} frames/s "
-                f"{rate * cfg.env.replan_dt * 60 / 3600:.2f} flight-h/min",
-                end="",
-                file=sys.stderr,
-                flush=True,
+            cli.progress_print(
+                f"generate [{bar}] segment {segment + 1}/{cfg.segments} {rate:,.0f} frames/s "
+                f"{rate * cfg.env.replan_dt * 60 / 3600:.2f} flight-h/min"
             )
 
         background = _Background(writer.add) if writer else None
@@ -289,7 +364,7 @@ def main(cfg: GenerateConfig) -> dict:
             writer.close()
         for k in total:
             total[k] += counts[k]
-    print(file=sys.stderr)
+    cli.progress_close()
     wall = time.perf_counter() - t0
     hours = total["steps"] * cfg.env.replan_dt / 3600
     summary = {
@@ -309,6 +384,6 @@ def main(cfg: GenerateConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train.cli import parse
+    from train import cli
 
-    main(parse(GenerateConfig, PRESETS, prog="envs.generate"))
+    cli.run_main(main, GenerateConfig, PRESETS, prog="envs.generate")

@@ -24,12 +24,18 @@ import tempfile
 import time
 
 import numpy as np
-import torch
-from torch import nn
 
-from export import onnx as export_onnx
 from export import runtime, spec
-from export import torch as export_torch
+from train import cli
+
+try:
+    import torch
+    from torch import nn
+
+    from export import onnx as export_onnx
+    from export import torch as export_torch
+except ModuleNotFoundError as err:  # `python -m export.bench` without the extra: one line, no traceback
+    cli.on_import_error(err, "export.bench", __name__)
 
 STAGES = (
     "Depth preprocessing",
@@ -235,4 +241,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main, prog="export.bench")

@@ -27,13 +27,19 @@ import os
 import warnings
 
 import numpy as np
-import onnx
-import torch
-from onnx import numpy_helper
 
 from export import spec
-from export import torch as export_torch
-from export.torch_model import Planner
+from train import cli
+
+try:
+    import onnx
+    import torch
+    from onnx import numpy_helper
+
+    from export import torch as export_torch
+    from export.torch_model import Planner
+except ModuleNotFoundError as err:  # `python -m export.onnx` without the extra: one line, no traceback
+    cli.on_import_error(err, "export.onnx", __name__)
 
 MIN_OPSET = 17
 INPUTS = ("depth", "state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "noise_action", "noise_video")
@@ -189,4 +195,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main, prog="export.onnx")

@@ -150,4 +150,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from train import cli
+
+    cli.run_main(main, prog="export.tensorrt")

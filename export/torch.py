@@ -21,12 +21,19 @@ import argparse
 import dataclasses
 import os
 import sys
+import zipfile
 
 import numpy as np
-import torch
 
 from export import names, spec
-from export.torch_model import Planner
+from train import cli
+
+try:
+    import torch
+
+    from export.torch_model import Planner
+except ModuleNotFoundError as err:  # `python -m export.torch` without the extra: one line, no traceback
+    cli.on_import_error(err, "export.torch", __name__)
 
 FORMAT, VERSION = "flowpilot-torch", 1
 
@@ -47,19 +54,33 @@ def _check_preset(model_cfg: spec.MoTConfig, preset: str, what: str) -> None:
         raise spec.ConfigMismatchError(f"{what} is not the {preset!r} preset: {shown}")
 
 
+def _read(read, step_dir, *args):
+    """names.read_config / read_arrays, a damaged checkpoint refused by path: the zipfile and json
+    errors of a truncated file name none."""
+    try:
+        return read(step_dir, *args)
+    except spec.ConfigMismatchError:
+        raise
+    except (zipfile.BadZipFile, EOFError, KeyError, ValueError) as err:
+        raise spec.ConfigMismatchError(
+            f"checkpoint {step_dir} is corrupt ({type(err).__name__}: {err}); export an earlier step "
+            "directory of the run instead"
+        ) from None
+
+
 def convert(ckpt, distill, *, vae=None, weights="ema", preset=None, steps=None, shift=1.0, mode="full"):
     """Reads, checks and maps both checkpoints -> the export bundle (a dict, see the module docstring)."""
     if weights not in names.WEIGHTS:
         raise ValueError(f"weights must be one of {sorted(names.WEIGHTS)}, got {weights!r}")
     mot_dir, enc_dir = names.resolve_step_dir(ckpt), names.resolve_step_dir(distill)
-    mot_run, enc_run = names.read_config(mot_dir), names.read_config(enc_dir)
+    mot_run, enc_run = _read(names.read_config, mot_dir), _read(names.read_config, enc_dir)
     model_cfg = names.model_config(mot_run, f"checkpoint {mot_dir}")
     enc_cfg = names.encoder_config(enc_run, f"encoder checkpoint {enc_dir}")
     if preset:
         _check_preset(model_cfg, preset, f"checkpoint {mot_dir}")
-    mot = names.read_arrays(mot_dir, names.WEIGHTS[weights])
+    mot = _read(names.read_arrays, mot_dir, names.WEIGHTS[weights])
     names.check_shapes(mot, names.mot_shapes(model_cfg), f"checkpoint {mot_dir}", model_cfg)
-    enc = names.read_arrays(enc_dir, names.WEIGHTS[weights])
+    enc = _read(names.read_arrays, enc_dir, names.WEIGHTS[weights])
     names.check_shapes(enc, names.encoder_shapes(enc_cfg), f"encoder checkpoint {enc_dir}", enc_cfg)
     vae = vae or _vae_run(mot_run)
     if not vae:
@@ -167,4 +188,4 @@ def main(argv=None) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run_main(main, prog="export.torch")

@@ -330,6 +330,6 @@ def main(cfg: BenchConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train.cli import parse
+    from train import cli
 
-    main(parse(BenchConfig, PRESETS, prog="train.bench"))
+    cli.run_main(main, BenchConfig, PRESETS, prog="train.bench")

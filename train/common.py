@@ -35,9 +35,13 @@ class DataConfig:
     real: tuple[str, ...] = ()  # level 2: real ROS 2 bags (depth + odometry topics)
     depth_topic: str = "/camera/depth/image_rect_raw"
     odom_topic: str = "/odom"
+    depth_scale: float | None = None  # bags' metres per depth unit; none: 0.001 for 16UC1 (mm), 1 for 32FC1
+    image_hw: tuple[int, ...] = (480, 848)  # bags' depth image HxW (D455: 480,848); empty: any size
+    min_valid_frac: float = 0.1  # a bag with fewer valid depth pixels (after preprocessing) is refused
+    depth_median_m: tuple[float, ...] = (0.1, 20.0)  # and one whose median valid depth is outside this
     level_weights: tuple[float, ...] = (16 / 26, 8 / 26, 2 / 26)
     cache_dir: str = "data/cache"
-    skip_bad: bool = False
+    skip_bad: bool = False  # skip unreadable or implausible files; summary.json lists them (skipped_files)
 
     @property
     def empty(self) -> bool:
@@ -47,7 +51,18 @@ class DataConfig:
 def build_dataset(cfg: DataConfig, batch_size: int, seed: int) -> data.PyramidDataset:
     if cfg.empty:
         raise ValueError("DataConfig has no sources: pass --data.sim=DIR (and/or photoreal, real)")
-    bag = data.BagConfig(depth_topic=cfg.depth_topic, odom_topic=cfg.odom_topic)
+    if len(cfg.image_hw) not in (0, 2):
+        raise ValueError(f"--data.image_hw={cfg.image_hw} must be H,W (or empty for any size)")
+    if len(cfg.depth_median_m) != 2:
+        raise ValueError(f"--data.depth_median_m={cfg.depth_median_m} must be LO,HI metres")
+    bag = data.BagConfig(
+        depth_topic=cfg.depth_topic,
+        odom_topic=cfg.odom_topic,
+        depth_scale_m=cfg.depth_scale,
+        expected_hw=tuple(cfg.image_hw) or None,
+        min_valid_frac=cfg.min_valid_frac,
+        median_range_m=tuple(cfg.depth_median_m),
+    )
     sources = []
     if cfg.sim:
         sources.append(data.Source(cfg.sim, 0))
@@ -66,22 +81,23 @@ def build_dataset(cfg: DataConfig, batch_size: int, seed: int) -> data.PyramidDa
 
 
 def latest_params(run_dir: str, template_params, use_ema: bool = True):
-    """Parameters (EMA by default) of the newest checkpoint of a train.loop run, plus its config."""
+    """Parameters (EMA by default) of the newest checkpoint of a train.loop run, plus its config.
+    A damaged checkpoint raises checkpoint.CheckpointCorruptError naming the file."""
     from train.loop import TrainState
 
     step = checkpoint.latest_step(run_dir)
     if step is None:
         raise FileNotFoundError(f"no checkpoint in {run_dir}")
     path = checkpoint.step_dir(run_dir, step)
-    template = TrainState(
-        step=jnp.zeros((), jnp.int32),
-        params=template_params,
-        opt=optim.init(template_params, optim.OptimConfig()),
-        key=jax.random.key_data(jax.random.key(0)),
-        nonfinite_streak=jnp.zeros((), jnp.int32),
-        skipped=jnp.zeros((), jnp.int32),
-    )
-    state = checkpoint.load(path, template)
+
+    def state_of(p):
+        z = jnp.zeros((), jnp.int32)
+        key = jax.random.key_data(jax.random.key(0))
+        return TrainState(step=z, params=p, opt=optim.init(p, optim.OptimConfig()), key=key,
+                          nonfinite_streak=z, skipped=z)  # fmt: skip
+
+    # Shapes only: a full-size optimizer state built just to be overwritten would cost 3x the model.
+    state = checkpoint.load(path, jax.eval_shape(state_of, template_params))
     params = optim.ema_params(state.opt) if use_ema else state.params
     return params, checkpoint.load_meta(path).config
 

@@ -23,13 +23,13 @@ from train.bench import call_seconds
 
 @dataclasses.dataclass(frozen=True)
 class DistillTrainConfig:
-    run_dir: str = "runs/distill"
+    run_dir: str = "runs/distill"  # checkpoints, metrics.jsonl, summary.json
     data: common.DataConfig = common.DataConfig()
-    vae_run: str = ""
+    vae_run: str = ""  # the train.vae run whose latents are distilled (required)
     encoder: distill.DistillConfig = distill.PRESETS["small"]
     loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=32, ckpt_every=500)
     optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, total_steps=2000, ema_decay=0.99)
-    eval_batches: int = 4
+    eval_batches: int = 4  # held-out batches for the final regression error
 
 
 PRESETS = {
@@ -116,6 +116,7 @@ def main(cfg: DistillTrainConfig) -> dict:
             jax.jit(lambda p, x: distill.apply(p, cfg.encoder, x)), jax.device_put(params), one
         ),
         "device": jax.devices()[0].device_kind,
+        "skipped_files": ds.skipped_files,
     }
     common.write_json_atomic(os.path.join(cfg.run_dir, "summary.json"), summary)
     print("distill: " + json.dumps(summary))
@@ -123,4 +124,4 @@ def main(cfg: DistillTrainConfig) -> dict:
 
 
 if __name__ == "__main__":
-    main(cli.parse(DistillTrainConfig, PRESETS, prog="train.distill"))
+    cli.run_main(main, DistillTrainConfig, PRESETS, prog="train.distill")

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train import common, data
+from train import cli, common, data
 from train.data import PyramidDataset
 
 LATENT_KEY = "latent"  # batch key of the cached clip latents (B, Tz, h, w, C), standardised
@@ -99,7 +99,8 @@ def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, out_path: str, batch: 
     clip = jax.ShapeDtypeStruct((batch, 9, 96, 160), jnp.float32)
     shape = jax.eval_shape(enc, frozen.params, frozen.stats, clip).shape[1:]
     out = np.lib.format.open_memmap(out_path, mode="w+", dtype=np.float32, shape=(n, *shape))
-    t0 = time.perf_counter()
+    t0 = last_shown = time.perf_counter()
+    tty = sys.stderr.isatty()
     for start in range(0, n, batch):
         rows = np.arange(start, min(start + batch, n))
         depth = ds.gather(rows)["depth"]
@@ -107,9 +108,11 @@ def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, out_path: str, batch: 
             depth = np.concatenate([depth, np.zeros((batch - len(rows), *depth.shape[1:]), depth.dtype)])
         out[rows] = np.asarray(enc(frozen.params, frozen.stats, depth))[: len(rows)]
         done = rows[-1] + 1
-        rate = done / max(time.perf_counter() - t0, 1e-9)
-        print(f"\rlatent cache: {done}/{n} samples encoded, {rate:,.0f}/s", end="", file=sys.stderr)
-    print(file=sys.stderr)
+        now = time.perf_counter()
+        if tty or now - last_shown > 10.0 or done == n:  # a log file gets a line every 10 s at most
+            last_shown, rate = now, done / max(now - t0, 1e-9)
+            cli.progress_print(f"latent cache: {done}/{n} samples encoded, {rate:,.0f}/s")
+    cli.progress_close()
     out.flush()
 
 

@@ -16,6 +16,7 @@ are seen at a log step (the streak is read only there, so the host never waits o
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -31,23 +32,51 @@ from jax.sharding import AxisType, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from fpjax import checkpoint, optim
+from train import cli
 
 DATA_AXIS = "data"
+COMPUTE_DTYPES = ("float32", "bfloat16", "float16")
 
 
 @dataclasses.dataclass(frozen=True)
 class LoopConfig:
-    steps: int = 1000
+    steps: int = 1000  # optimizer steps in all (a resumed run continues up to this)
     batch_size: int = 32  # global batch over all devices and processes
-    seed: int = 0
+    seed: int = 0  # parameter init, step randomness and batch order
     compute_dtype: str = "float32"  # or "bfloat16": master weights stay float32
-    log_every: int = 10
-    ckpt_every: int = 500
-    keep_ckpts: int = 3
-    max_nonfinite: int = 10
+    log_every: int = 10  # steps between metrics lines (and host reads of the device)
+    ckpt_every: int = 500  # steps between checkpoints (the last step always saves one)
+    keep_ckpts: int = 3  # newest checkpoints kept
+    max_nonfinite: int = 10  # stop after this many non-finite steps in a row
     resume: bool = False  # an existing run directory is refused unless resume or overwrite
-    overwrite: bool = False
+    overwrite: bool = False  # delete an existing run directory and start afresh
     max_minutes: float = 0.0  # > 0: checkpoint and stop at the first log step past this wall time
+
+    def __post_init__(self):
+        if self.steps < 0 or self.batch_size <= 0:
+            raise ValueError(
+                f"LoopConfig needs steps >= 0 and batch_size > 0, got steps={self.steps}, "
+                f"batch_size={self.batch_size}"
+            )
+        low = {k: getattr(self, k) for k in ("log_every", "ckpt_every", "keep_ckpts", "max_nonfinite")}
+        bad = {k: v for k, v in low.items() if v < 1}
+        if bad:
+            raise ValueError(f"LoopConfig needs {', '.join(f'{k} >= 1 (got {v})' for k, v in bad.items())}")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"LoopConfig.compute_dtype={self.compute_dtype!r}: one of {COMPUTE_DTYPES}")
+        if self.max_minutes < 0:
+            raise ValueError(f"LoopConfig.max_minutes={self.max_minutes!r} must be >= 0 (0: no limit)")
+
+
+def validate(loop_cfg: LoopConfig, what: str = "train") -> None:
+    """The checks that need the devices (LoopConfig checks the rest when built): `run` calls it, and
+    a pipeline calls it for every stage before the first one starts."""
+    ndev = jax.device_count()
+    if loop_cfg.batch_size % ndev:
+        raise ValueError(
+            f"{what}: batch_size={loop_cfg.batch_size} is not divisible by the {ndev} devices "
+            f"(each takes an equal share)"
+        )
 
 
 class TrainState(NamedTuple):
@@ -65,7 +94,7 @@ def maybe_initialize_distributed() -> None:
     Reads FLOWPILOT_COORDINATOR (host:port), FLOWPILOT_NUM_PROCESSES and FLOWPILOT_PROCESS_ID.
     """
     addr = os.environ.get("FLOWPILOT_COORDINATOR")
-    if not addr:
+    if not addr or jax.distributed.is_initialized():  # a pipeline's later stages find it done
         return
     try:
         nproc = int(os.environ["FLOWPILOT_NUM_PROCESSES"])
@@ -151,24 +180,38 @@ def replicate(tree, mesh=None):
 
 
 class _Progress:
-    def __init__(self, total: int, start: int, desc: str):
-        self.total, self.start, self.desc = total, start, desc
-        self.t0 = time.perf_counter()
-        self.tty = sys.stderr.isatty()
+    """The console's progress line. The first step's time (from here to its end: compilation and
+    the first batch) is reported once, apart; the rate counts only the steps after it."""
+
+    def __init__(self, total: int, start: int, desc: str, clock=time.perf_counter, stream=None):
+        self.total, self.start, self.desc, self.clock = total, start, desc, clock
+        self.stream = stream or sys.stderr
+        self.t0 = clock()
+        self.first = None  # (clock, step) when the first step was done
+        self.compile_s = None
+
+    def compiled(self, ready=None) -> None:
+        """After the first step: waits for `ready` (the step's output) so the time is the device's."""
+        if ready is not None:
+            jax.block_until_ready(ready)
+        now = self.clock()
+        self.first, self.compile_s = (now, self.start + 1), now - self.t0
+        print(f"{self.desc}: compiled in {self.compile_s:.1f} s (first step)", file=self.stream, flush=True)
 
     def update(self, step: int, metrics: dict, samples_per_step: int) -> None:
-        done = step - self.start
-        rate = done / max(time.perf_counter() - self.t0, 1e-9)
         frac = step / max(self.total, 1)
         bar = "#" * int(24 * frac) + "." * (24 - int(24 * frac))
         shown = " ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, float))
-        speed = f"{rate:.2f} it/s {rate * samples_per_step:.1f} samples/s"
-        line = f"{self.desc} [{bar}] {step}/{self.total} {speed} {shown}"
-        print(("\r" + line) if self.tty else line, end="" if self.tty else "\n", file=sys.stderr, flush=True)
+        t_first, s_first = self.first or (self.t0, self.start)
+        if step > s_first:
+            rate = (step - s_first) / max(self.clock() - t_first, 1e-9)
+            speed = f"{rate:.2f} it/s {rate * samples_per_step:.1f} samples/s"
+        else:  # only the first step so far: no rate past compilation yet
+            speed = f"compiled in {self.compile_s or 0.0:.1f} s"
+        cli.progress_print(f"{self.desc} [{bar}] {step}/{self.total} {speed} {shown}", self.stream)
 
     def close(self):
-        if self.tty:
-            print(file=sys.stderr)
+        cli.progress_close(self.stream)
 
 
 def _to_host(metrics: dict) -> dict:
@@ -205,6 +248,11 @@ def _truncate_log(path: str, step: int) -> None:
     os.replace(tmp, path)
 
 
+def _nl() -> str:
+    """A newline ending a terminal's in-place progress bar first; nothing in a log file."""
+    return "\n" if sys.stderr.isatty() else ""
+
+
 def _log_skipped(log, pending, desc: str) -> None:
     """Writes the metrics of every non-finite step among `pending` (step, device metrics), so the first
     NaN's step, loss and gradient norm are on record even between log lines; each also gets a stderr line."""
@@ -214,8 +262,41 @@ def _log_skipped(log, pending, desc: str) -> None:
             continue
         host["step"] = done
         log.write(json.dumps(host) + "\n")
-        print(f"\n{desc}: step {done} skipped: loss {host['loss']}, gradient norm {host['grad_norm']}",
+        print(f"{_nl()}{desc}: step {done} skipped: loss {host['loss']}, gradient norm {host['grad_norm']}",
               file=sys.stderr)  # fmt: skip
+
+
+# Config fields (dotted paths in the callers' configs: train.vae, train.distill, train.wam) that a
+# resume may change. Anything else (batch size, seed, data, model, optimizer) changes the data order,
+# the model or the optimizer state the checkpoint was made with, so a resume under it is refused.
+RESUME_MAY_CHANGE = frozenset(
+    {
+        "run_dir",  # the checkpoints are the run, not the path they were found under
+        "loop.steps",  # extending (or shortening) a run ...
+        "optim.total_steps",  # ... moves the schedule's end with it
+        "loop.max_minutes", "loop.resume", "loop.overwrite",  # how this invocation runs
+        "loop.log_every", "loop.ckpt_every", "loop.keep_ckpts", "loop.max_nonfinite",  # bookkeeping
+        "eval_batches", "sample_steps",  # evaluation after training, not the training itself
+        "data.cache_dir", "cache_latents",  # where latents are cached, and whether: the same numbers
+    }
+)  # fmt: skip
+
+
+def _check_resume_config(saved: dict, current: dict, run_dir: str, flag_prefix: str, desc: str) -> None:
+    """Refuse a resume whose config differs from the checkpoint's outside RESUME_MAY_CHANGE, naming
+    each field; fields only one side has (added or dropped by a code change) are only reported."""
+    changes = checkpoint.config_changes(saved, current, RESUME_MAY_CHANGE)
+    changed = [c for c in changes if checkpoint.ABSENT not in c[1:]]
+    if changed:
+        shown = ", ".join(f"{k}: {old!r} -> {new!r}" for k, old, new in changed)
+        raise ValueError(
+            f"{desc}: refusing to resume {run_dir}: the config differs from its checkpoint's in {shown}. "
+            f"Resume with the saved values, or start over in another run_dir "
+            f"(or with --{flag_prefix}overwrite=true)"
+        )
+    if changes:
+        shown = ", ".join(f"{k} ({'new' if old == checkpoint.ABSENT else 'gone'})" for k, old, _ in changes)
+        print(f"{desc}: config fields not in both the checkpoint and this run: {shown}", file=sys.stderr)
 
 
 def run(
@@ -227,23 +308,36 @@ def run(
     batch_at: Callable[[int], dict],
     config_json: dict,
     desc: str = "train",
+    flag_prefix: str = "loop.",
 ) -> TrainState:
     """Train to `loop_cfg.steps`, resuming from the latest checkpoint in `run_dir` when asked.
 
     `batch_at(step)` returns this process's rows of the batch for that step (deterministic in step).
-    Metrics go to `run_dir/metrics.jsonl` (appended across resumes) and the console.
+    Metrics go to `run_dir/metrics.jsonl` (appended across resumes) and the console. The run holds
+    `run_dir`'s lock throughout (checkpoint.RunLock): a second run on it is refused. A resume whose
+    config changed outside RESUME_MAY_CHANGE is refused. `flag_prefix` is the command-line section
+    of `loop_cfg` (`wam.loop.` in train.phase2), for messages that name a flag.
     """
-    if loop_cfg.steps < 0 or loop_cfg.batch_size <= 0:
-        raise ValueError(
-            f"steps and batch_size must be positive, got {loop_cfg.steps}, {loop_cfg.batch_size}"
-        )
-    ndev = jax.device_count()
-    if loop_cfg.batch_size % ndev:
-        raise ValueError(f"batch_size={loop_cfg.batch_size} is not divisible by the {ndev} devices")
-    checkpoint.prepare_run_dir(run_dir, resume=loop_cfg.resume, overwrite=loop_cfg.overwrite)
+    validate(loop_cfg, desc)
+    # Process 0 alone (it writes the checkpoints): the processes of one multi-host run may share the
+    # directory, and each taking the lock would refuse its peers.
+    with checkpoint.RunLock(run_dir) if jax.process_index() == 0 else contextlib.nullcontext():
+        return _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_json, desc,
+                      flag_prefix)  # fmt: skip
+
+
+def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_json, desc, flag_prefix):
+    """`run`'s body, under the run directory's lock."""
+    checkpoint.prepare_run_dir(
+        run_dir, resume=loop_cfg.resume, overwrite=loop_cfg.overwrite, flag_prefix=flag_prefix
+    )
     mesh = data_mesh()
     state = init_state(init_params(), optim_cfg, loop_cfg.seed)
-    restored = checkpoint.restore_latest(run_dir, state)
+
+    def check(meta):  # before the arrays: a changed model would otherwise show as an array mismatch
+        _check_resume_config(meta.config, config_json, run_dir, flag_prefix, desc)
+
+    restored = checkpoint.restore_latest(run_dir, state, check=check)
     if restored is not None:
         state, meta = restored
         print(f"{desc}: resumed from step {meta.step} in {run_dir}", file=sys.stderr)
@@ -258,6 +352,8 @@ def run(
     with open(log_path, "a") as log:
         for step in range(start, loop_cfg.steps):
             state, metrics = step_fn(state, shard_batch(batch_at(step), mesh))
+            if step == start:
+                progress.compiled(state.step)  # one wait, so the rate leaves compilation out
             done = step + 1
             pending.append((done, metrics))
             at_log = done % loop_cfg.log_every == 0
@@ -289,8 +385,9 @@ def run(
                 )
             if out_of_time:
                 print(
-                    f"\n{desc}: max_minutes={loop_cfg.max_minutes} reached at step {done}/{loop_cfg.steps};"
-                    f" checkpoint saved, resume=True continues",
+                    f"{_nl()}{desc}: max_minutes={loop_cfg.max_minutes} reached at step"
+                    f" {done}/{loop_cfg.steps};"
+                    f" checkpoint saved, --{flag_prefix}resume=true continues",
                     file=sys.stderr,
                 )
                 break

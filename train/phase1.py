@@ -50,6 +50,6 @@ def main(cfg: WAMTrainConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train.cli import parse
+    from train import cli
 
-    main(parse(WAMTrainConfig, PRESETS, prog="train.phase1"))
+    cli.run_main(main, WAMTrainConfig, PRESETS, prog="train.phase1")

@@ -22,12 +22,12 @@ from train import common, loop
 
 @dataclasses.dataclass(frozen=True)
 class VAETrainConfig:
-    run_dir: str = "runs/vae"
+    run_dir: str = "runs/vae"  # checkpoints, metrics.jsonl, summary.json, latent_stats.json
     data: common.DataConfig = common.DataConfig()
     vae: vae.VAEConfig = vae.PRESETS["small"]
     loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=16, ckpt_every=500)
     optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, total_steps=2000, ema_decay=0.99)
-    eval_batches: int = 4
+    eval_batches: int = 4  # held-out batches for the final reconstruction error
 
 
 PRESETS = {
@@ -101,12 +101,13 @@ def main(cfg: VAETrainConfig) -> dict:
     stats = common.latent_stats(params, vcfg, held_out)
     common.write_json_atomic(os.path.join(cfg.run_dir, common.STATS_FILE), stats)
     summary = {"steps": int(state.step), **evaluate(params, vcfg, held_out)}
+    summary["skipped_files"] = ds.skipped_files  # what --data.skip_bad left out, with why
     common.write_json_atomic(os.path.join(cfg.run_dir, "summary.json"), summary)
     print("vae: " + json.dumps(summary))
     return summary
 
 
 if __name__ == "__main__":
-    from train.cli import parse
+    from train import cli
 
-    main(parse(VAETrainConfig, PRESETS, prog="train.vae"))
+    cli.run_main(main, VAETrainConfig, PRESETS, prog="train.vae")

@@ -27,7 +27,7 @@ from train import common, latent_cache, loop
 
 @dataclasses.dataclass(frozen=True)
 class WAMTrainConfig:
-    run_dir: str = "runs/phase2"
+    run_dir: str = "runs/phase2"  # where checkpoints, metrics.jsonl and summary.json go
     phase: int = 2  # 1: video loss, Phase-1 mask; 2: both losses, full attention
     data: common.DataConfig = common.DataConfig()
     vae_run: str = ""  # a train.vae run directory (required)
@@ -36,9 +36,9 @@ class WAMTrainConfig:
     loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=32, ckpt_every=500)
     optim: optim.OptimConfig = optim.OptimConfig(lr=3e-4, warmup_steps=100, total_steps=2000, ema_decay=0.995)
     lam: float = 1.0  # weight of the video loss
-    p_drop_prev: float = flow.P_DROP_PREV
-    eval_batches: int = 2
-    sample_steps: int = 3
+    p_drop_prev: float = flow.P_DROP_PREV  # P(previous-trajectory token -> null embedding), CFG-style
+    eval_batches: int = 2  # held-out batches for the end-of-run plan error and video loss
+    sample_steps: int = 3  # Euler steps of the sampler (paper: 3)
     cache_latents: bool = True  # encode every sample once (train.latent_cache) instead of every step
 
     def __post_init__(self):
@@ -151,11 +151,12 @@ def train(cfg: WAMTrainConfig, desc: str) -> dict:
             loader,
             dataclasses.asdict(cfg),
             desc=desc,
+            flag_prefix="wam.loop." if desc == "phase2" else "loop.",  # the flag the user types
         )
     finally:
         loader.close()
     params = jax.device_get(optim.ema_params(state.opt))
-    summary = {"steps": int(state.step), "params": M.count_params(params)}
+    summary = {"steps": int(state.step), "params": M.count_params(params), "skipped_files": ds.skipped_files}
     log = os.path.join(cfg.run_dir, "metrics.jsonl")
     with open(log) as f:
         last = [json.loads(line) for line in f][-1]
