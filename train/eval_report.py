@@ -1,7 +1,9 @@
-"""Tables and figures of train.evaluate: Markdown like the paper's Table I, Fig. 4, 5 and 6 as PNG."""
+"""Tables and figures of train.evaluate: Markdown like the paper's Table I, a plain-text table of success
+rates with 95 % Wilson intervals for the terminal, Fig. 4, 5 and 6 as PNG."""
 
 from __future__ import annotations
 
+import math
 import os
 
 import jax
@@ -23,6 +25,77 @@ _ROWS = [
     ("v_cmd_ratio", "v_cmd ratio", "{:.3f} ± {:.3f}"),
     ("norm_jerk", "Normalized jerk", "{:.3g} ± {:.3g}"),
 ]
+
+
+_OUTCOMES = ("success", "collision", "timeout", "out_of_bounds", "diverged")
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate k / n (95 % for z = 1.96): unlike p +- z se it stays in
+    [0, 1] and is not empty at k = 0 or k = n, the usual cells of a 20-trial grid."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p, z2 = k / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def counts(pooled: dict) -> dict:
+    """Episodes of each outcome of one `closed_loop.pool` result, from its rates."""
+    n = pooled["episodes"]
+    return {"episodes": n, **{k: round(pooled[f"{k}_rate"] * n) for k in _OUTCOMES}}
+
+
+def _sum_counts(cells) -> dict:
+    out = {"episodes": 0, **dict.fromkeys(_OUTCOMES, 0)}
+    for c in cells:
+        for k, v in counts(c).items():
+            out[k] += v
+    return out
+
+
+def _ci(c: dict) -> str:
+    lo, hi = wilson(c["success"], c["episodes"])
+    return f"[{lo:.0%}, {hi:.0%}]"
+
+
+def _rate_ci(c: dict) -> str:
+    return f"{c['success'] / c['episodes']:.0%} {_ci(c)}"
+
+
+def _console_rows(results: dict) -> list[list[str]]:
+    """planner, cell, success k/n, rate [95 % CI], collisions, timeouts, other failures."""
+    rows = []
+
+    def add(name, cell, c):
+        other = c["out_of_bounds"] + c["diverged"]
+        rows.append([name, cell, f"{c['success']}/{c['episodes']}", _rate_ci(c), str(c["collision"]),
+                     str(c["timeout"]), str(other)])  # fmt: skip
+
+    for name, by_sparsity in results["grid"].items():
+        for s, cell in by_sparsity.items():
+            for v, r in cell["by_speed"].items():
+                add(name, f"sparsity {s}, {v} m/s", counts(r))
+        add(name, "grid, all cells", _sum_counts(c["pooled"] for c in by_sparsity.values()))
+    for name, r in results.get("indoor", {}).items():
+        add(name, "indoor", counts(r))
+    return rows
+
+
+def console_table(results: dict) -> str:
+    """Success per planner and cell with 95 % Wilson intervals, and the failures by kind, as aligned text."""
+    header = ["planner", "cell", "success", "rate [95 % CI]", "collision", "timeout", "other"]
+    rows = _console_rows(results)
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+
+    def fmt(r):
+        left = [c.ljust(w) for c, w in zip(r[:2], widths[:2], strict=True)]
+        return "  ".join(left + [c.rjust(w) for c, w in zip(r[2:], widths[2:], strict=True)]).rstrip()
+
+    lines = ["Success rate with 95 % Wilson intervals; failures by kind (other: left the world or diverged)",
+             fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)]  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 def _fmt(fmt: str, value) -> str:
@@ -53,13 +126,17 @@ def markdown(results: dict) -> str:
     lines.append("| Metric | " + " | ".join(names) + " |")
     lines.append("|---|" + "---|" * len(names))
     pooled = {n: _pooled_over_sparsity(results, n) for n in names}
+    grid_counts = {n: _sum_counts(c["pooled"] for c in results["grid"][n].values()) for n in names}
     for key, label, fmt in _ROWS:
         lines.append(f"| {label} | " + " | ".join(_fmt(fmt, pooled[n][key]) for n in names) + " |")
+        if key == "success_rate":
+            cis = " | ".join(_ci(grid_counts[n]) for n in names)
+            lines.append(f"| Success, 95 % Wilson interval | {cis} |")
     lat = results.get("latency_ms", {})
     lines.append(
         "| Planning latency (ms) | " + " | ".join(f"{lat.get(n, float('nan')):.2f}" for n in names) + " |"
     )
-    lines += ["", "## Success rate by sparsity and commanded speed", ""]
+    lines += ["", "## Success rate by sparsity and commanded speed [95 % Wilson interval]", ""]
     sparsities = list(next(iter(results["grid"].values())))
     for s in sparsities:
         speeds = list(results["grid"][names[0]][s]["by_speed"])
@@ -69,7 +146,7 @@ def markdown(results: dict) -> str:
         lines.append("|---|" + "---|" * len(speeds))
         for n in names:
             row = results["grid"][n][s]["by_speed"]
-            lines.append(f"| {n} | " + " | ".join(f"{row[v]['success_rate']:.0%}" for v in speeds) + " |")
+            lines.append(f"| {n} | " + " | ".join(_rate_ci(counts(row[v])) for v in speeds) + " |")
         lines.append("")
     if "indoor" in results:
         lines += ["## Zero-shot man-made layout (boxes and walls)", ""]

@@ -17,16 +17,24 @@ over commanded speed), normalized jerk (integral |j_ref|^2 dt * T^5 / L^2, dimen
 L path length), planning latency (median jitted plan at batch 1 on this device).
 
 Outputs in out_dir: results.json, table.md (like the paper's Table I), and figures: success_vs_speed.png
-(Fig. 4), flight.png (Fig. 5), future_depth.png (Fig. 6), plus the zero-shot indoor run.
+(Fig. 4), flight.png (Fig. 5), future_depth.png (Fig. 6), plus the zero-shot indoor run. With
+``flights_mcap=N``, flights/<planner>_<cell>_<trial>.mcap: N grid flights per planner (trial 0 of every
+cell first) and N indoor ones, in standard ROS 2 types for Foxglove (train.flight_mcap).
+
+Progress goes to stderr while the closed loops compile and fly (a live status line on a terminal, plain
+lines otherwise); the result table, success rates with 95 % Wilson intervals, goes to stdout at the end.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import importlib.util
 import os
 import sys
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 
 import jax
 import jax.numpy as jnp
@@ -35,7 +43,7 @@ import numpy as np
 from envs import closed_loop, forest
 from envs import env as envlib
 from envs import expert as expertlib
-from train import common
+from train import common, flight_mcap
 from train.bench import call_seconds
 
 ALL_PLANNERS = ("flowpilot", "depth_frozen", "action_only", "expert", "yopo", "ego")
@@ -57,7 +65,8 @@ class EvalConfig:
     # Doors off the straight line make indoor routes ~1.7x longer: 30 s at 3 m/s timed them out.
     indoor_max_time_s: float = 60.0
     indoor_guided_expert: bool = True  # the indoor expert row plans along envs.guide's field
-    figures: bool = True
+    figures: bool = True  # needs matplotlib (the plots extra); turned off with a note without it
+    flights_mcap: int = 0  # flights per planner written as ROS 2 MCAP under out_dir/flights; 0: none
     latency_runs: int = 50
     out_dir: str = "runs/eval"
 
@@ -67,6 +76,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.planners: unknown {bad}; choose from {ALL_PLANNERS}")
         if self.trials < 1 or not self.speeds or not self.sparsities:
             raise ValueError("EvalConfig needs trials >= 1 and at least one speed and sparsity")
+        if self.flights_mcap < 0:
+            raise ValueError(f"EvalConfig.flights_mcap={self.flights_mcap} must be >= 0")
 
 
 PRESETS = {
@@ -133,16 +144,71 @@ def _stepping_env(cfg: EvalConfig) -> envlib.EnvConfig:
     return grid_env(cfg, cfg.sparsities[0])
 
 
+class Progress:
+    """Progress on stderr, prefixed "evaluate: ". `line` writes a whole line. `status` keeps one live
+    line rewritten in place with a carriage return, on a terminal only: logs and CI get plain lines."""
+
+    def __init__(self, stream=None):
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._live = False
+        self._lock = threading.Lock()  # the ticker thread writes too
+
+    def line(self, msg: str) -> None:
+        with self._lock:
+            self._erase()
+            print(f"evaluate: {msg}", file=self.stream, flush=True)
+
+    def status(self, msg: str) -> None:
+        if self.tty:
+            with self._lock:
+                self.stream.write(f"\r\x1b[Kevaluate: {msg}")
+                self.stream.flush()
+                self._live = True
+
+    def _erase(self) -> None:
+        if self._live:
+            self.stream.write("\r\x1b[K")
+            self._live = False
+
+    @contextlib.contextmanager
+    def ticker(self, text, every_s: float | None = None):
+        """While the block runs, show text() every second on a terminal, as a line every minute elsewhere
+        (a long compile then still shows signs of life in a log)."""
+        every = every_s if every_s is not None else (1.0 if self.tty else 60.0)
+        stop = threading.Event()
+
+        def beat():
+            while not stop.wait(every):
+                (self.status if self.tty else self.line)(text())
+
+        thread = threading.Thread(target=beat, daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+            with self._lock:
+                self._erase()
+
+
+def _job_label(name: str, state: envlib.State, steps: int, record: bool) -> str:
+    where = "indoor" if state.cfg.world.layout == "indoor" else "grid"
+    return f"{name} {where} ({steps} steps{', recorded' if record else ''})"
+
+
 class Flyer:
     """Closed loops compiled ahead of time once per (planner, record, steps, input shapes) and reused.
 
     `compile_all` lowers every job (tracing holds the GIL) and then compiles them on a thread pool:
     XLA's compiler runs outside the GIL, so on a many-core host the planners compile side by side.
     ``compile_s[name]`` is each planner's compile time (summed over its jobs); ``compile_wall_s`` the
-    pool's wall time."""
+    pool's wall time. Each compile's start and end go to `progress`."""
 
-    def __init__(self, cfg: EvalConfig):
+    def __init__(self, cfg: EvalConfig, progress: Progress | None = None):
         self.cfg, self._fns, self.compile_s, self.compile_wall_s = cfg, {}, {}, 0.0
+        self.progress = Progress() if progress is None else progress
         self.key = jax.random.key(cfg.seed + 7)  # the closed loops' replan keys: the same for every planner
 
     def _sig(self, name, state, record):
@@ -150,25 +216,48 @@ class Flyer:
         leaves, tree = jax.tree.flatten(state)
         return (name, record, steps, tree, tuple((a.shape, a.dtype) for a in leaves)), steps
 
-    def compile_all(self, jobs) -> None:
-        """jobs: (name, planner, state, record) tuples; those already compiled are skipped."""
+    def _lower(self, jobs) -> dict:
+        """sig -> (label, lowered) of the jobs not compiled yet."""
         lowered = {}
         for name, planner, state, record in jobs:
             sig, steps = self._sig(name, state, record)
             if sig not in self._fns and sig not in lowered:
+                label = _job_label(name, state, steps, record)
+                self.progress.status(f"tracing {label}")
+                t0 = time.perf_counter()
                 fn = closed_loop.jit_run(planner, steps, record)
-                lowered[sig] = fn.lower(planner.consts, state, self.key)
+                lowered[sig] = label, fn.lower(planner.consts, state, self.key)
+                self.progress.line(f"compiling {label} (traced in {time.perf_counter() - t0:.1f} s)")
+        return lowered
 
-        def compile_one(item):
-            sig, low = item
+    def compile_all(self, jobs) -> None:
+        """jobs: (name, planner, state, record) tuples; those already compiled are skipped."""
+        lowered = self._lower(jobs)
+        if not lowered:
+            return
+
+        def compile_one(low):
             t0 = time.perf_counter()
-            return sig, low.compile(), time.perf_counter() - t0
+            return low.compile(), time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        with ThreadPoolExecutor(max(1, min(len(lowered), os.cpu_count() or 1))) as pool:
-            for sig, exe, secs in pool.map(compile_one, lowered.items()):
-                self._fns[sig] = exe
+        left = {sig: label for sig, (label, _) in lowered.items()}
+
+        def waiting() -> str:
+            names = ", ".join(list(left.values()))  # list(): one step under the GIL while main pops
+            secs = time.perf_counter() - t0
+            return f"compiling, {len(left)} of {len(lowered)} left ({secs:.0f} s): {names}"
+
+        workers = max(1, min(len(lowered), os.cpu_count() or 1))
+        with ThreadPoolExecutor(workers) as pool, self.progress.ticker(waiting):
+            futures = {pool.submit(compile_one, low): sig for sig, (_, low) in lowered.items()}
+            for fut in as_completed(futures):
+                sig = futures[fut]
+                self._fns[sig], secs = fut.result()
                 self.compile_s[sig[0]] = self.compile_s.get(sig[0], 0.0) + secs
+                label = left.pop(sig)
+                done = len(lowered) - len(left)
+                self.progress.line(f"compiled {label} in {secs:.1f} s ({done}/{len(lowered)})")
         self.compile_wall_s += time.perf_counter() - t0
 
     def __call__(self, name, planner, state: envlib.State, record: bool):
@@ -215,71 +304,144 @@ def plan_latency_ms(planner, ecfg: envlib.EnvConfig, runs: int) -> float:
     return float(np.median(t) * 1e3)
 
 
+def grid_labels(cfg: EvalConfig) -> list[tuple[str, int, dict]]:
+    """(cell, trial, metadata) of every episode of `grid_states`, in batch order."""
+    return [(f"s{s:g}_v{v:g}", trial, {"sparsity": f"{s:g}", "speed_cmd": f"{v:g}"})
+            for s in cfg.sparsities for trial in range(cfg.trials) for v in cfg.speeds]  # fmt: skip
+
+
+def indoor_labels(cfg: EvalConfig) -> list[tuple[str, int, dict]]:
+    """(cell, trial, metadata) of every episode of `indoor_states`."""
+    v, meta = cfg.indoor_speed, {"layout": "indoor", "speed_cmd": f"{cfg.indoor_speed:g}"}
+    return [(f"indoor_v{v:g}", trial, meta) for trial in range(cfg.trials)]
+
+
+def flight_episodes(cfg: EvalConfig, name: str, labels) -> list[tuple[int, str, dict]]:
+    """(batch index, file stem <planner>_<cell>_<trial>, metadata) of the flights to write."""
+    out = []
+    for b in flight_mcap.pick(cfg.flights_mcap, [trial for _, trial, _ in labels]):
+        cell, trial, meta = labels[b]
+        meta = {"planner": name, "cell": cell, "trial": trial, "seed": cfg.seed, **meta}
+        out.append((b, f"{name}_{cell}_{trial:02d}", meta))
+    return out
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+def write_flights(cfg: EvalConfig, progress: Progress, name: str, state, trace, final, speeds, labels):
+    """Replay and write one batch's chosen flights -> their paths relative to out_dir."""
+    t0 = time.perf_counter()
+    episodes = flight_episodes(cfg, name, labels)
+    out_dir = os.path.join(cfg.out_dir, "flights")
+    progress.status(f"{name}: replaying {len(episodes)} flights for attitude and depth")
+    paths, dev = flight_mcap.write_batch(out_dir, state, trace, final, speeds, episodes)
+    # The replay re-flies the recorded plans; off the CPU its float rounding may drift a little.
+    drift = f", replay {dev:.2g} m off the flown path" if dev > 1e-3 else ""
+    secs = time.perf_counter() - t0
+    progress.line(f"{name}: wrote {_count(len(paths), 'flight')} to {out_dir} in {secs:.1f} s{drift}")
+    return [os.path.relpath(p, cfg.out_dir) for p in paths]
+
+
+def figures_available(cfg: EvalConfig, progress: Progress) -> EvalConfig:
+    """`cfg` with figures off, and a note, when matplotlib is missing: known before any flight."""
+    if cfg.figures and importlib.util.find_spec("matplotlib") is None:
+        progress.line("figures skipped: matplotlib is not installed (pip install -e '.[plots]')")
+        return dataclasses.replace(cfg, figures=False)
+    return cfg
+
+
 def main(cfg: EvalConfig) -> dict:
     from train import eval_report
 
+    progress = Progress()
+    cfg = figures_available(cfg, progress)
     os.makedirs(cfg.out_dir, exist_ok=True)
+    progress.status("loading planners")
     planners = make_planners(cfg)
+    progress.line(f"planners: {', '.join(planners)}")
     results = {"config": dataclasses.asdict(cfg), "device": jax.devices()[0].device_kind, "grid": {}}
     traces = {}
     fly = Flyer(cfg)
+    fly.progress = progress  # one live line shared with main's (Flyer(cfg) keeps subclasses working)
     results_path = os.path.join(cfg.out_dir, "results.json")
     t_all = time.perf_counter()
+    progress.status("resetting the episodes (first render compiles)")
     state, speeds = grid_states(cfg)
     indoor, indoor_speeds = indoor_states(cfg) if cfg.indoor else (None, None)
-    # One flight is recorded for the Fig. 5 figure: FlowPilot's, or the expert's without it.
-    recorded = "flowpilot" if "flowpilot" in planners else "expert"
+    progress.line(f"{len(speeds)} grid" + (f" and {cfg.trials} indoor" if cfg.indoor else "")
+                  + f" episodes reset in {time.perf_counter() - t_all:.1f} s")  # fmt: skip
+    # One flight is recorded for the Fig. 5 figure: FlowPilot's, or the expert's without it. Written
+    # flights need every planner's record.
+    fig_planner = "flowpilot" if "flowpilot" in planners else "expert"
+    flights = cfg.flights_mcap > 0
     indoor_planners = {name: planner for name, (planner, _) in planners.items()}
     if "expert" in planners and cfg.indoor_guided_expert:
         indoor_planners["expert"] = closed_loop.expert_planner(expertlib.ExpertConfig(guide=True))
     jobs = []
     for name, (planner, _) in planners.items():
-        jobs.append((name, planner, state, name == recorded))
+        jobs.append((name, planner, state, flights or name == fig_planner))
         if indoor is not None:
-            jobs.append((name, indoor_planners[name], indoor, False))
+            jobs.append((name, indoor_planners[name], indoor, flights))
     fly.compile_all(jobs)
     results["compile_wall_s"] = fly.compile_wall_s
-    print(f"evaluate: {len(jobs)} closed loops compiled in {fly.compile_wall_s:.1f} s "
-          f"(summed {sum(fly.compile_s.values()):.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
+    progress.line(f"{len(jobs)} closed loops compiled in {fly.compile_wall_s:.1f} s "
+                  f"(summed {sum(fly.compile_s.values()):.1f} s)")  # fmt: skip
     n = cfg.trials * len(cfg.speeds)  # episodes per sparsity
     for name, (planner, _) in planners.items():
         t0 = time.perf_counter()
-        record = name == recorded
-        final, trace = fly(name, planner, state, record)
+        progress.status(f"{name}: flying {len(speeds)} episodes")
+        final, trace = fly(name, planner, state, flights or name == fig_planner)
         for j, s in enumerate(cfg.sparsities):
             sl = slice(j * n, (j + 1) * n)
             ep = closed_loop.episode_metrics(_rows(final, sl), speeds[sl])
             pooled = closed_loop.pool(ep)
             cells = {f"{v:g}": r for v, r in closed_loop.pool_by_speed(ep, cfg.speeds).items()}
             results["grid"].setdefault(name, {})[f"{s:g}"] = {"pooled": pooled, "by_speed": cells}
-            if record and trace is not None:
+            if name == fig_planner and trace is not None:
                 tr = jax.tree.map(lambda a, sl=sl: a[:, sl], jax.device_get(trace))
                 traces[(name, s)] = (jax.device_get(_rows(final.world, sl)), tr, ep)
-            print(f"evaluate: {name} sparsity {s:g}: success {pooled['success_rate']:.2f}",
-                  file=sys.stderr, flush=True)  # fmt: skip
+            progress.line(f"{name} sparsity {s:g}: success {pooled['success_rate']:.2f}")
         wall = time.perf_counter() - t0
         results.setdefault("fly_s", {})[name] = wall
-        print(f"evaluate: {name}: {len(speeds)} episodes flown in {wall:.1f} s "
-              f"(compiling it took {fly.compile_s[name]:.1f} s)", file=sys.stderr, flush=True)  # fmt: skip
+        progress.line(f"{name}: {_count(len(speeds), 'episode')} flown in {wall:.1f} s "
+                      f"(compiling it took {fly.compile_s[name]:.1f} s)")  # fmt: skip
+        if flights:
+            written = write_flights(cfg, progress, name, state, trace, final, speeds, grid_labels(cfg))
+            results.setdefault("flights", []).extend(written)
         results["wall_s"] = time.perf_counter() - t_all
         common.write_json_atomic(results_path, results)  # partial results survive an interruption
     ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
-    results["latency_ms"] = {n: plan_latency_ms(p, ecfg, cfg.latency_runs) for n, (p, _) in planners.items()}
+    for name, (planner, _) in planners.items():
+        progress.status(f"{name}: planning latency ({cfg.latency_runs} runs, compiling first)")
+        results.setdefault("latency_ms", {})[name] = plan_latency_ms(planner, ecfg, cfg.latency_runs)
+        progress.line(f"{name}: planning latency {results['latency_ms'][name]:.2f} ms")
     if indoor is not None:
         for name, planner in indoor_planners.items():
-            final, _ = fly(name, planner, indoor, False)
-            results.setdefault("indoor", {})[name] = closed_loop.summarize(final, indoor_speeds)
+            progress.status(f"{name}: flying {cfg.trials} indoor episodes")
+            final, trace = fly(name, planner, indoor, flights)
+            results.setdefault("indoor", {})[name] = r = closed_loop.summarize(final, indoor_speeds)
+            progress.line(f"{name} indoor: success {r['success_rate']:.2f}")
+            if flights:
+                written = write_flights(cfg, progress, name, indoor, trace, final, indoor_speeds,
+                                        indoor_labels(cfg))  # fmt: skip
+                results.setdefault("flights", []).extend(written)
     results["wall_s"] = time.perf_counter() - t_all
     common.write_json_atomic(results_path, results)
     with open(os.path.join(cfg.out_dir, "table.md"), "w") as f:
         f.write(eval_report.markdown(results))
     if cfg.figures:
+        progress.status("drawing figures")
         eval_report.figures(results, traces, planners, cfg)
-    print(eval_report.markdown(results))
+    print(eval_report.console_table(results), flush=True)
+    wrote = ["results.json", "table.md"] + (["figures"] if cfg.figures else [])
+    wrote += [f"{len(results['flights'])} flights (flights/*.mcap)"] if flights else []
+    progress.line(f"wrote {', '.join(wrote)} to {cfg.out_dir} ({results['wall_s']:.0f} s in all)")
     return results
 
 
 if __name__ == "__main__":
-    from train.cli import parse
+    from train import cli
 
-    main(parse(EvalConfig, PRESETS, prog="train.evaluate"))
+    cli.run_main(main, EvalConfig, PRESETS, prog="train.evaluate")

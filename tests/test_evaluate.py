@@ -1,0 +1,160 @@
+"""train.evaluate: progress, result table, figure check, written flights; eval_report's intervals."""
+
+import dataclasses
+import io
+import json
+import os
+import re
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from tests.test_flight_mcap import check_markers, check_stamps, read, xyz
+from train import eval_report, evaluate
+from train import flight_mcap as fm
+
+
+def _pool(n, success, collision, timeout, out_of_bounds=0):
+    rates = {"success": success, "collision": collision, "timeout": timeout, "out_of_bounds": out_of_bounds}
+    out = {"episodes": n, "diverged_rate": 0.0, **{f"{k}_rate": v / n for k, v in rates.items()}}
+    return out | {k: [1.0, 0.1] for k in ("time", "mean_speed", "peak_speed", "v_cmd_ratio", "norm_jerk")}
+
+
+def _results():
+    cell = {"pooled": _pool(40, 30, 8, 2), "by_speed": {"5": _pool(20, 20, 0, 0), "8": _pool(20, 10, 8, 2)}}
+    return {
+        "grid": {"ego": {"15": cell}},
+        "indoor": {"ego": _pool(20, 0, 19, 0, 1)},
+        "latency_ms": {"ego": 3.0},
+    }
+
+
+def test_wilson_interval_matches_the_closed_form_values():
+    np.testing.assert_allclose(eval_report.wilson(8, 10), (0.4902, 0.9433), atol=1e-4)
+    np.testing.assert_allclose(eval_report.wilson(0, 20), (0.0, 0.1611), atol=1e-4)  # never empty at 0 ...
+    np.testing.assert_allclose(eval_report.wilson(20, 20), (0.8389, 1.0), atol=1e-4)  # ... nor at n
+    lo, hi = eval_report.wilson(10, 20)
+    assert lo == pytest.approx(1 - hi) and hi - lo < 0.45
+
+
+def test_console_table_gives_counts_and_intervals_per_planner_and_cell():
+    lines = eval_report.console_table(_results()).splitlines()
+    rows = [re.split(r"\s{2,}", r) for r in lines[1:2] + lines[3:]]
+    assert rows[0] == ["planner", "cell", "success", "rate [95 % CI]", "collision", "timeout", "other"]
+    assert rows[1:] == [
+        ["ego", "sparsity 15, 5 m/s", "20/20", "100% [84%, 100%]", "0", "0", "0"],
+        ["ego", "sparsity 15, 8 m/s", "10/20", "50% [30%, 70%]", "8", "2", "0"],
+        ["ego", "grid, all cells", "30/40", "75% [60%, 86%]", "8", "2", "0"],
+        ["ego", "indoor", "0/20", "0% [0%, 16%]", "19", "0", "1"],  # left the world: "other"
+    ]
+    assert "| ego | 100% [84%, 100%] | 50% [30%, 70%] |" in eval_report.markdown(_results())
+
+
+class _Tty(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_writes_plain_lines_off_a_terminal_and_a_live_line_on_one():
+    log = io.StringIO()
+    p = evaluate.Progress(log)
+    p.status("tracing x")  # a live line only: nothing in a log
+    with p.ticker(lambda: "still compiling", every_s=0.01):
+        for _ in range(500):  # until the heartbeat thread has written once
+            if log.getvalue():
+                break
+            time.sleep(0.01)
+    p.line("compiled x in 1.0 s")
+    lines = log.getvalue().splitlines()
+    assert "\r" not in log.getvalue() and lines[-1] == "evaluate: compiled x in 1.0 s"
+    assert lines[0] == "evaluate: still compiling"  # the heartbeat, as whole lines
+    tty = _Tty()
+    p = evaluate.Progress(tty)
+    p.status("tracing x")
+    p.line("compiled x")
+    assert tty.getvalue() == "\r\x1b[Kevaluate: tracing x" + "\r\x1b[K" + "evaluate: compiled x\n"
+
+
+def test_figures_are_turned_off_with_a_note_without_matplotlib(monkeypatch):
+    log = io.StringIO()
+    real = evaluate.importlib.util.find_spec
+    monkeypatch.setattr(
+        evaluate.importlib.util, "find_spec", lambda n: None if n == "matplotlib" else real(n)
+    )
+    cfg = evaluate.figures_available(evaluate.EvalConfig(), evaluate.Progress(log))
+    assert not cfg.figures
+    assert log.getvalue() == (
+        "evaluate: figures skipped: matplotlib is not installed (pip install -e '.[plots]')\n"
+    )
+    assert not evaluate.figures_available(evaluate.EvalConfig(figures=False), evaluate.Progress(log)).figures
+    with pytest.raises(ValueError, match="flights_mcap"):
+        evaluate.EvalConfig(flights_mcap=-1)
+
+
+def test_grid_labels_name_each_episode_of_the_batch():
+    cfg = evaluate.EvalConfig(speeds=(3.0, 5.5), sparsities=(10.0, 15.0), trials=3)
+    labels = evaluate.grid_labels(cfg)
+    for j, s in enumerate(cfg.sparsities):
+        keys, speeds = evaluate.scenes(cfg, s)
+        mine = labels[j * 6 : (j + 1) * 6]
+        assert [float(m["speed_cmd"]) for _, _, m in mine] == np.asarray(speeds).tolist()
+        assert {m["sparsity"] for _, _, m in mine} == {f"{s:g}"}
+        kd = np.asarray(jax.random.key_data(keys))
+        for (_, ta, _), a in zip(mine, kd, strict=True):  # same trial <=> same scene key
+            assert all((ta == tb) == np.array_equal(a, b) for (_, tb, _), b in zip(mine, kd, strict=True))
+    assert labels[7][0] == "s15_v5.5" and labels[7][1] == 0
+    eps = evaluate.flight_episodes(dataclasses.replace(cfg, flights_mcap=5), "ego", labels)
+    assert [stem for _, stem, _ in eps] == ["ego_s10_v3_00", "ego_s10_v5.5_00", "ego_s15_v3_00",
+                                            "ego_s15_v5.5_00", "ego_s10_v3_01"]  # fmt: skip
+
+
+@pytest.mark.slow  # compiles a closed loop, a batch-1 plan and the replay: ~1 min on 2 cores
+def test_evaluate_reports_progress_skips_figures_and_writes_flights(tmp_path, monkeypatch, capsys):
+    real = evaluate.importlib.util.find_spec
+    monkeypatch.setattr(
+        evaluate.importlib.util, "find_spec", lambda n: None if n == "matplotlib" else real(n)
+    )
+    flown = {}
+
+    class Spy(evaluate.Flyer):
+        def __call__(self, name, planner, state, record):
+            flown[name] = out = super().__call__(name, planner, state, record)
+            return out
+
+    monkeypatch.setattr(evaluate, "Flyer", Spy)
+    cfg = evaluate.EvalConfig(
+        planners=("yopo",), speeds=(5.0,), sparsities=(15.0,), trials=2, max_time_s=0.5, indoor=False,
+        latency_runs=1, flights_mcap=1, out_dir=str(tmp_path / "eval"),
+    )  # fmt: skip
+    results = evaluate.main(cfg)
+    out, err = capsys.readouterr()
+    # Progress: which closed loop compiles and how long it took, as plain lines (stderr is no terminal).
+    assert "evaluate: compiling yopo grid (5 steps, recorded) (traced in" in err
+    assert "evaluate: compiled yopo grid (5 steps, recorded) in " in err and "(1/1)" in err
+    assert "\r" not in err
+    assert "figures skipped: matplotlib is not installed" in err.splitlines()[0]
+    assert not [f for f in os.listdir(tmp_path / "eval") if f.endswith(".png")]
+    # The result table on stdout.
+    (row,) = [r for r in out.splitlines() if r.startswith("yopo") and "5 m/s" in r]
+    k = round(results["grid"]["yopo"]["15"]["by_speed"]["5"]["success_rate"] * 2)
+    assert f"{k}/2" in row and "%]" in row
+    # One flight per planner: trial 0 of the only cell, the temp file renamed.
+    assert results["flights"] == ["flights/yopo_s15_v5_00.mcap"]
+    assert os.listdir(tmp_path / "eval" / "flights") == ["yopo_s15_v5_00.mcap"]
+    saved = json.load(open(tmp_path / "eval" / "results.json"))
+    assert saved["flights"] == results["flights"] and saved["config"]["figures"] is False
+    topics, meta = read(str(tmp_path / "eval" / results["flights"][0]))
+    check_stamps(topics)
+    assert meta[fm.METADATA_NAME]["planner"] == "yopo" and meta[fm.METADATA_NAME]["cell"] == "s15_v5"
+    # The path is the recorded flight of episode 0, the markers its world's trunks.
+    final, trace = flown["yopo"]
+    state, _ = evaluate.grid_states(cfg)
+    tr = jax.device_get(trace)
+    n = fm.steps_flown(tr["done"][:, 0])
+    ((_, _, path),) = topics[fm.TOPIC_PATH]
+    want = np.concatenate([np.asarray(state.world.start_x3[:1]), tr["pos"][:n, 0]])
+    np.testing.assert_allclose([xyz(p.pose.position) for p in path.poses], want, rtol=1e-6)
+    check_markers(topics[fm.TOPIC_OBSTACLES][0][2].markers, jax.tree.map(lambda a: a[0], state.world), 1.0)
+    assert len(topics[fm.TOPIC_DEPTH]) == n + 1 and len(topics[fm.TOPIC_PLAN]) == n
