@@ -108,9 +108,16 @@ def test_phase1_video_outputs_have_zero_gradient_wrt_action_stream_inputs(params
 
     base = video(params, x)
     np.testing.assert_array_equal(video(params, {**x, "prev_use": ~x["prev_use"]}), base)
-    bumped = {**params, "registers": params["registers"] + 1.0, "prev_null": params["prev_null"] + 1.0}
+    # A random bump, not a constant one: the tokens are layer-normed, and a constant added to every
+    # channel cancels in the norm (the full-mask change was then only float32 rounding, ~1e-6).
+    rng = np.random.default_rng(7)
+    bumped = {
+        **params,
+        "registers": params["registers"] + rng.standard_normal(params["registers"].shape).astype(np.float32),
+        "prev_null": params["prev_null"] + rng.standard_normal(params["prev_null"].shape).astype(np.float32),
+    }
     np.testing.assert_array_equal(video(bumped, x), base)
-    assert float(jnp.abs(apply(bumped, CFG, **x)[0] - apply(params, CFG, **x)[0]).max()) > 1e-6
+    assert float(jnp.abs(apply(bumped, CFG, **x)[0] - apply(params, CFG, **x)[0]).max()) > 1e-3
 
 
 def test_null_embedding_replaces_previous_plan(params):
