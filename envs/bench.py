@@ -7,7 +7,7 @@ For each world count B it times, on the device JAX has:
 - depth frames/s of the renderer ``--backend`` picks (CameraConfig.backend, default auto: the Pallas
   one on a GPU) and, with ``--compare`` (default on a GPU), the other backend's on the same scenes,
   their ratio, largest difference and hit/miss agreement;
-- optionally (``--profile-dir``) a kernel table of the render (train.trace_summary);
+- optionally (``--profile-dir``) a kernel table of the render (fpjax.trace_summary);
 - optionally (``--warp``) the second backend, MJX's Warp renderer (envs.depth_warp), on the same scenes;
 - the brute-force baseline: every pixel ray-cast with `mjx.ray` against every geom of an MjModel of the
   same scene with capsule trunks (mjx.ray has no cylinders), and our renderer on that identical
@@ -31,10 +31,11 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from envs import controller, depth, env, forest, quadrotor
+from envs import camera, controller, depth, env, forest, quadrotor
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
-from train import cli, trace_summary
+from fpjax import trace_summary
+from fpjax.base import cli
 
 
 def _time(fn, *args, reps: int):
@@ -62,16 +63,16 @@ def _poses(key, worlds: forest.World, cfg: forest.WorldConfig):
     return jnp.stack([x, y, z], -1), sv.quat_mul(qz, sv.quat_mul(qy, qx))
 
 
-def baseline_renderer(world0: forest.World, cam: depth.CameraConfig):
+def baseline_renderer(world0: forest.World, cam: camera.CameraConfig):
     """Brute-force depth of one fixed scene: mjx.ray per pixel against every capsule and the ground."""
     model = mujoco.MjModel.from_xml_string(forest.to_mjcf(world0, trunk="capsule", material=True))
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)  # static scene: MJX cannot scan a model without dofs
     mx, dx = mjx.put_model(model), mjx.put_data(model, data)
-    dirs_cam = jnp.asarray(depth.pixel_dirs(cam).reshape(-1, 3))
+    dirs_cam = jnp.asarray(camera.pixel_dirs(cam).reshape(-1, 3))
 
     def one(geom_size, geom_xpos, geom_xmat, pos_x3, quat_x4):
-        cam_pos, cam_r = depth.camera_pose(pos_x3, quat_x4, cam)
+        cam_pos, cam_r = camera.camera_pose(pos_x3, quat_x4, cam)
         d = dx.replace(geom_xpos=geom_xpos, geom_xmat=geom_xmat)
         m = mx.replace(geom_size=geom_size)
         dist_P, _ = jax.vmap(lambda v: mjx.ray(m, d, cam_pos, v))(dirs_cam @ cam_r.T)
@@ -90,7 +91,7 @@ def _warp_fps(wcfg, cam, worlds, pos_Bx3, quat_Bx4, reps: int) -> float:
     from envs import depth_warp
 
     renderer = depth_warp.WarpDepthRenderer(wcfg, cam, pos_Bx3.shape[0])
-    pose = jax.jit(jax.vmap(lambda p, q: depth.camera_pose(p, q, cam)))
+    pose = jax.jit(jax.vmap(lambda p, q: camera.camera_pose(p, q, cam)))
     cam_pos, cam_r = pose(pos_Bx3, quat_Bx4)
     return pos_Bx3.shape[0] / _time(jax.jit(renderer), worlds, cam_pos, cam_r, reps=reps)
 
@@ -128,7 +129,7 @@ def _other_backend(cam, worlds, pos_Bx3, quat_Bx4, render_b, reps: int, profile_
 def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=None, depth_only=False,
         warp=False, profile_dir="", compare=False, backend="auto"):  # fmt: skip
     wcfg = forest.WorldConfig(sparsity=sparsity)
-    cam = depth.CameraConfig(backend=backend)
+    cam = camera.CameraConfig(backend=backend)
     ecfg = env.EnvConfig(world=wcfg, camera=cam)
     qcfg, ccfg = ecfg.quad, ecfg.control
     mx = quadrotor.put_model(qcfg)
@@ -208,7 +209,7 @@ def main(argv=None):
     worlds, reps, base_max = args.worlds, args.reps, args.baseline_max
     if args.quick:
         worlds, reps, base_max = [1, 8], 1, min(base_max, 8)
-    cam = depth.CameraConfig(backend=args.backend)
+    cam = camera.CameraConfig(backend=args.backend)
     main_be, other_be = _backends(cam)
     print(
         f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); depth {cam.width}x"

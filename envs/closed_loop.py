@@ -232,6 +232,6 @@ def main(cfg: ExpertEvalConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train import cli
+    from fpjax.base import cli
 
     cli.run_main(main, ExpertEvalConfig, {"default": ExpertEvalConfig()}, prog="envs.closed_loop")

@@ -2,7 +2,7 @@
 
 envs.depth ray-casts every pixel against a fixed K = 16 trunk slots per tile, because XLA needs static
 shapes; in forests a tile holds 2.4 culling survivors on average, so most of that work is on empty
-slots. Here the culling and the compaction of the survivors stay in XLA (``envs.depth._score``, then a
+slots. Here the culling and the compaction of the survivors stay in XLA (``envs.camera.cull``, then a
 cumulative-sum scatter: no sort and no K), and one Pallas program per tile loops over exactly its own
 survivors (a dynamic trip count) with all of the tile's pixels as one vector. There is no fallback
 loop because there is no K to overflow.
@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
 
-from envs import depth
+from envs import camera
 from envs.forest import World
 
 INF = float("inf")
@@ -125,18 +125,18 @@ def _obstacles(world: World):
     return trees.astype(jnp.float32), jnp.pad(boxes, ((0, _pow2(m) - m), (0, 0))).astype(jnp.float32)
 
 
-def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: depth.CameraConfig, *,
+def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraConfig, *,
                       interpret: bool | None = None):  # fmt: skip
     """Depth (H, W) and the per-tile culling survivor counts of trees and boxes, as envs.depth's.
     vmap it over worlds (Pallas batches the grid). ``interpret``: None runs Triton on a GPU and the
     interpreter elsewhere."""
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    dirs = depth._tile_pixels(cfg)  # (T, P, 3), camera frame
+    dirs = camera.tile_pixels(cfg)  # (T, P, 3), camera frame
     n_tiles, n_pix = dirs.shape[:2]
     p2 = _pow2(n_pix)
     mu, mv = (jnp.asarray(np.pad(dirs[..., k], ((0, 0), (0, p2 - n_pix)))) for k in (1, 2))
-    score_t, score_b = depth.cull(world, cam_pos_x3, cam_R_3x3, cfg)
+    score_t, score_b = camera.cull(world, cam_pos_x3, cam_R_3x3, cfg)
     trees, boxes = _obstacles(world)
     torder, tcount = _compact(score_t, trees.shape[0])
     border, bcount = _compact(score_b, boxes.shape[0])
@@ -167,4 +167,4 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: depth.CameraConf
         compiler_params=params,
         name="depth_tiles",
     )(_camera_record(world, cam_pos_x3, cam_R_3x3), mu, mv, trees, torder, boxes, border, counts)
-    return depth._untile(out[:, :n_pix], cfg), tcount, bcount
+    return camera.untile(out[:, :n_pix], cfg), tcount, bcount

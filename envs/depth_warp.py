@@ -10,7 +10,7 @@ One MjModel serves a batch of B different worlds: a ground plane, `n_trees` cyli
 in through `Data.geom_xpos`/`geom_xmat` and their sizes through a per-world `Model.geom_size`
 (B, G, 3); the scene BVH is refit to them before each render. Padding slots sit far below the ground,
 where no ray from above it reaches. The camera's vertical field of view is `CameraConfig.vfov_deg`,
-so pixels are those of `envs.depth.pixel_dirs`. Output is planar z-depth, 0.0 beyond `max_range`,
+so pixels are those of `envs.camera.pixel_dirs`. Output is planar z-depth, 0.0 beyond `max_range`,
 exactly the convention of `envs.depth`.
 
 Warp sizes its buffers for a fixed world count, so a renderer is built for B worlds and is not
@@ -26,7 +26,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import forest
-from envs.depth import CameraConfig
+from envs.camera import CameraConfig
 
 _HI = jax.lax.Precision.HIGHEST  # true float32 dots: a GPU's default rounds them to TF32 (fpjax.bernstein)
 

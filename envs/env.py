@@ -30,6 +30,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from envs import controller, depth, forest, quadrotor
+from envs.camera import CameraConfig
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
 
@@ -38,7 +39,7 @@ from fpjax import statevec as sv
 class EnvConfig:
     world: forest.WorldConfig = forest.WorldConfig()
     quad: quadrotor.QuadConfig = quadrotor.QuadConfig()
-    camera: depth.CameraConfig = depth.CameraConfig()
+    camera: CameraConfig = CameraConfig()
     control: controller.ControllerConfig = controller.ControllerConfig()
     replan_dt: float = 0.1  # s per step
     horizon_s: float = bz.HORIZON_S

@@ -1,7 +1,7 @@
 """`python -m envs.generate`: roll the privileged expert out in many worlds and write MCAP shards.
 
 Work is cut into segments: segment j resets every world slot from key fold_in(seed, process, j),
-flies `segment_steps` replans with auto-reset, and becomes exactly one shard (envs.mcap_shards,
+flies `segment_steps` replans with auto-reset, and becomes exactly one shard (fpjax.base.mcap_shards,
 written atomically). A rerun counts this process's complete shards and resumes at the next segment,
 so nothing written is redone or lost, and the data are identical to an uninterrupted run.
 
@@ -9,12 +9,12 @@ A sample at replan step i (DESIGN.md table) is the observation at i, the expert'
 free points b3..b7 in the ego frame are the label), and the depth frames at i + 2k, k = 1..8 (0.2 s
 apart over the 1.6 s horizon). It is kept only when those steps belong to the same episode; one in
 every `sample_every` steps is kept. Its ROS time in the shard is its step's simulation time since the
-segment's reset, i * replan_dt, shared by all worlds (envs.mcap_shards explains the clock).
+segment's reset, i * replan_dt, shared by all worlds (fpjax.base.mcap_shards explains the clock).
 
 An out_dir holds one dataset: a rerun whose config differs from its shards' in a field that changes
 the data (anything outside RESUMABLE_FIELDS) is refused rather than appended.
 
-Worlds are sharded over all local devices with the training mesh (train.loop.data_mesh); across hosts
+Worlds are sharded over all local devices with the training mesh (fpjax.mesh.data_mesh); across hosts
 each process writes its own shards (process index in the seed and the file names).
 
 Shapes: B worlds, S steps in a chunk, H x W depth.
@@ -32,10 +32,11 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from envs import closed_loop, mcap_shards
+from envs import closed_loop
 from envs import env as envlib
 from envs import expert as expertlib
 from fpjax import bernstein as bz
+from fpjax.base import mcap_shards
 
 FUTURE = 8
 
@@ -293,8 +294,8 @@ def check_out_dir(cfg: GenerateConfig):
 
 
 def main(cfg: GenerateConfig) -> dict:
-    from train import cli
-    from train.loop import data_mesh, maybe_initialize_distributed
+    from fpjax.base import cli
+    from fpjax.mesh import data_mesh, maybe_initialize_distributed
 
     maybe_initialize_distributed()
     # Each process flies and writes its own worlds: the mesh spans this process's devices only.
@@ -384,6 +385,6 @@ def main(cfg: GenerateConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train import cli
+    from fpjax.base import cli
 
     cli.run_main(main, GenerateConfig, PRESETS, prog="envs.generate")

@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 from export import runtime, spec
-from train import cli
+from fpjax.base import cli, curve
 
 try:
     import torch
@@ -74,7 +74,7 @@ def _stats(fn, runs: int, warmup: int, sync=None) -> dict:
 
 def _complete(state_goal, free) -> np.ndarray:
     s = state_goal[0]
-    return runtime.full_points(s[0:3], s[3:6], s[6:9], np.asarray(free)[0])
+    return curve.full_points(s[0:3], s[3:6], s[6:9], np.asarray(free)[0])
 
 
 class _Encode(nn.Module):
@@ -191,12 +191,13 @@ def main(argv=None) -> dict:
     if a.model:
         bundle, what = torch.load(a.model, map_location="cpu", weights_only=True), a.model
     else:
-        from fpjax import distill
+        from fpjax import distill, flow
         from fpjax import model as M
 
         mcfg = spec.from_dict(spec.MoTConfig, dataclasses.asdict(M.PRESETS[a.preset]), a.preset)
         ecfg = spec.from_dict(spec.EncoderConfig, dataclasses.asdict(distill.PRESETS[a.preset]), a.preset)
-        bundle, what = export_torch.random_bundle(mcfg, ecfg), f"preset {a.preset} (random weights)"
+        bundle = export_torch.random_bundle(mcfg, ecfg, steps=flow.SAMPLE_STEPS, shift=flow.SAMPLE_SHIFT)
+        what = f"preset {a.preset} (random weights)"
     planner = export_torch.build(bundle)
     x = export_onnx.example_inputs(planner.model_cfg, 1)
     n_mot = sum(p.numel() for p in planner.model.parameters())

@@ -29,7 +29,7 @@ import warnings
 import numpy as np
 
 from export import spec
-from train import cli
+from fpjax.base import cli
 
 try:
     import onnx

@@ -3,8 +3,8 @@
 Per depth frame (the node's image callback) ``OnboardPlanner.plan`` does:
 
  1. preprocessing: a raw D455 frame, 848x480 16UC1 in mm (or 32FC1 in m), to the 160x96 metres
-    image of DESIGN.md with train.depth_preprocess.preprocess_depth, the very function that prepared the real
-    training bags, so onboard and training depth cannot drift apart;
+    image of DESIGN.md with fpjax.base.depth_preprocess.preprocess_depth, the very function that
+    prepared the real training bags, so onboard and training depth cannot drift apart;
  2. state into the ego frame: world-frame odometry p, v, q and the goal -> the 25-d
     state-goal vector. a0 and j0 default to the executing plan's at the current plan time, as the
     simulator's observations define them (envs/env.py), so consecutive plans join with continuous
@@ -23,9 +23,8 @@ non-finite or zero-norm state, negative speed. Input the planner can fly with bu
 trusted is flagged in ``Plan.warnings``: a commanded speed outside the trained range (clamped into
 it) and a frame with (almost) no valid depth.
 
-The host math is numpy, float64: the Bernstein curve (fpjax.bernstein; derivatives are Bernstein
-polynomials of the differenced control points) and the yaw-only ego frame and state-goal vector
-(fpjax.statevec, DESIGN.md; quaternions (w, x, y, z)).
+The host math is numpy, float64, from the JAX-free bottom layer: the Bernstein curve (fpjax.base.curve)
+and the yaw-only ego frame and state-goal vector (fpjax.base.geometry; quaternions (w, x, y, z)).
 
 Shape legend: ``...`` leading dims, ``x3`` vector, ``x4`` quaternion, ``8x3`` control points, N times.
 """
@@ -35,44 +34,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from math import comb
 from typing import NamedTuple
 
 import numpy as np
 
 from export import spec
-
-# ------------------------------------------------------------------ Bernstein curve
-_FALLING = {0: 1.0, 1: 7.0, 2: 42.0, 3: 210.0}  # 7! / (7 - r)!
-
-
-def constrained_points(p0_x3, v0_x3, a0_x3, T: float = spec.HORIZON_S):
-    """b0 = p0, b1 = b0 + T/7 v0, b2 = 2 b1 - b0 + T^2/42 a0 (paper eq. 4) -> (..., 3, 3)."""
-    b0 = np.asarray(p0_x3, np.float64)
-    b1 = b0 + T / 7.0 * np.asarray(v0_x3, np.float64)
-    b2 = 2.0 * b1 - b0 + T * T / 42.0 * np.asarray(a0_x3, np.float64)
-    return np.stack([b0, b1, b2], -2)
-
-
-def full_points(p0_x3, v0_x3, a0_x3, free_5x3, T: float = spec.HORIZON_S):
-    """The eight control points: the constrained three, then the five free ones -> (..., 8, 3)."""
-    free = np.asarray(free_5x3, np.float64)
-    fixed = np.broadcast_to(constrained_points(p0_x3, v0_x3, a0_x3, T), free.shape[:-2] + (3, 3))
-    return np.concatenate([fixed, free], -2)
-
-
-def derivative(ctrl_8x3, t_N, order: int, T: float = spec.HORIZON_S):
-    """d^order p / dt^order at times t (s, clipped to [0, T]): (..., 8, 3), (N,) -> (..., N, 3)."""
-    if order not in _FALLING:
-        raise ValueError(f"order must be 0..3 (position..jerk), got {order}")
-    d = np.asarray(ctrl_8x3, np.float64)
-    for _ in range(order):
-        d = d[..., 1:, :] - d[..., :-1, :]
-    n = d.shape[-2] - 1
-    u = np.clip(np.atleast_1d(np.asarray(t_N, np.float64)), 0.0, T)[:, None] / T
-    k = np.arange(n + 1)
-    basis = np.array([comb(n, int(i)) for i in k]) * u**k * (1.0 - u) ** (n - k)
-    return _FALLING[order] / T**order * np.einsum("nk,...kd->...nd", basis, d)
+from fpjax.base.curve import derivative, full_points
+from fpjax.base.geometry import ego_to_world_points, state_goal, world_to_ego_points, yaw_of_quat
 
 
 class FlatRef(NamedTuple):
@@ -93,69 +61,6 @@ def flat_reference(ctrl_8x3, t: float, yaw_hold: float, T: float = spec.HORIZON_
     if s2 > yaw_speed_min**2:
         return FlatRef(p, v, a, j, float(np.arctan2(v[1], v[0])), float((v[0] * a[1] - v[1] * a[0]) / s2))
     return FlatRef(p, v, a, j, float(yaw_hold), 0.0)
-
-
-# ------------------------------------------------------------------ ego frame, state-goal vector
-def yaw_of_quat(q_x4) -> np.ndarray:
-    w, x, y, z = np.moveaxis(np.asarray(q_x4, np.float64), -1, 0)
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-def quat_mul(a_x4, b_x4):
-    aw, ax, ay, az = np.moveaxis(np.asarray(a_x4, np.float64), -1, 0)
-    bw, bx, by, bz = np.moveaxis(np.asarray(b_x4, np.float64), -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        -1,
-    )
-
-
-def world_to_ego_vec(v_x3, yaw):
-    """A free vector (velocity, acceleration) rotated from world into the yaw-only ego frame."""
-    v = np.asarray(v_x3, np.float64)
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    return np.concatenate(
-        [c * v[..., :1] + s * v[..., 1:2], -s * v[..., :1] + c * v[..., 1:2], v[..., 2:]], -1
-    )
-
-
-def world_to_ego_points(pts_Nx3, origin_x3, yaw):
-    return world_to_ego_vec(
-        np.asarray(pts_Nx3, np.float64) - np.asarray(origin_x3)[..., None, :], yaw[..., None]
-    )
-
-
-def ego_to_world_points(pts_Nx3, origin_x3, yaw):
-    return world_to_ego_vec(pts_Nx3, -np.asarray(yaw)[..., None]) + np.asarray(origin_x3)[..., None, :]
-
-
-def ego_quat(q_x4):
-    """Attitude relative to the ego frame: yaw removed, roll and pitch kept, w >= 0."""
-    h = -0.5 * yaw_of_quat(q_x4)
-    zero = np.zeros_like(h)
-    q_rel = quat_mul(np.stack([np.cos(h), zero, zero, np.sin(h)], -1), q_x4)
-    return q_rel * np.where(q_rel[..., :1] < 0, -1.0, 1.0)
-
-
-def state_goal(p_x3, v_x3, a_x3, j_x3, q_x4, pg_x3, vg_x3=None, ag_x3=None) -> np.ndarray:
-    """The 25-d state-goal vector s in the ego frame from world-frame quantities (fpjax.statevec.build).
-
-    q is the attitude (body to world, unit); goal velocity and acceleration default to zero."""
-    q = np.asarray(q_x4, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    yaw = yaw_of_quat(q)
-    p = np.asarray(p_x3, np.float64)
-    vg = np.zeros_like(p) if vg_x3 is None else vg_x3
-    ag = np.zeros_like(p) if ag_x3 is None else ag_x3
-    parts = [np.zeros_like(p), world_to_ego_vec(v_x3, yaw), world_to_ego_vec(a_x3, yaw)]
-    parts += [world_to_ego_vec(j_x3, yaw), ego_quat(q), world_to_ego_vec(np.asarray(pg_x3) - p, yaw)]
-    parts += [world_to_ego_vec(vg, yaw), world_to_ego_vec(ag, yaw)]
-    return np.concatenate(parts, -1)
 
 
 # ------------------------------------------------------------------ planner loop
@@ -249,7 +154,7 @@ def _scalar(name: str, x) -> float:
 
 class OnboardPlanner:
     def __init__(self, backend, cfg: RuntimeConfig = RuntimeConfig(), depth_cfg=None):
-        from train.depth_preprocess import DepthConfig, preprocess_depth
+        from fpjax.base.depth_preprocess import DepthConfig, preprocess_depth
 
         self.backend, self.cfg, self.model_cfg = backend, cfg, backend.model_cfg
         self.depth_cfg = depth_cfg or DepthConfig()

@@ -150,6 +150,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    from train import cli
+    from fpjax.base import cli
 
     cli.run_main(main, prog="export.tensorrt")

@@ -1,14 +1,16 @@
 """`python -m export.torch`: fpjax checkpoints -> one PyTorch file holding the deployment path.
 
     python -m export.torch --ckpt runs/phase2 --distill runs/distill --out flowpilot.pt \\
-        [--vae runs/vae] [--weights ema|raw] [--mode full|frozen] [--steps N] [--preset base]
+        [--vae runs/vae] [--weights ema|raw] [--mode full|frozen] [--steps N] [--shift S] [--preset base]
 
 ``--ckpt`` is a train.phase2 (or phase1) run directory or one of its step directories, ``--distill``
 a train.distill run (or step) directory, ``--vae`` the train.vae run whose latent_stats.json
 standardises the latents (default: the run's own ``vae_run``). The EMA weights are exported unless
-``--weights raw``. A checkpoint is refused, with the reason, when its config has fields this
-exporter does not know or lacks some, its arrays do not fit its config, the encoder does not produce
-the model's latent, the two runs name different VAEs, or ``--preset`` differs.
+``--weights raw``. The sampler is the run's own (``sample_steps``, ``sample_shift`` of its config,
+as train.evaluate's Policy reads them) unless ``--steps`` / ``--shift`` override it. A checkpoint
+is refused, with the reason, when its config has fields this exporter does not know or lacks some,
+its arrays do not fit its config, the encoder does not produce the model's latent, the two runs
+name different VAEs, or ``--preset`` differs.
 
 The file (torch.save of plain containers, ``torch.load(weights_only=True)`` safe) holds the two
 configs, the sampler settings and the Planner state dict; ``load(path)`` rebuilds the Planner
@@ -26,7 +28,7 @@ import zipfile
 import numpy as np
 
 from export import names, spec
-from train import cli
+from fpjax.base import cli
 
 try:
     import torch
@@ -40,6 +42,26 @@ FORMAT, VERSION = "flowpilot-torch", 1
 
 def _vae_run(run_cfg: dict):
     return run_cfg.get("vae_run") or run_cfg.get("wam", {}).get("vae_run") or None
+
+
+# Runs saved before WAMTrainConfig.sample_shift existed sampled on the uniform grid (fpjax.flow.SAMPLE_SHIFT).
+_SHIFT_BEFORE_FIELD = 1.0
+
+
+def _sampler(run_cfg: dict, steps, shift, what: str) -> tuple[int, float]:
+    """The run's sampler settings (an argument that is not None overrides), as its planner was evaluated."""
+    sec = run_cfg["wam"] if isinstance(run_cfg.get("wam"), dict) else run_cfg  # a Phase2Config nests it
+    if steps is None:
+        if "sample_steps" not in sec:
+            raise spec.ConfigMismatchError(f"{what} records no sample_steps: pass --steps=N")
+        steps = sec["sample_steps"]
+    if shift is None:
+        shift = sec.get("sample_shift", _SHIFT_BEFORE_FIELD)
+    if int(steps) < 1 or float(shift) <= 0:
+        raise spec.ConfigMismatchError(
+            f"{what}: the sampler needs steps >= 1 and shift > 0, got {steps}, {shift}"
+        )
+    return int(steps), float(shift)
 
 
 def _check_preset(model_cfg: spec.MoTConfig, preset: str, what: str) -> None:
@@ -68,8 +90,9 @@ def _read(read, step_dir, *args):
         ) from None
 
 
-def convert(ckpt, distill, *, vae=None, weights="ema", preset=None, steps=None, shift=1.0, mode="full"):
-    """Reads, checks and maps both checkpoints -> the export bundle (a dict, see the module docstring)."""
+def convert(ckpt, distill, *, vae=None, weights="ema", preset=None, steps=None, shift=None, mode="full"):
+    """Reads, checks and maps both checkpoints -> the export bundle (a dict, see the module docstring).
+    ``steps`` / ``shift``: None takes the run's ``sample_steps`` / ``sample_shift``."""
     if weights not in names.WEIGHTS:
         raise ValueError(f"weights must be one of {sorted(names.WEIGHTS)}, got {weights!r}")
     mot_dir, enc_dir = names.resolve_step_dir(ckpt), names.resolve_step_dir(distill)
@@ -99,13 +122,13 @@ def convert(ckpt, distill, *, vae=None, weights="ema", preset=None, steps=None, 
     state = {e.torch_key: torch.from_numpy(np.array(arrays[e.source][e.jax_key])) for e in
              names.name_map(model_cfg, enc_cfg)}  # fmt: skip
     state |= {"latent_mean": torch.from_numpy(mean), "latent_std": torch.from_numpy(std)}
-    steps = int(steps or mot_run.get("sample_steps", 3))
+    steps, shift = _sampler(mot_run, steps, shift, f"checkpoint {mot_dir}")
     bundle = {
         "format": FORMAT,
         "version": VERSION,
         "model_config": dataclasses.asdict(model_cfg),
         "encoder_config": dataclasses.asdict(enc_cfg),
-        "sampler": {"steps": steps, "shift": float(shift), "mode": mode},
+        "sampler": {"steps": steps, "shift": shift, "mode": mode},
         "source": {"ckpt": str(mot_dir), "distill": str(enc_dir), "vae": str(vae), "weights": weights},
         "state_dict": state,
     }
@@ -142,16 +165,18 @@ def load(path, **kw) -> Planner:
     return build(torch.load(path, map_location="cpu", weights_only=True), **kw)
 
 
-def random_bundle(model_cfg: spec.MoTConfig, enc_cfg: spec.EncoderConfig, seed: int = 0, steps: int = 3):
+def random_bundle(
+    model_cfg: spec.MoTConfig, enc_cfg: spec.EncoderConfig, *, steps: int, shift: float, seed=0
+):
     """A bundle with torch's random init, for latency measurements where weights do not matter."""
     torch.manual_seed(seed)
-    planner = Planner(model_cfg, enc_cfg, steps=steps)
+    planner = Planner(model_cfg, enc_cfg, steps=steps, shift=shift)
     return {
         "format": FORMAT,
         "version": VERSION,
         "model_config": dataclasses.asdict(model_cfg),
         "encoder_config": dataclasses.asdict(enc_cfg),
-        "sampler": {"steps": steps, "shift": 1.0, "mode": "full"},
+        "sampler": {"steps": steps, "shift": float(shift), "mode": "full"},
         "source": {"random_init_seed": seed},
         "state_dict": planner.state_dict(),
     }
@@ -166,11 +191,21 @@ def main(argv=None) -> str:
     ap.add_argument("--weights", default="ema", choices=sorted(names.WEIGHTS))
     ap.add_argument("--mode", default="full", choices=["full", "frozen"])
     ap.add_argument("--steps", type=int, default=None, help="Euler steps (default: the run's sample_steps)")
+    ap.add_argument(
+        "--shift", type=float, default=None, help="sampler grid shift (default: the run's sample_shift)"
+    )
     ap.add_argument("--preset", default=None, help="refuse unless the model config equals this preset")
     a = ap.parse_args(argv)
     try:
         bundle = convert(
-            a.ckpt, a.distill, vae=a.vae, weights=a.weights, preset=a.preset, steps=a.steps, mode=a.mode
+            a.ckpt,
+            a.distill,
+            vae=a.vae,
+            weights=a.weights,
+            preset=a.preset,
+            steps=a.steps,
+            shift=a.shift,
+            mode=a.mode,
         )
     except (spec.ConfigMismatchError, FileNotFoundError) as err:
         sys.exit(f"export.torch: refused: {err}")

@@ -214,8 +214,8 @@ class Planner(nn.Module):
         model_cfg: spec.MoTConfig,
         enc_cfg: spec.EncoderConfig,
         *,
-        steps: int = 3,
-        shift: float = 1.0,
+        steps: int,  # the sampler's, from the export bundle (the run's sample_steps and sample_shift)
+        shift: float,
         mode: str = "full",
         return_future: bool = False,
     ):

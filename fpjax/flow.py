@@ -16,12 +16,14 @@ constant t_a the Phase-1 mask relies on (fpjax.model). The previous-plan token i
 embedding with probability ``p_drop_prev`` (0.2), classifier-free style.
 
 Sampling integrates d z / d sigma = v with Euler steps on a static grid from sigma = 1 to 0,
-z <- z + (sigma_next - sigma) v, default 3 steps on a uniform grid (``shift=1``: with 3 steps the
-training shift would leave one big final step from 0.71 that lands between modes). ``mode="full"``
-denoises action and future video jointly; ``mode="frozen"`` holds the video latents at their
-initial noise with t_v = 1 and integrates the action alone (the paper's depth-frozen ablation); its
-returned future latent is the one-step estimate eps - v_V of the last evaluation. The free points are
-denormalized and completed to all 8 control points through fpjax.bernstein.
+z <- z + (sigma_next - sigma) v, default SAMPLE_STEPS = 3 steps on a uniform grid (SAMPLE_SHIFT = 1: with
+3 steps the training shift would leave one big final step from 0.71 that lands between modes). A
+trained run records its own (train.wam.WAMTrainConfig.sample_steps, sample_shift), and evaluation and
+export read them from there. ``mode="full"`` denoises action and future video jointly;
+``mode="frozen"`` holds the video latents at their initial noise with t_v = 1 and integrates the action
+alone (the paper's depth-frozen ablation); its returned future latent is the one-step estimate
+eps - v_V of the last evaluation. The free points are denormalized and completed to all 8 control
+points through fpjax.bernstein.
 
 API:
     loss(params, cfg, key, batch, *, lam, mask_mode, action_loss, video_loss, p_drop_prev)
@@ -52,6 +54,8 @@ from fpjax.packed import Packed, unpacked
 
 SHIFT = 5.0
 P_DROP_PREV = 0.2
+SAMPLE_STEPS = 3  # Euler steps of the sampler (paper: 3); the one default, a run saves its own
+SAMPLE_SHIFT = 1.0  # the sampler grid's shift (1: uniform), unlike training's SHIFT
 
 
 def shift_sigma(sigma, s: float = SHIFT):
@@ -153,7 +157,9 @@ def _step_times(steps: int, mode: str, shift: float):
     ]
 
 
-def fold_schedule(params, cfg: M.ModelConfig, steps: int = 3, mode: str = "full", shift: float = 1.0):
+def fold_schedule(
+    params, cfg: M.ModelConfig, steps: int = SAMPLE_STEPS, mode: str = "full", shift: float = SAMPLE_SHIFT
+):
     """The per-step AdaLN modulations of `sample`'s grid, batch 1 (they broadcast over any batch),
     as a `Packed` tuple of steps: a few stacked arrays rather than hundreds of (1, D) leaves, each of
     which a jitted call would take as its own argument buffer."""
@@ -180,9 +186,9 @@ def sample(
     speed_cmd,
     prev_ctrl,
     prev_valid,
-    steps: int = 3,
+    steps: int = SAMPLE_STEPS,
     mode: str = "full",
-    shift: float = 1.0,
+    shift: float = SAMPLE_SHIFT,
     apply_fn=None,
     folded=None,
 ):

@@ -1,6 +1,6 @@
 """AdamW with warmup-cosine schedule, global-norm clipping and parameter EMA, in plain JAX.
 
-One update, for the t-th step (t = 1, 2, ...; ``lr_t = learning_rate(t - 1, cfg)``)::
+One update, for the t-th step (t = 1, 2, ...; ``lr_t = learning_rate(t - 1, cfg, total_steps)``)::
 
     g      = grads * min(1, clip_norm / (||grads||_2 + 1e-6))    # global norm over all leaves
     m      = b1 * m + (1 - b1) * g
@@ -12,7 +12,9 @@ One update, for the t-th step (t = 1, 2, ...; ``lr_t = learning_rate(t - 1, cfg)
 
 This is ``torch.optim.AdamW`` step for step (same eps placement, same clip formula as
 ``torch.nn.utils.clip_grad_norm_``). Hyper-parameters live in a frozen, hashable
-``OptimConfig``, so ``jax.jit(update, static_argnames="cfg")`` works.
+``OptimConfig``, so ``jax.jit(update, static_argnames="cfg")`` works. The schedule's length
+``total_steps`` is not one of them: it is the run's length (train.loop passes ``loop.steps``), so
+it has one home and cannot disagree with it.
 """
 
 from __future__ import annotations
@@ -39,8 +41,7 @@ class OptimConfig:
     b2: float = 0.999
     eps: float = 1e-8
     weight_decay: float = 0.01  # applied only to leaves with ndim >= 2
-    warmup_steps: int = 1000
-    total_steps: int = 100_000  # cosine ends here; the lr stays at the floor afterwards
+    warmup_steps: int = 1000  # the cosine then runs to the run's last step (update's total_steps)
     final_lr_frac: float = 0.1  # floor of the cosine, as a fraction of lr
     clip_norm: float | None = 1.0  # None or <= 0 disables clipping
     ema_decay: float = 0.999
@@ -55,7 +56,6 @@ class OptimConfig:
             "eps must be > 0": self.eps > 0,
             "weight_decay must be >= 0": self.weight_decay >= 0,
             "warmup_steps must be >= 0": self.warmup_steps >= 0,
-            "total_steps must be >= warmup_steps": self.total_steps >= self.warmup_steps,
             "final_lr_frac must be in [0, 1]": 0 <= self.final_lr_frac <= 1,
             "ema_decay must be in [0, 1]": 0 <= self.ema_decay <= 1,
         }
@@ -78,16 +78,17 @@ def decay_mask(params: PyTree) -> PyTree:
     return jax.tree.map(lambda p: jnp.ndim(p) >= 2, params)
 
 
-def learning_rate(step, cfg: OptimConfig) -> jax.Array:
-    """Learning rate of the update with 0-based index ``step``.
+def learning_rate(step, cfg: OptimConfig, total_steps) -> jax.Array:
+    """Learning rate of the update with 0-based index ``step`` in a run of ``total_steps`` updates.
 
     Linear warmup ``lr * (step + 1) / warmup_steps`` (so the first update is not wasted
-    on lr = 0), then cosine from ``lr`` down to ``lr * final_lr_frac`` at ``total_steps``.
+    on lr = 0), then cosine from ``lr`` down to ``lr * final_lr_frac`` at ``total_steps``; the lr
+    stays at the floor afterwards. ``total_steps`` may be traced.
     """
     step = jnp.asarray(step, jnp.float32)
     warm = max(cfg.warmup_steps, 1)
     warmup = cfg.lr * jnp.minimum(step + 1.0, warm) / warm
-    span = max(cfg.total_steps - cfg.warmup_steps, 1)
+    span = jnp.maximum(jnp.asarray(total_steps, jnp.float32) - cfg.warmup_steps, 1.0)
     progress = jnp.clip((step - cfg.warmup_steps) / span, 0.0, 1.0)
     frac = cfg.final_lr_frac + (1.0 - cfg.final_lr_frac) * 0.5 * (1.0 + jnp.cos(math.pi * progress))
     return jnp.where(step < cfg.warmup_steps, warmup, cfg.lr * frac)
@@ -132,9 +133,10 @@ def init(params: PyTree, cfg: OptimConfig) -> OptState:
 
 
 def update(
-    grads: PyTree, state: OptState, params: PyTree, cfg: OptimConfig, ok=None
+    grads: PyTree, state: OptState, params: PyTree, cfg: OptimConfig, total_steps, ok=None
 ) -> tuple[PyTree, OptState, dict[str, jax.Array]]:
-    """One AdamW step. Returns (new_params, new_state, metrics with grad_norm, lr, skipped).
+    """One AdamW step of a run of ``total_steps`` (the schedule's length, see `learning_rate`).
+    Returns (new_params, new_state, metrics with grad_norm, lr, skipped).
 
     The step is skipped (params, moments, EMA and step count untouched) where ``ok``, a boolean
     scalar, is False, or, with ``cfg.skip_nonfinite``, where the gradient norm is not finite. The
@@ -149,7 +151,7 @@ def update(
         guard = finite if guard is None else jnp.logical_and(guard, finite)
     t = state.step + 1
     tf = t.astype(jnp.float32)
-    lr = learning_rate(state.step, cfg)
+    lr = learning_rate(state.step, cfg, total_steps)
     # Bias corrections folded into two scalars, in the order torch applies them.
     step_size = lr / (1.0 - cfg.b1**tf)
     bc2_sqrt = jnp.sqrt(1.0 - cfg.b2**tf)

@@ -12,16 +12,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-P0 = slice(0, 3)
-V0 = slice(3, 6)
-A0 = slice(6, 9)
-J0 = slice(9, 12)
-Q = slice(12, 16)
-PG = slice(16, 19)
-VG = slice(19, 22)
-AG = slice(22, 25)
-DIM = 25
-FIELDS = ("p0", "v0", "a0", "j0", "q", "pg", "vg", "ag")
+# The layout is defined once, in the JAX-free bottom layer (its numpy twin builds the same vector).
+from fpjax.base.geometry import A0, AG, DIM, FIELDS, J0, P0, PG, V0, VG, Q  # noqa: F401
 
 
 def quat_mul(a_x4, b_x4):
@@ -37,11 +29,6 @@ def quat_mul(a_x4, b_x4):
         ],
         axis=-1,
     )
-
-
-def quat_conj(q_x4):
-    """Conjugate (the inverse for unit quaternions)."""
-    return q_x4 * jnp.array([1.0, -1.0, -1.0, -1.0], q_x4.dtype)
 
 
 def quat_to_mat(q_x4):
@@ -66,16 +53,6 @@ def yaw_quat(yaw):
     h = 0.5 * jnp.asarray(yaw)
     zero = jnp.zeros_like(h)
     return jnp.stack([jnp.cos(h), zero, zero, jnp.sin(h)], axis=-1)
-
-
-def rot_z(yaw):
-    """Rotation matrix about z, ...x3x3."""
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    zero, one = jnp.zeros_like(c), jnp.ones_like(c)
-    return jnp.stack(
-        [jnp.stack([c, -s, zero], -1), jnp.stack([s, c, zero], -1), jnp.stack([zero, zero, one], -1)],
-        axis=-2,
-    )
 
 
 def world_to_ego_vec(v_x3, yaw):

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from envs import closed_loop, depth, forest
+from envs import camera, closed_loop, depth, forest
 from envs import env as envlib
 from envs.baselines import ego, yopo
 from fpjax import statevec as sv
 
-CAM = depth.CameraConfig()
+CAM = camera.CameraConfig()
 YCFG = yopo.YopoConfig()
 ECFG = ego.EgoConfig()
 LEVEL = jnp.array([1.0, 0.0, 0.0, 0.0])  # level attitude: ego frame = world frame shifted to the drone

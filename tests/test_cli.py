@@ -1,4 +1,4 @@
-"""train.cli: presets, typed nested overrides, joint validation, clear errors, round trip."""
+"""fpjax.base.cli: presets, typed nested overrides, joint validation, clear errors, round trip."""
 
 import dataclasses
 
@@ -6,7 +6,8 @@ import pytest
 
 from export import spec
 from fpjax import optim
-from train import cli, loop
+from fpjax.base import cli
+from train import loop
 from train.phase2 import PRESETS, Phase2Config
 
 
@@ -32,14 +33,16 @@ def test_section_preset_then_fields_on_top_in_any_order():
         cfg = cli.parse(Phase2Config, PRESETS, ["--preset=base", *argv])
         assert cfg.wam.model == dataclasses.replace(M.PRESETS["tiny"], video=False)
         assert cfg.wam.loop == PRESETS["base"].wam.loop  # the rest stays the base preset's
-    assert cli.override(PRESETS["base"].wam, "model", "small").model == M.PRESETS["small"]
+    assert cli.apply_overrides(PRESETS["base"].wam, [("model", "small")]).model == M.PRESETS["small"]
 
 
 def test_fields_checked_together_change_together():
-    cfg = cli.parse(Phase2Config, PRESETS, ["--wam.optim.total_steps=10", "--wam.optim.warmup_steps=2"])
-    assert (cfg.wam.optim.total_steps, cfg.wam.optim.warmup_steps) == (10, 2)
-    with pytest.raises(cli.ConfigError, match="total_steps must be >= warmup_steps"):
-        cli.parse(Phase2Config, PRESETS, ["--wam.optim.total_steps=1", "--wam.optim.warmup_steps=2"])
+    # Each of the two alone leaves a grid the patch does not divide; together they fit.
+    both = ["--wam.model.latent_hw=9,15", "--wam.model.patch=3,3"]
+    cfg = cli.parse(Phase2Config, PRESETS, both)
+    assert (cfg.wam.model.latent_hw, cfg.wam.model.patch) == ((9, 15), (3, 3))
+    with pytest.raises(cli.ConfigError, match="not divisible by patch"):
+        cli.parse(Phase2Config, PRESETS, both[:1])
 
 
 @pytest.mark.parametrize(

@@ -12,10 +12,11 @@ import warnings
 import numpy as np
 import pytest
 
-from envs import mcap_shards as ms
+from fpjax.base import cli
+from fpjax.base import mcap_shards as ms
 from tests.test_mcap_shards import concat, episode_batch
 from tests.test_rosbag import bag_config, write_bag
-from train import cli, common
+from train import common
 from train import data as td
 from train import rosbag as rb
 

@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from envs import bench, depth, forest
+from envs import bench, camera, depth, forest
 
-CAM = depth.CameraConfig()
-SMALL = depth.CameraConfig(width=40, height=24)  # the same angular tiles at a sixteenth of the pixels
+CAM = camera.CameraConfig()
+SMALL = camera.CameraConfig(width=40, height=24)  # the same angular tiles at a sixteenth of the pixels
 _render1 = jax.jit(depth.render, static_argnums=3)
 
 
 @functools.cache
-def _renderer(cfg: depth.CameraConfig):
+def _renderer(cfg: camera.CameraConfig):
     return jax.jit(jax.vmap(lambda w, p, r: depth.render_with_stats(w, p, r, cfg), (None, 0, 0)))
 
 
@@ -38,7 +38,7 @@ def _poses(rng, world, n, tilt, z=(0.3, 4.0)):
 
 def _mj_depth(model, data, p, r, cfg):
     """Reference z-depth from mj_multiRay: rays have forward component 1, so distance = z-depth."""
-    dirs = depth.pixel_dirs(cfg).reshape(-1, 3).astype(np.float64) @ r.astype(np.float64).T
+    dirs = camera.pixel_dirs(cfg).reshape(-1, 3).astype(np.float64) @ r.astype(np.float64).T
     n = dirs.shape[0]
     gid, dist = np.zeros(n, np.int32), np.zeros(n)
     mujoco.mj_multiRay(model, data, p.astype(np.float64), dirs.ravel(), None, 1, -1, gid, dist, None, n, 1e6)
@@ -96,7 +96,7 @@ def test_planar_z_depth_and_range_limit():
     # Open ground: a row reads ground iff its ground hit is within max_range, else 0.0.
     empty = forest.from_arrays([0, 0, 1.5], [1, 0, 1.5])
     img = np.asarray(_render1(empty, cam_pos, jnp.eye(3), CAM))
-    dz = depth.pixel_dirs(CAM)[:, 0, 2]
+    dz = camera.pixel_dirs(CAM)[:, 0, 2]
     expect = np.where(dz < 0, 1.5 / np.where(dz < 0, -dz, 1), np.inf)
     expect = np.where(expect <= CAM.max_range, expect, 0.0)
     np.testing.assert_allclose(img, np.broadcast_to(expect[:, None], img.shape), rtol=1e-5)
@@ -105,7 +105,7 @@ def test_planar_z_depth_and_range_limit():
 
 def test_intrinsics_and_bad_config():
     assert CAM.width == 160 and CAM.height == 96
-    d = depth.pixel_dirs(CAM)
+    d = camera.pixel_dirs(CAM)
     edge = math.degrees(math.atan(CAM.width / 2 / CAM.focal))
     assert edge == pytest.approx(43.5)
     assert 55 < CAM.vfov_deg < 62
@@ -117,7 +117,7 @@ def test_intrinsics_and_bad_config():
         ({"backend": "cuda"}, "backend='cuda'"),
     ]:
         with pytest.raises(ValueError, match=msg):
-            depth.CameraConfig(**kwargs)
+            camera.CameraConfig(**kwargs)
 
 
 @pytest.mark.parametrize(
@@ -141,7 +141,7 @@ def test_fallback_chunks_keep_every_obstacle():
     """With K = 2 per tile the while-loop fallback must cast all survivors: still MuJoCo's image."""
     world = forest.generate(jax.random.PRNGKey(5), forest.WorldConfig(sparsity=5.0))
     pos, rot = _poses(np.random.default_rng(3), world, 8, tilt=0.7)
-    small = depth.CameraConfig(width=40, height=24, k_trees=2)
+    small = camera.CameraConfig(width=40, height=24, k_trees=2)
     _, n_t, _ = _renderer(small)(world, jnp.asarray(pos), jnp.asarray(rot))
     assert int(n_t.max()) > 3 * small.k_trees  # several extra chunks were needed
     agree, err, _, _ = _compare(world, pos, rot, small)
@@ -151,7 +151,7 @@ def test_fallback_chunks_keep_every_obstacle():
 def test_pallas_casts_every_survivor_of_a_dense_tile():
     """envs.depth_pallas has no K: one tile over the whole image, seeing 12 m, holds more trunks than
     the XLA path's K = 16 slots, and its image is still MuJoCo's and the XLA renderer's."""
-    one_tile = depth.CameraConfig(width=40, height=24, tiles=(1, 1), max_range=12.0)
+    one_tile = camera.CameraConfig(width=40, height=24, tiles=(1, 1), max_range=12.0)
     pallas = dataclasses.replace(one_tile, backend="pallas")
     world = forest.generate(jax.random.PRNGKey(5), forest.WorldConfig(sparsity=5.0))
     pos, rot = _poses(np.random.default_rng(3), world, 8, tilt=0.7)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import bench, depth, forest
+from envs import bench, camera, depth, forest
 
 depth_warp = pytest.importorskip("envs.depth_warp")
 if not depth_warp.available():
@@ -20,11 +20,11 @@ if not depth_warp.available():
     "wcfg", [forest.WorldConfig(sparsity=10.0), forest.WorldConfig(layout="indoor")], ids=["forest", "indoor"]
 )
 def test_warp_backend_matches_the_analytic_renderer(wcfg):
-    cam = depth.CameraConfig()
+    cam = camera.CameraConfig()
     b = 4
     worlds = jax.vmap(lambda k: forest.generate(k, wcfg))(jax.random.split(jax.random.key(3), b))
     pos, quat = bench._poses(jax.random.key(4), worlds, wcfg)
-    cam_pos, cam_r = jax.vmap(lambda p, q: depth.camera_pose(p, q, cam))(pos, quat)
+    cam_pos, cam_r = jax.vmap(lambda p, q: camera.camera_pose(p, q, cam))(pos, quat)
     ours = np.asarray(jax.vmap(lambda w, p, r: depth.render(w, p, r, cam))(worlds, cam_pos, cam_r))
     warp = np.asarray(depth_warp.WarpDepthRenderer(wcfg, cam, b)(worlds, cam_pos, cam_r))
     assert warp.shape == ours.shape == (b, cam.height, cam.width)
@@ -36,7 +36,7 @@ def test_warp_backend_matches_the_analytic_renderer(wcfg):
 
 
 def test_wrong_batch_is_a_clear_error():
-    wcfg, cam = forest.WorldConfig(), depth.CameraConfig()
+    wcfg, cam = forest.WorldConfig(), camera.CameraConfig()
     r = depth_warp.WarpDepthRenderer(wcfg, cam, 2)
     worlds = jax.vmap(lambda k: forest.generate(k, wcfg))(jax.random.split(jax.random.key(0), 3))
     with pytest.raises(ValueError, match="built for 2 worlds, got a batch of 3"):

@@ -16,7 +16,7 @@ pytest.importorskip("onnxruntime")
 # made every small op a millisecond.
 torch.set_num_threads(1)
 
-from export import names, runtime, spec  # noqa: E402
+from export import names, spec  # noqa: E402
 from export import onnx as eo  # noqa: E402
 from export import torch as et  # noqa: E402
 from export.bench import d455_frame  # noqa: E402
@@ -24,6 +24,8 @@ from export.runtime import OnboardPlanner, OrtBackend, PlannerInputError, Runtim
 from export.torch_layers import attend  # noqa: E402
 from fpjax import attention, bernstein, checkpoint, distill, flow, nn, optim, statevec  # noqa: E402
 from fpjax import model as M  # noqa: E402
+from fpjax.base import curve  # noqa: E402
+from fpjax.base import geometry as geo  # noqa: E402
 from train import loop  # noqa: E402
 from train.distill import DistillTrainConfig  # noqa: E402
 from train.wam import WAMTrainConfig  # noqa: E402
@@ -120,7 +122,7 @@ def check_against_jax(bundle, r, modes):
         got = eo.run_torch(et.build(bundle, mode=mode, return_future=r["cfg"].video), x)
         np.testing.assert_allclose(got[0], want["free"], rtol=1e-5, atol=1e-5)
         s = x["state_goal"]
-        ctrl = runtime.full_points(s[:, 0:3], s[:, 3:6], s[:, 6:9], got[0])
+        ctrl = curve.full_points(s[:, 0:3], s[:, 3:6], s[:, 6:9], got[0])
         np.testing.assert_allclose(ctrl, want["ctrl"], rtol=1e-5, atol=1e-5)
         if r["cfg"].video:
             np.testing.assert_allclose(got[1], want["future_latent"], rtol=1e-5, atol=1e-5)
@@ -168,7 +170,8 @@ def test_config_mirrors_and_constants():
     consts = [
         (spec.N_FREE, M.N_FREE), (spec.N_PREV, M.N_PREV), (spec.STATE_DIM, M.STATE_DIM),
         (spec.SPEED_SCALE, M.SPEED_SCALE), (spec.STATE_SCALE, M.STATE_SCALE), (spec.GOAL_CLIP, M.GOAL_CLIP),
-        (spec.HORIZON_S, bernstein.HORIZON_S), (spec.MIN_SPEED_SCALE, bernstein.MIN_SPEED_SCALE),
+        (spec.HORIZON_S, bernstein.HORIZON_S), (curve.HORIZON_S, bernstein.HORIZON_S),
+        (spec.MIN_SPEED_SCALE, bernstein.MIN_SPEED_SCALE),
         (spec.NORM_EPS, nn.NORM_EPS), (spec.MASK_VALUE, attention.MASK_VALUE),
     ]  # fmt: skip
     assert all(a == b for a, b in consts)
@@ -195,7 +198,7 @@ def test_name_map_matches_both_trees():
     for cfg in (CFG, ACTION_ONLY, dataclasses.replace(CFG, ffn="gelu", qk_norm=False)):
         mcfg = spec.from_dict(spec.MoTConfig, dataclasses.asdict(cfg), "cfg")
         assert names.mot_shapes(mcfg) == flat(M.init(jax.random.key(0), cfg))
-        planner = et.Planner(mcfg, spec.EncoderConfig(**dataclasses.asdict(DCFG)))
+        planner = et.Planner(mcfg, spec.EncoderConfig(**dataclasses.asdict(DCFG)), steps=1, shift=1.0)
         sd = {k: tuple(v.shape) for k, v in planner.state_dict().items()}
         mapped = {e.torch_key: e.shape for e in names.name_map(mcfg, planner.enc_cfg)}
         assert sd == mapped | {"latent_mean": (16,), "latent_std": (16,)}
@@ -249,6 +252,31 @@ def test_cli_strict_load_and_refusals(runs, bundle, tmp_path, capsys):
     assert not (tmp_path / "x.pt").exists()
 
 
+def test_the_sampler_is_the_runs(runs, tmp_path):
+    root = runs["root"]
+
+    def two_steps(c):  # the run's config.json: 2 Euler steps on a shifted grid
+        c.update(sample_steps=2, sample_shift=2.0)
+
+    run = edited_copy(root / "phase2", tmp_path / "two", two_steps)
+    bundle = et.convert(run, root / "distill")
+    assert bundle["sampler"] == {"steps": 2, "shift": 2.0, "mode": "full"}
+    planner = et.build(bundle)
+    assert planner.steps == 2 and planner.grid == pytest.approx(flow.sigma_grid(2, 2.0).tolist())
+    out = tmp_path / "fp.pt"
+    et.main(["--ckpt", str(run), "--distill", str(root / "distill"), "--out", str(out), "--steps", "4"])
+    assert et.load(out).steps == 4 and et.load(out).shift == 2.0  # an explicit flag still wins
+    # A run saved before sample_shift existed sampled on the uniform grid; one without sample_steps
+    # has no sampler to take, so it needs --steps.
+    old = edited_copy(root / "phase2", tmp_path / "old", lambda c: c.pop("sample_shift"))
+    assert et.convert(old, root / "distill")["sampler"]["shift"] == flow.SAMPLE_SHIFT
+    bare = edited_copy(run, tmp_path / "bare", lambda c: c.pop("sample_steps"))
+    with pytest.raises(spec.ConfigMismatchError, match="no sample_steps: pass --steps"):
+        et.convert(bare, root / "distill")
+    sampler = et.convert(bare, root / "distill", steps=3)["sampler"]
+    assert sampler == {"steps": 3, "shift": 2.0, "mode": "full"}
+
+
 def test_onnx_matches_torch_fp16_and_finite_constants(bundle, tmp_path, capsys):
     model = tmp_path / "fp.pt"
     et.save(bundle, model)
@@ -294,12 +322,12 @@ def test_host_math_matches_fpjax():
         )
     )
     for r in range(4):
-        np.testing.assert_allclose(runtime.derivative(ctrl, t, r), want["deriv"][r], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(runtime.full_points(p0, v0, a0, free), want["full"], atol=1e-6)
-    np.testing.assert_allclose(runtime.state_goal(*world[:4], q, *world[4:]), want["s"], rtol=1e-5, atol=1e-5)
-    ego = runtime.world_to_ego_points(pts, world[0], yaw)
+        np.testing.assert_allclose(curve.derivative(ctrl, t, r), want["deriv"][r], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(curve.full_points(p0, v0, a0, free), want["full"], atol=1e-6)
+    np.testing.assert_allclose(geo.state_goal(*world[:4], q, *world[4:]), want["s"], rtol=1e-5, atol=1e-5)
+    ego = geo.world_to_ego_points(pts, world[0], yaw)
     np.testing.assert_allclose(ego, want["ego"], atol=1e-5)
-    np.testing.assert_allclose(runtime.ego_to_world_points(ego, world[0], yaw), pts, atol=1e-12)
+    np.testing.assert_allclose(geo.ego_to_world_points(ego, world[0], yaw), pts, atol=1e-12)
 
 
 class Spy:
@@ -334,10 +362,10 @@ def test_runtime_loop_bookkeeping_and_bad_input(bundle, tmp_path):
     plan2 = rt.plan(0.1, raw, pos2, vel, q, goal, 3.0)
     x2 = spy.calls[-1]
     assert x2["prev_valid"][0]
-    prev_want = runtime.world_to_ego_points(plan.ctrl_world, pos2, np.asarray(yaw))
+    prev_want = geo.world_to_ego_points(plan.ctrl_world, pos2, np.asarray(yaw))
     np.testing.assert_allclose(x2["prev_ctrl"][0], prev_want, atol=1e-5)
-    a_exec = runtime.derivative(plan.ctrl_world, [0.1], 2)[0]
-    np.testing.assert_allclose(x2["state_goal"][0, 6:9], runtime.world_to_ego_vec(a_exec, yaw), atol=1e-5)
+    a_exec = curve.derivative(plan.ctrl_world, [0.1], 2)[0]
+    np.testing.assert_allclose(x2["state_goal"][0, 6:9], geo.world_to_ego_vec(a_exec, yaw), atol=1e-5)
     assert plan2.t0 == 0.1 and rt.reference(5.0).pos.shape == (3,)
     rt.plan(2.0, raw, pos2, vel, q, goal, 3.0)
     assert not spy.calls[-1]["prev_valid"][0]  # the last plan is too old to condition on
@@ -388,6 +416,7 @@ def test_onboard_runtime_imports_without_jax():
     import subprocess
     import sys
 
-    code = "import sys, export.runtime, train.depth_preprocess; assert 'jax' not in sys.modules; print('OK')"
+    mods = "export.runtime, fpjax.base.depth_preprocess, fpjax.base.mcap_shards, fpjax.base.cli"
+    code = f"import sys, {mods}; assert 'jax' not in sys.modules; print('OK')"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.stdout.strip() == "OK", res.stderr[-2000:]

@@ -200,7 +200,7 @@ def toy_batch(key, B):
 
 
 def train(loss_fn, steps=400, B=128):
-    ocfg = optim.OptimConfig(lr=3e-3, warmup_steps=20, total_steps=steps, weight_decay=0.0)
+    ocfg = optim.OptimConfig(lr=3e-3, warmup_steps=20, weight_decay=0.0)
     params = M.init(jax.random.PRNGKey(0), TOY)
     state = optim.init(params, ocfg)
 
@@ -209,7 +209,7 @@ def train(loss_fn, steps=400, B=128):
         kb, kl = jax.random.split(key)
         batch, z = toy_batch(kb, B)
         g = jax.grad(lambda p: loss_fn(p, kl, batch, z))(params)
-        return optim.update(g, state, params, ocfg)[:2]
+        return optim.update(g, state, params, ocfg, steps)[:2]
 
     for i in range(steps):
         params, state = step(params, state, jax.random.PRNGKey(i))

@@ -8,10 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import closed_loop, forest, generate, mcap_shards
+from envs import closed_loop, forest, generate
 from envs import env as envlib
+from fpjax.base import mcap_shards
+from fpjax.mesh import data_mesh
 from tests.test_mcap_shards import META, check_sim_time, episode_batch
-from train.loop import data_mesh
 
 CFG = dataclasses.replace(
     generate.GenerateConfig(), worlds=2, segments=2, segment_steps=26, chunk_steps=13, sample_every=2

@@ -15,7 +15,7 @@ import pytest
 from fpjax import checkpoint, optim
 from train import loop
 
-OPT = optim.OptimConfig(lr=1e-2, warmup_steps=2, total_steps=10, ema_decay=0.9)
+OPT = optim.OptimConfig(lr=1e-2, warmup_steps=1, ema_decay=0.9)
 
 
 def _init():
@@ -67,6 +67,21 @@ def test_max_minutes_stops_with_a_checkpoint_and_resume_finishes_exactly(tmp_pat
     resumed = _run(tmp_path / "b", 4, resume=True)
     for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_schedule_is_as_long_as_the_run(tmp_path):
+    # loop.steps is the schedule's one home: a 6-step run's cosine reaches its floor at step 6.
+    _run(tmp_path / "a", 6)
+    lrs = [json.loads(x)["lr"] for x in open(tmp_path / "a" / "metrics.jsonl")]
+    np.testing.assert_allclose(lrs, [float(optim.learning_rate(i, OPT, 6)) for i in range(6)], rtol=1e-6)
+    assert lrs[0] == pytest.approx(OPT.lr) and lrs[-1] < lrs[1]
+    assert float(optim.learning_rate(6, OPT, 6)) == pytest.approx(OPT.lr * OPT.final_lr_frac)
+    # A warmup longer than the run would never end: refused before anything is written.
+    cfg = loop.LoopConfig(steps=3, batch_size=8)
+    with pytest.raises(ValueError, match=r"optim\.warmup_steps=4 exceeds loop\.steps=3"):
+        long_warmup = dataclasses.replace(OPT, warmup_steps=4)
+        loop.run(str(tmp_path / "b"), cfg, long_warmup, _loss, _init, _batch_at, {})
+    assert not (tmp_path / "b").exists()
 
 
 def test_existing_run_dir_is_refused_without_resume(tmp_path):
@@ -125,12 +140,13 @@ SHARDED_SCRIPT = textwrap.dedent(
     """
     import jax, numpy as np
     import tests.test_loop as t
+    from fpjax.mesh import data_mesh
     from train import loop
     assert jax.device_count() == 8, jax.devices()
     out = {}
     for n in (1, 8):
-        mesh = loop.data_mesh(jax.devices()[:n])
-        step = loop.make_train_step(t._loss, t.OPT, mesh=mesh)
+        mesh = data_mesh(jax.devices()[:n])
+        step = loop.make_train_step(t._loss, t.OPT, mesh=mesh, total_steps=10)
         state = loop.replicate(loop.init_state(t._init(), t.OPT, 0), mesh)
         losses = []
         for i in range(3):
@@ -144,13 +160,13 @@ SHARDED_SCRIPT = textwrap.dedent(
     from fpjax import flow, model as M, optim
     from train.bench import synthetic_batch
     mcfg = M.PRESETS["tiny"]
-    ocfg = optim.OptimConfig(lr=1e-3, warmup_steps=1, total_steps=10)
+    ocfg = optim.OptimConfig(lr=1e-3, warmup_steps=1)
     loss = lambda p, b, k: flow.loss(p, mcfg, k, b, lam=1.0, mask_mode="full")
     batch = jax.device_get(synthetic_batch(mcfg, 8, jax.random.key(3)))
     res = {}
     for n in (1, 8):
-        mesh = loop.data_mesh(jax.devices()[:n])
-        step = loop.make_train_step(loss, ocfg, mesh=mesh)
+        mesh = data_mesh(jax.devices()[:n])
+        step = loop.make_train_step(loss, ocfg, mesh=mesh, total_steps=10)
         state = loop.replicate(loop.init_state(M.init(jax.random.key(0), mcfg), ocfg, 0), mesh)
         losses = []
         for i in range(2):
@@ -178,8 +194,9 @@ MULTIPROCESS_SCRIPT = textwrap.dedent(
     """
     import json, os, sys
     import jax, numpy as np
+    from fpjax.mesh import maybe_initialize_distributed
     from train import loop
-    loop.maybe_initialize_distributed()  # from the FLOWPILOT_* variables
+    maybe_initialize_distributed()  # from the FLOWPILOT_* variables
     import tests.test_loop as t
     pid = jax.process_index()
     cfg = loop.LoopConfig(steps=4, batch_size=8, log_every=1, ckpt_every=2,

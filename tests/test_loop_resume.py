@@ -31,6 +31,16 @@ def test_resume_with_a_changed_batch_size_is_refused_naming_the_field(tmp_path):
     assert int(_run(tmp_path, extended).step) == 4
 
 
+def test_a_run_saved_with_optim_total_steps_resumes_quietly(tmp_path, capsys):
+    # Older runs wrote the schedule's length twice (optim.total_steps = loop.steps); it is loop.steps now.
+    config = {"run_dir": str(tmp_path), "loop": dataclasses.asdict(CFG),
+              "optim": {**dataclasses.asdict(t.OPT), "total_steps": CFG.steps}}  # fmt: skip
+    loop.run(str(tmp_path), CFG, t.OPT, t._loss, t._init, t._batch_at, config)
+    capsys.readouterr()
+    assert int(_run(tmp_path, dataclasses.replace(CFG, steps=4, resume=True)).step) == 4
+    assert "not in both" not in capsys.readouterr().err
+
+
 def test_a_second_run_on_a_locked_directory_is_refused(tmp_path):
     with checkpoint.RunLock(tmp_path):
         with pytest.raises(checkpoint.RunDirLockedError, match=r"in use by pid \d+@"):

@@ -1,4 +1,4 @@
-"""envs.mcap_shards: exact round trip, valid ROS 2 MCAP, atomic shards and resume."""
+"""fpjax.base.mcap_shards: exact round trip, valid ROS 2 MCAP, atomic shards and resume."""
 
 import json
 import os
@@ -9,7 +9,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from envs import mcap_shards as ms
+from fpjax.base import mcap_shards as ms
 
 META = {"config": {"sparsity": 15, "speeds": [3.0, 8.0]}, "seed": 7, "level": 0}
 T = 1.6

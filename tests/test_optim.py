@@ -17,13 +17,13 @@ CFG = optim.OptimConfig(
     eps=1e-8,
     weight_decay=0.1,
     warmup_steps=5,
-    total_steps=15,  # 20 steps cover warmup, cosine and the floor
     final_lr_frac=0.2,
     clip_norm=2.0,
     ema_decay=0.9,
     ema_warmup=True,
 )
 N_STEPS = 20
+TOTAL = 15  # the schedule's length: 20 steps cover warmup, cosine and the floor
 
 
 def make_params(seed=0):
@@ -50,11 +50,11 @@ def make_grads(params, n, seed=1):
 
 
 # ---------------------------------------------------------------- numpy float64 reference
-def ref_lr(step, c):
-    """0-based step -> lr: linear warmup to c.lr, cosine down to c.lr * final_lr_frac."""
+def ref_lr(step, c, total=TOTAL):
+    """0-based step -> lr: linear warmup to c.lr, cosine down to c.lr * final_lr_frac at `total`."""
     if step < c.warmup_steps:
         return c.lr * (step + 1) / c.warmup_steps
-    t = min(1.0, (step - c.warmup_steps) / max(1, c.total_steps - c.warmup_steps))
+    t = min(1.0, (step - c.warmup_steps) / max(1, total - c.warmup_steps))
     return c.lr * (c.final_lr_frac + (1 - c.final_lr_frac) * (1 + math.cos(math.pi * t)) / 2)
 
 
@@ -101,7 +101,7 @@ def run_jax(params, grads_seq, c, jit=True):
     state = optim.init(p, c)
     metrics = []
     for g in grads_seq:
-        p, state, m = step(g, state, p, cfg=c)
+        p, state, m = step(g, state, p, cfg=c, total_steps=TOTAL)
         metrics.append(m)
     return p, state, metrics
 
@@ -151,8 +151,8 @@ def test_matches_torch_adamw():
 
 
 def test_schedule_landmarks():
-    c = optim.OptimConfig(lr=2.0, warmup_steps=10, total_steps=110, final_lr_frac=0.25)
-    lr = lambda s: float(optim.learning_rate(s, c))  # noqa: E731
+    c = optim.OptimConfig(lr=2.0, warmup_steps=10, final_lr_frac=0.25)
+    lr = lambda s: float(optim.learning_rate(s, c, 110))  # noqa: E731
     assert lr(0) == pytest.approx(0.2)
     assert lr(9) == pytest.approx(2.0)
     assert lr(10) == pytest.approx(2.0)
@@ -160,11 +160,14 @@ def test_schedule_landmarks():
     assert lr(110) == pytest.approx(0.5)
     assert lr(10_000) == pytest.approx(0.5)
     steps = np.arange(0, 120)
-    vals = np.asarray(jax.jit(lambda s: optim.learning_rate(s, c))(steps))
-    np.testing.assert_allclose(vals, [ref_lr(int(s), c) for s in steps], rtol=1e-6)
+    # The length may be traced (one compiled schedule for any run length).
+    vals = np.asarray(jax.jit(lambda s, n: optim.learning_rate(s, c, n))(steps, 110))
+    np.testing.assert_allclose(vals, [ref_lr(int(s), c, 110) for s in steps], rtol=1e-6)
     assert np.all(np.diff(vals[10:]) <= 1e-7)  # non-increasing after warmup
     no_warm = dataclasses.replace(c, warmup_steps=0)
-    assert float(optim.learning_rate(0, no_warm)) == pytest.approx(2.0)
+    assert float(optim.learning_rate(0, no_warm, 110)) == pytest.approx(2.0)
+    # A longer run stretches the same cosine: halfway is at step 110 of 210.
+    assert float(optim.learning_rate(110, c, 210)) == pytest.approx(lr(60))
 
 
 def test_decay_mask_is_ndim_based():
@@ -178,7 +181,7 @@ def test_decay_mask_is_ndim_based():
 
 def test_weight_decay_only_on_matrices():
     # Zero gradients: Adam's step is 0, so the only change is the decoupled decay.
-    c = dataclasses.replace(CFG, warmup_steps=0, total_steps=0, final_lr_frac=1.0)
+    c = dataclasses.replace(CFG, warmup_steps=0, final_lr_frac=1.0)
     params = make_params()
     zeros = jax.tree.map(np.zeros_like, params)
     p, _, _ = run_jax(params, [zeros], c)
@@ -206,19 +209,19 @@ def test_nonfinite_gradient_is_skipped():
     grads = make_grads(params, 2)
     p1, s1, _ = run_jax(params, grads[:1], CFG)
     bad = jax.tree.map(lambda g: np.full_like(g, np.nan), grads[1])
-    p2, s2, m = optim.update(bad, s1, p1, CFG)
+    p2, s2, m = optim.update(bad, s1, p1, CFG, TOTAL)
     assert bool(m["skipped"]) and not np.isfinite(float(m["grad_norm"]))
     assert int(s2.step) == 1
     for a, b in zip(jax.tree.leaves((p1, s1)), jax.tree.leaves((p2, s2)), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # A caller's own veto (the train loop's non-finite loss) skips a finite gradient the same way;
     # ok=True changes nothing against the plain update.
-    p3, s3, m3 = optim.update(grads[1], s1, p1, CFG, ok=jnp.asarray(False))
+    p3, s3, m3 = optim.update(grads[1], s1, p1, CFG, TOTAL, ok=jnp.asarray(False))
     assert bool(m3["skipped"]) and np.isfinite(float(m3["grad_norm"])) and int(s3.step) == 1
     for a, b in zip(jax.tree.leaves((p1, s1)), jax.tree.leaves((p3, s3)), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    p4, s4, _ = optim.update(grads[1], s1, p1, CFG, ok=jnp.asarray(True))
-    p5, s5, _ = optim.update(grads[1], s1, p1, CFG)
+    p4, s4, _ = optim.update(grads[1], s1, p1, CFG, TOTAL, ok=jnp.asarray(True))
+    p5, s5, _ = optim.update(grads[1], s1, p1, CFG, TOTAL)
     assert int(s4.step) == 2
     for a, b in zip(jax.tree.leaves((p4, s4)), jax.tree.leaves((p5, s5)), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -236,6 +239,8 @@ def test_low_precision_params_keep_dtype():
 def test_config_validation_and_hashable():
     with pytest.raises(ValueError, match="b1"):
         optim.OptimConfig(b1=1.0)
-    with pytest.raises(ValueError, match="total_steps"):
-        optim.OptimConfig(warmup_steps=10, total_steps=5)
+    with pytest.raises(ValueError, match="warmup_steps"):
+        optim.OptimConfig(warmup_steps=-1)
+    # The schedule's length is the run's (train.loop's loop.steps), not a field of its own.
+    assert "total_steps" not in {f.name for f in dataclasses.fields(optim.OptimConfig)}
     hash(CFG)  # static_argnames needs it

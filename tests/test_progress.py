@@ -54,7 +54,7 @@ def test_run_reports_compilation_then_plain_lines(tmp_path, capsys):
         return jnp.mean((batch["x"] * params["w"] - 1.0) ** 2), {}
 
     cfg = loop.LoopConfig(steps=4, batch_size=2, log_every=2, ckpt_every=4)
-    opt = optim.OptimConfig(lr=1e-2, warmup_steps=1, total_steps=4)
+    opt = optim.OptimConfig(lr=1e-2, warmup_steps=1)
     batch = {"x": np.ones((2, 3), np.float32)}
     loop.run(str(tmp_path), cfg, opt, loss, lambda: {"w": jnp.zeros(3)}, lambda s: batch, {}, desc="toy")
     err = capsys.readouterr().err

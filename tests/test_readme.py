@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 from export import runtime, spec  # noqa: E402
 from export import torch as export_torch  # noqa: E402
 from export.bench import d455_frame  # noqa: E402
-from fpjax import distill  # noqa: E402
+from fpjax import distill, flow  # noqa: E402
 from fpjax import model as M  # noqa: E402
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -29,7 +29,8 @@ def onboard_example() -> str:
 def test_readme_onboard_example_runs(tmp_path, monkeypatch):
     mcfg = spec.from_dict(spec.MoTConfig, dataclasses.asdict(M.PRESETS["tiny"]), "tiny")
     ecfg = spec.from_dict(spec.EncoderConfig, dataclasses.asdict(distill.PRESETS["tiny"]), "tiny")
-    export_torch.save(export_torch.random_bundle(mcfg, ecfg), tmp_path / "flowpilot.pt")
+    bundle = export_torch.random_bundle(mcfg, ecfg, steps=flow.SAMPLE_STEPS, shift=flow.SAMPLE_SHIFT)
+    export_torch.save(bundle, tmp_path / "flowpilot.pt")
     monkeypatch.chdir(tmp_path)
     scope: dict = {}
     exec(compile(onboard_example(), "README.md", "exec"), scope)

@@ -1,5 +1,6 @@
-"""train.rosbag: depth preprocessing, ROS 2 bag ingestion against an analytic flight (state, labels,
-previous plans, future frames by timestamp) and bad bags. References are numpy float64 / closed form."""
+"""train.rosbag and fpjax.base.depth_preprocess: depth preprocessing, ROS 2 bag ingestion against an
+analytic flight (state, labels, previous plans, future frames by timestamp) and bad bags. References are
+numpy float64 / closed form."""
 
 import os
 import shutil
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, Writer
 
-from envs import ros2_msgs
+from fpjax.base import depth_preprocess as dp
+from fpjax.base import ros2_msgs
 from train import rosbag as rb
 
 T = 1.6
@@ -25,8 +27,8 @@ GOAL_S, H = 2.0, 0.05
 def test_nearest_resize_is_centre_sampling_with_range_clipping():
     rng = np.random.default_rng(0)
     raw = rng.integers(0, 9000, size=(480, 848)).astype(np.uint16)  # mm, some beyond 6 m
-    cfg = rb.DepthConfig(fill_holes=False)
-    got = rb.preprocess_depth(raw, 0.001, cfg)
+    cfg = dp.DepthConfig(fill_holes=False)
+    got = dp.preprocess_depth(raw, 0.001, cfg)
     ys = np.floor((np.arange(96) + 0.5) * 480 / 96).astype(int)
     xs = np.floor((np.arange(160) + 0.5) * 848 / 160).astype(int)
     ref = raw[np.ix_(ys, xs)].astype(np.float64) * 1e-3
@@ -40,8 +42,8 @@ def test_area_resize_averages_valid_pixels_only():
     raw = rng.uniform(0.5, 5.0, size=(480, 800)).astype(np.float32)  # 32FC1 metres, 5x5 footprints
     raw[rng.random(raw.shape) < 0.3] = np.nan
     raw[:50, :50] = 0.0  # footprints with no valid pixel
-    cfg = rb.DepthConfig(resize="area", fill_holes=False, area_min_valid=0.5)
-    got = rb.preprocess_depth(raw, 1.0, cfg)
+    cfg = dp.DepthConfig(resize="area", fill_holes=False, area_min_valid=0.5)
+    got = dp.preprocess_depth(raw, 1.0, cfg)
     blocks = raw.astype(np.float64).reshape(96, 5, 160, 5).transpose(0, 2, 1, 3).reshape(96, 160, 25)
     valid = np.isfinite(blocks) & (blocks > 0)
     frac = valid.mean(-1)
@@ -56,7 +58,7 @@ def test_hole_filling_takes_the_far_side_and_keeps_large_invalid_regions():
     d[40:42, 79:82] = 0.0  # 6-pixel dropout straddling the edge (an occlusion shadow)
     d[:10, :] = 0.0  # sky: 1600 invalid pixels
     d[60, 20] = 0.0  # isolated dropout inside the obstacle
-    out = rb.preprocess_depth(d, 1.0, rb.DepthConfig(max_hole_px=12))
+    out = dp.preprocess_depth(d, 1.0, dp.DepthConfig(max_hole_px=12))
     np.testing.assert_array_equal(out[:10], 0.0)
     assert out[60, 20] == 2.0
     np.testing.assert_array_equal(out[40:42, 79:82], 4.0)
@@ -135,7 +137,7 @@ def to_ego(vec, t):
 
 
 class _Cdr:
-    """Independent little-endian CDR writer for the test bag (not envs.ros2_msgs)."""
+    """Independent little-endian CDR writer for the test bag (not fpjax.base.ros2_msgs)."""
 
     def __init__(self):
         self.b = bytearray(b"\x00\x01\x00\x00")

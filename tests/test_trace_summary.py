@@ -1,11 +1,11 @@
-"""train.trace_summary on a hand-written trace: counts, overlap-aware busy time, ranking."""
+"""fpjax.trace_summary on a hand-written trace: counts, overlap-aware busy time, ranking."""
 
 import gzip
 import json
 
 import pytest
 
-from train import trace_summary
+from fpjax import trace_summary
 
 
 def _trace(path):

@@ -9,12 +9,13 @@ import jax
 import numpy as np
 import pytest
 
-from envs import forest, mcap_shards
+from envs import forest
 from fpjax import bernstein as bz
 from fpjax import model as M
 from fpjax import optim
 from fpjax import statevec as sv
-from train import cli, common, distill, loop, phase1, phase2, vae, wam
+from fpjax.base import cli, mcap_shards
+from train import common, distill, loop, phase1, phase2, vae, wam
 from train.policy import Policy
 from train.wam import WAMTrainConfig, initial_params
 
@@ -51,8 +52,12 @@ def runs(tmp_path_factory):
         sim=(str(root / "data"),), cache_dir=str(root / "cache"), level_weights=(1, 0, 0)
     )
     tiny_loop = loop.LoopConfig(steps=3, batch_size=4, log_every=1, ckpt_every=3)
-    opt = optim.OptimConfig(lr=1e-3, warmup_steps=1, total_steps=3)
-    vae_cfg = dataclasses.replace(vae.PRESETS["tiny"], run_dir=str(root / "vae"), data=data, loop=tiny_loop)
+    opt = optim.OptimConfig(lr=1e-3, warmup_steps=1)
+    tiny_vae = vae.PRESETS["tiny"]
+    vae_opt = dataclasses.replace(tiny_vae.optim, warmup_steps=tiny_loop.steps)  # no longer than the run
+    vae_cfg = dataclasses.replace(
+        tiny_vae, run_dir=str(root / "vae"), data=data, loop=tiny_loop, optim=vae_opt
+    )
     vae_summary = vae.main(vae_cfg)
     model = M.PRESETS["tiny"]
     p1 = WAMTrainConfig(run_dir=str(root / "p1"), phase=1, data=data, vae_run=str(root / "vae"),
@@ -122,7 +127,7 @@ def test_distilled_encoder_regresses_the_vae_latent(runs):
     cfg = dataclasses.replace(
         distill.PRESETS["quick"], run_dir=str(root / "distill"), data=p1.data, vae_run=str(root / "vae"),
         loop=loop.LoopConfig(steps=30, batch_size=4, log_every=10, ckpt_every=30),
-        optim=optim.OptimConfig(lr=3e-3, warmup_steps=2, total_steps=30),
+        optim=optim.OptimConfig(lr=3e-3, warmup_steps=2),
     )  # fmt: skip
     summary = distill.main(cfg)
     # Trained, the regression beats predicting the mean (the standardised targets' variance).

@@ -126,12 +126,12 @@ def test_vae_loss_decreases_when_training():
     params = vae.init(jax.random.PRNGKey(1), cfg)
     rng = np.random.default_rng(2)
     depth = np.full((2, 5, 32, 32), 2.0, np.float32) + rng.random((2, 5, 32, 32), np.float32)
-    ocfg = optim.OptimConfig(lr=3e-3, warmup_steps=0, total_steps=40, weight_decay=0.0, clip_norm=None)
+    ocfg = optim.OptimConfig(lr=3e-3, warmup_steps=0, weight_decay=0.0, clip_norm=None)
 
     @jax.jit
     def step(params, state, key):
         loss, g = jax.value_and_grad(lambda p: vae.loss(p, cfg, key, depth)[0])(params)
-        return *optim.update(g, state, params, ocfg)[:2], loss
+        return *optim.update(g, state, params, ocfg, 40)[:2], loss
 
     state = optim.init(params, ocfg)
     losses = []
@@ -147,12 +147,12 @@ def test_distilled_encoder_shapes_and_regresses_teacher():
     depth = jnp.asarray(np.abs(rand(8, 4, 32, 48)) + 0.5)
     assert distill.apply(params, cfg, jnp.zeros((1, 96, 160))).shape == (1, 6, 10, 4)
     target = jnp.asarray(rand(9, 4, 2, 3, 4)) * 0.5 + jnp.tanh(depth[:, ::16, ::16, None])
-    ocfg = optim.OptimConfig(lr=1e-2, warmup_steps=0, total_steps=80, weight_decay=0.0, clip_norm=None)
+    ocfg = optim.OptimConfig(lr=1e-2, warmup_steps=0, weight_decay=0.0, clip_norm=None)
 
     @jax.jit
     def step(params, state):
         loss, g = jax.value_and_grad(lambda p: distill.loss(p, cfg, depth, target)[0])(params)
-        return *optim.update(g, state, params, ocfg)[:2], loss
+        return *optim.update(g, state, params, ocfg, 80)[:2], loss
 
     state = optim.init(params, ocfg)
     losses = []

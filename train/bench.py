@@ -26,10 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax import flow, model_cost, optim
+from fpjax import flow, model_cost, optim, trace_summary
 from fpjax import joint_attention as ja
 from fpjax import model as M
-from train import loop, trace_summary
+from fpjax.mesh import data_mesh
+from train import loop
 
 PEAK_TFLOPS = {"h100": {"bfloat16": 989.0, "float32": 494.0}, "h200": {"bfloat16": 989.0, "float32": 494.0}}
 
@@ -118,9 +119,9 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
     def loss_fn(params, batch, key):
         return flow.loss(params, mcfg, key, batch, lam=1.0, mask_mode="full")
 
-    ocfg = optim.OptimConfig(lr=1e-4, warmup_steps=10, total_steps=1000)
-    mesh = loop.data_mesh()
-    step = loop.make_train_step(loss_fn, ocfg, cfg.dtype, mesh)
+    ocfg = optim.OptimConfig(lr=1e-4, warmup_steps=10)
+    mesh = data_mesh()
+    step = loop.make_train_step(loss_fn, ocfg, cfg.dtype, mesh, total_steps=1000)
     state = loop.replicate(loop.init_state(M.init(jax.random.key(0), mcfg), ocfg, 0), mesh)
     batches = [
         loop.shard_batch(jax.device_get(synthetic_batch(mcfg, batch_size, jax.random.key(i))), mesh)
@@ -202,11 +203,11 @@ def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profil
 
     @jax.jit
     def plan(weights, key, cond, prev_valid, folded):
-        return flow.sample(weights, mcfg, key, **cond, prev_valid=prev_valid, steps=3, folded=folded)["ctrl"]
+        return flow.sample(weights, mcfg, key, **cond, prev_valid=prev_valid, folded=folded)["ctrl"]
 
     @jax.jit
     def plan_unfolded(params, key, cond, prev_valid):
-        return flow.sample(params, mcfg, key, **cond, prev_valid=prev_valid, steps=3)["ctrl"]
+        return flow.sample(params, mcfg, key, **cond, prev_valid=prev_valid)["ctrl"]
 
     @jax.jit
     def evaluate_once(params, cond, prev_valid):
@@ -216,7 +217,7 @@ def _time_plans(params, mcfg: M.ModelConfig, cfg: BenchConfig, one: dict, profil
                        noisy_action=jnp.zeros((1, 5, 3)), t_action=jnp.ones(1))[1]  # fmt: skip
 
     def prepared(p):  # as train.policy does once per checkpoint -> (weights, folded)
-        return flow.sampling_weights(p), flow.fold_schedule(p, mcfg, 3)
+        return flow.sampling_weights(p), flow.fold_schedule(p, mcfg)  # flow.SAMPLE_STEPS, as the paper
 
     pv = one["prev_valid"]
     weights, folded = prepared(params)
@@ -330,6 +331,6 @@ def main(cfg: BenchConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train import cli
+    from fpjax.base import cli
 
     cli.run_main(main, BenchConfig, PRESETS, prog="train.bench")

@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax import checkpoint, optim, vae
-from train import cli, data
+from fpjax.base import cli
+from train import data
 
 STATS_FILE = "latent_stats.json"
 
@@ -33,8 +34,8 @@ class DataConfig:
     sim: tuple[str, ...] = ()  # level 0: our simulation shards (envs.generate)
     photoreal: tuple[str, ...] = ()  # level 1: photorealistic renders, same shard format
     real: tuple[str, ...] = ()  # level 2: real ROS 2 bags (depth + odometry topics)
-    depth_topic: str = "/camera/depth/image_rect_raw"
-    odom_topic: str = "/odom"
+    depth_topic: str = data.BagConfig.depth_topic  # bags' topics; defaults defined once, in train.rosbag
+    odom_topic: str = data.BagConfig.odom_topic
     depth_scale: float | None = None  # bags' metres per depth unit; none: 0.001 for 16UC1 (mm), 1 for 32FC1
     image_hw: tuple[int, ...] = (480, 848)  # bags' depth image HxW (D455: 480,848); empty: any size
     min_valid_frac: float = 0.1  # a bag with fewer valid depth pixels (after preprocessing) is refused
@@ -117,14 +118,14 @@ class FrozenVAE:
     """The trained VAE of a `train.vae` run: EMA weights, config and latent statistics."""
 
     def __init__(self, run_dir: str):
-        from train.vae import VAETrainConfig
-
         step = checkpoint.latest_step(run_dir)
         if step is None:
             raise FileNotFoundError(f"{run_dir} holds no train.vae checkpoint")
         self.run_dir, self.step = run_dir, step
         saved = checkpoint.load_meta(checkpoint.step_dir(run_dir, step)).config
-        self.cfg: vae.VAEConfig = cli.from_dict(VAETrainConfig, saved).vae
+        # Only the run's VAE section (train.vae.VAETrainConfig.vae), read as fpjax.vae's config: train.vae
+        # sits above this module, so importing its config class here would close an import cycle.
+        self.cfg: vae.VAEConfig = cli.from_dict(vae.VAEConfig, saved["vae"])
         template = vae.init(jax.random.key(0), self.cfg)  # shapes only; overwritten by the load
         self.params, _ = latest_params(run_dir, template)
         stats_path = os.path.join(run_dir, STATS_FILE)

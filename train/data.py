@@ -1,6 +1,6 @@
 """The three-level data pyramid (paper Sec. III-D), read from MCAP, for training.
 
-Sources are our simulation shards (envs.mcap_shards) and recorded ROS 2 bags (train.rosbag), each
+Sources are our simulation shards (fpjax.base.mcap_shards) and recorded ROS 2 bags (train.rosbag), each
 tagged with a pyramid level (0 sim, 1 photoreal, 2 real). Every file is decoded once into a cache
 entry of .npy arrays (unique depth frames, per-sample frame indices, the other DESIGN fields), keyed
 by the file's absolute path, size and mtime plus the reader config, built under a temp name and
@@ -44,11 +44,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from envs.mcap_shards import SAMPLE_SPEC, ShardError, read_shard_frames
-from train.rosbag import BagConfig, DataError, DepthConfig, preprocess_depth, read_bag
+from fpjax.base.mcap_shards import SAMPLE_SPEC, ShardError, read_shard_frames
+from train.rosbag import BagConfig, DataError, read_bag
 
-__all__ = ["BagConfig", "CacheError", "DataError", "DepthConfig", "PyramidConfig", "PyramidDataset"]
-__all__ += ["Prefetcher", "Source", "preprocess_depth"]
+__all__ = ["BagConfig", "CacheError", "DataError", "PyramidConfig", "PyramidDataset", "Prefetcher", "Source"]
 
 CACHE_VERSION = "1"
 NUM_LEVELS = 3
@@ -72,7 +71,7 @@ class Source:
 
     paths: tuple[str, ...]
     level: int
-    kind: str = "shard"  # "shard" (envs.mcap_shards) | "bag" (ROS 2 recording)
+    kind: str = "shard"  # "shard" (fpjax.base.mcap_shards) | "bag" (ROS 2 recording)
     bag: BagConfig = field(default_factory=BagConfig)
 
     def __post_init__(self):

@@ -17,7 +17,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax import checkpoint, distill, optim, vae
-from train import cli, common, loop
+from fpjax.base import cli
+from fpjax.mesh import maybe_initialize_distributed
+from train import common, loop
 from train.bench import call_seconds
 
 
@@ -28,7 +30,7 @@ class DistillTrainConfig:
     vae_run: str = ""  # the train.vae run whose latents are distilled (required)
     encoder: distill.DistillConfig = distill.PRESETS["small"]
     loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=32, ckpt_every=500)
-    optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, total_steps=2000, ema_decay=0.99)
+    optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, ema_decay=0.99)
     eval_batches: int = 4  # held-out batches for the final regression error
 
 
@@ -40,13 +42,13 @@ PRESETS = {
         vae_run="runs/quick/vae",
         encoder=distill.PRESETS["tiny"],
         loop=loop.LoopConfig(steps=60, batch_size=8, log_every=10, ckpt_every=60, resume=True),
-        optim=optim.OptimConfig(lr=3e-3, warmup_steps=10, total_steps=60, ema_decay=0.9),
+        optim=optim.OptimConfig(lr=3e-3, warmup_steps=10, ema_decay=0.9),
         eval_batches=2,
     ),
     "base": DistillTrainConfig(
         encoder=distill.PRESETS["base"],
         loop=loop.LoopConfig(steps=20000, batch_size=128, ckpt_every=2000),
-        optim=optim.OptimConfig(lr=1e-3, warmup_steps=500, total_steps=20000),
+        optim=optim.OptimConfig(lr=1e-3, warmup_steps=500),
     ),
 }
 
@@ -67,7 +69,7 @@ def load_encoder(run_dir: str):
 
 
 def main(cfg: DistillTrainConfig) -> dict:
-    loop.maybe_initialize_distributed()
+    maybe_initialize_distributed()
     if not cfg.vae_run:
         raise ValueError("--vae_run=DIR is required: the frozen VAE whose latents are distilled")
     frozen = common.FrozenVAE(cfg.vae_run)

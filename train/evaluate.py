@@ -4,7 +4,7 @@ Every planner flies the same scenes and start-goal pairs: for sparsity s, trial 
 world key is fold_in(fold_in(seed, s), i) and the speed v, identical across planners. A planner
 replans every 0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
 
-  flowpilot       a train.phase2 run, full joint denoising (3 Euler steps)
+  flowpilot       a train.phase2 run, full joint denoising (the run's sample_steps Euler steps)
   depth_frozen    the same run, video latents held at noise, t_v = 1 (paper Table I ablation)
   action_only     a train.phase2 run of ModelConfig(video=False)
   expert          the privileged planner (upper bound; it sees every obstacle)
@@ -442,6 +442,6 @@ def main(cfg: EvalConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train import cli
+    from fpjax.base import cli
 
     cli.run_main(main, EvalConfig, PRESETS, prog="train.evaluate")

@@ -35,10 +35,11 @@ from mcap.writer import CompressionType, Writer
 
 from envs import closed_loop, forest, quadrotor
 from envs import env as envlib
-from envs import ros2_msgs as msgs
-from envs.mcap_shards import BODY_FRAME_ID, DEPTH_FRAME_ID
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
+from fpjax.base import geometry as geo
+from fpjax.base import ros2_msgs as msgs
+from fpjax.base.mcap_shards import BODY_FRAME_ID, DEPTH_FRAME_ID
 
 WORLD_FRAME_ID = "world"
 METADATA_NAME = "flowpilot_flight"
@@ -161,10 +162,6 @@ def encode_markers(stamp_ns: int, frame_id: str, markers: list[Marker]) -> bytes
     return c.to_bytes()
 
 
-def _yaw_quat(yaw: float) -> tuple:
-    return (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
-
-
 def obstacle_markers(world: forest.World, goal_radius: float) -> list[Marker]:
     """One marker per valid trunk and box of one (unbatched) world, plus start and goal."""
     w = jax.tree.map(np.asarray, world)
@@ -175,7 +172,8 @@ def obstacle_markers(world: forest.World, goal_radius: float) -> list[Marker]:
         out.append(Marker("trees", int(i), CYLINDER, (x, y, h / 2), _IDENTITY, (2 * r, 2 * r, h),
                           (0.45, 0.32, 0.2, 1.0)))  # fmt: skip
     for i in np.flatnonzero(w.box_valid_M):
-        out.append(Marker("boxes", int(i), CUBE, tuple(w.box_center_Mx3[i]), _yaw_quat(float(w.box_yaw_M[i])),
+        q = tuple(geo.yaw_quat(float(w.box_yaw_M[i])).tolist())
+        out.append(Marker("boxes", int(i), CUBE, tuple(w.box_center_Mx3[i]), q,
                           tuple(2 * w.box_half_Mx3[i]), (0.6, 0.6, 0.65, 1.0)))  # fmt: skip
     d = 2 * goal_radius
     out.append(Marker("goal", 0, SPHERE, tuple(w.goal_x3), _IDENTITY, (d, d, d), (0.1, 0.8, 0.2, 0.4)))

@@ -30,7 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from train import cli, common, data
+from fpjax.base import cli
+from train import common, data
 from train.data import PyramidDataset
 
 LATENT_KEY = "latent"  # batch key of the cached clip latents (B, Tz, h, w, C), standardised

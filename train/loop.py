@@ -28,13 +28,13 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import AxisType, NamedSharding
+from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from fpjax import checkpoint, optim
-from train import cli
+from fpjax.base import cli
+from fpjax.mesh import DATA_AXIS, data_mesh
 
-DATA_AXIS = "data"
 COMPUTE_DTYPES = ("float32", "bfloat16", "float16")
 
 
@@ -68,9 +68,15 @@ class LoopConfig:
             raise ValueError(f"LoopConfig.max_minutes={self.max_minutes!r} must be >= 0 (0: no limit)")
 
 
-def validate(loop_cfg: LoopConfig, what: str = "train") -> None:
-    """The checks that need the devices (LoopConfig checks the rest when built): `run` calls it, and
-    a pipeline calls it for every stage before the first one starts."""
+def validate(loop_cfg: LoopConfig, what: str = "train", optim_cfg: optim.OptimConfig | None = None) -> None:
+    """The checks that need the devices, or both sections (each config checks itself when built): `run`
+    calls it, and a pipeline calls it for every stage before the first one starts."""
+    if optim_cfg is not None and optim_cfg.warmup_steps > loop_cfg.steps:
+        # The schedule's length is loop.steps (optim.learning_rate): a longer warmup never ends.
+        raise ValueError(
+            f"{what}: optim.warmup_steps={optim_cfg.warmup_steps} exceeds loop.steps={loop_cfg.steps}, "
+            "the length of the learning-rate schedule"
+        )
     ndev = jax.device_count()
     if loop_cfg.batch_size % ndev:
         raise ValueError(
@@ -88,32 +94,6 @@ class TrainState(NamedTuple):
     skipped: jax.Array
 
 
-def maybe_initialize_distributed() -> None:
-    """Multi-host: call jax.distributed.initialize when the launcher set the settings.
-
-    Reads FLOWPILOT_COORDINATOR (host:port), FLOWPILOT_NUM_PROCESSES and FLOWPILOT_PROCESS_ID.
-    """
-    addr = os.environ.get("FLOWPILOT_COORDINATOR")
-    if not addr or jax.distributed.is_initialized():  # a pipeline's later stages find it done
-        return
-    try:
-        nproc = int(os.environ["FLOWPILOT_NUM_PROCESSES"])
-        pid = int(os.environ["FLOWPILOT_PROCESS_ID"])
-    except (KeyError, ValueError) as err:
-        raise ValueError(
-            "FLOWPILOT_COORDINATOR is set, so FLOWPILOT_NUM_PROCESSES and FLOWPILOT_PROCESS_ID must be "
-            f"integers too ({err})"
-        ) from None
-    jax.distributed.initialize(coordinator_address=addr, num_processes=nproc, process_id=pid)
-
-
-def data_mesh(devices=None):
-    """1-D mesh over all devices (or `devices`). Auto axis types: XLA propagates the batch sharding
-    through vmapped env and model code without sharding annotations inside."""
-    devices = jax.devices() if devices is None else list(devices)
-    return jax.make_mesh((len(devices),), (DATA_AXIS,), (AxisType.Auto,), devices=devices)
-
-
 def init_state(params, optim_cfg: optim.OptimConfig, seed: int) -> TrainState:
     zero = jnp.zeros((), jnp.int32)
     return TrainState(
@@ -126,9 +106,15 @@ def _cast(tree, dtype):
 
 
 def make_train_step(
-    loss_fn: Callable, optim_cfg: optim.OptimConfig, compute_dtype: str = "float32", mesh=None
+    loss_fn: Callable,
+    optim_cfg: optim.OptimConfig,
+    compute_dtype: str = "float32",
+    mesh=None,
+    *,
+    total_steps: int,
 ):
-    """-> jitted `train_step(state, batch) -> (state, metrics)` sharded over `mesh` (default: all devices)."""
+    """-> jitted `train_step(state, batch) -> (state, metrics)` sharded over `mesh` (default: all devices);
+    `total_steps` (the run's loop.steps) is the learning-rate schedule's length."""
     mesh = mesh or data_mesh()
     dtype = jnp.dtype(compute_dtype)
     replicated = NamedSharding(mesh, P())
@@ -147,7 +133,7 @@ def make_train_step(
         # than as a second selection over the ~800 state arrays (XLA fused both forms alike: the
         # H100 step kept its 1,588 kernels; its ~180 loop_select ones are likely the update's own).
         new_params, new_opt, opt_metrics = optim.update(
-            grads, state.opt, state.params, guarded, ok=jnp.isfinite(loss)
+            grads, state.opt, state.params, guarded, total_steps, ok=jnp.isfinite(loss)
         )
         finite = ~opt_metrics["skipped"]
         state = TrainState(
@@ -272,11 +258,11 @@ def _log_skipped(log, pending, desc: str) -> None:
 RESUME_MAY_CHANGE = frozenset(
     {
         "run_dir",  # the checkpoints are the run, not the path they were found under
-        "loop.steps",  # extending (or shortening) a run ...
-        "optim.total_steps",  # ... moves the schedule's end with it
+        "loop.steps",  # extending (or shortening) a run moves the schedule's end with it
+        "optim.total_steps",  # gone (it is loop.steps now); old runs' config.json still carry it
         "loop.max_minutes", "loop.resume", "loop.overwrite",  # how this invocation runs
         "loop.log_every", "loop.ckpt_every", "loop.keep_ckpts", "loop.max_nonfinite",  # bookkeeping
-        "eval_batches", "sample_steps",  # evaluation after training, not the training itself
+        "eval_batches", "sample_steps", "sample_shift",  # evaluation after training, not the training itself
         "data.cache_dir", "cache_latents",  # where latents are cached, and whether: the same numbers
     }
 )  # fmt: skip
@@ -318,7 +304,7 @@ def run(
     config changed outside RESUME_MAY_CHANGE is refused. `flag_prefix` is the command-line section
     of `loop_cfg` (`wam.loop.` in train.phase2), for messages that name a flag.
     """
-    validate(loop_cfg, desc)
+    validate(loop_cfg, desc, optim_cfg)
     # Process 0 alone (it writes the checkpoints): the processes of one multi-host run may share the
     # directory, and each taking the lock would refuse its peers.
     with checkpoint.RunLock(run_dir) if jax.process_index() == 0 else contextlib.nullcontext():
@@ -342,7 +328,7 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
         state, meta = restored
         print(f"{desc}: resumed from step {meta.step} in {run_dir}", file=sys.stderr)
     state = replicate(state, mesh)
-    step_fn = make_train_step(loss_fn, optim_cfg, loop_cfg.compute_dtype, mesh)
+    step_fn = make_train_step(loss_fn, optim_cfg, loop_cfg.compute_dtype, mesh, total_steps=loop_cfg.steps)
     start = int(state.step)
     progress = _Progress(loop_cfg.steps, start, desc)
     log_path = os.path.join(run_dir, "metrics.jsonl")

@@ -20,7 +20,7 @@ PRESETS = {
         phase=1,
         model=M.PRESETS["tiny"],
         loop=loop.LoopConfig(steps=20, batch_size=4, log_every=5, ckpt_every=10),
-        optim=optim.OptimConfig(lr=1e-3, warmup_steps=5, total_steps=20, ema_decay=0.9),
+        optim=optim.OptimConfig(lr=1e-3, warmup_steps=5, ema_decay=0.9),
     ),
     "quick": WAMTrainConfig(
         run_dir="runs/quick/phase1",
@@ -29,14 +29,14 @@ PRESETS = {
         vae_run="runs/quick/vae",
         model=M.PRESETS["tiny"],
         loop=loop.LoopConfig(steps=60, batch_size=8, log_every=10, ckpt_every=60, resume=True),
-        optim=optim.OptimConfig(lr=2e-3, warmup_steps=10, total_steps=60, ema_decay=0.9),
+        optim=optim.OptimConfig(lr=2e-3, warmup_steps=10, ema_decay=0.9),
     ),
     "base": WAMTrainConfig(
         run_dir="runs/phase1",
         phase=1,
         model=M.PRESETS["base"],
         loop=loop.LoopConfig(steps=20000, batch_size=128, compute_dtype="bfloat16", ckpt_every=1000),
-        optim=optim.OptimConfig(lr=3e-4, warmup_steps=1000, total_steps=20000),
+        optim=optim.OptimConfig(lr=3e-4, warmup_steps=1000),
     ),
 }
 
@@ -50,6 +50,6 @@ def main(cfg: WAMTrainConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train import cli
+    from fpjax.base import cli
 
     cli.run_main(main, WAMTrainConfig, PRESETS, prog="train.phase1")

@@ -1,11 +1,13 @@
 """A trained FlowPilot run as a planner: depth + state-goal + speed + previous plan -> 8 control points.
 
 `Policy(run_dir)` loads the newest checkpoint of a train.phase2 run (EMA weights), its config, and
-the frozen VAE it was trained with. The conditioning latent V_c is the VAE's posterior mean of the
-current frame (`vae.encode_frame`, exactly latent frame 0 of the training clip) standardised like in
-training, or the distilled encoder's regression of it when a train.distill run is given (the
-onboard path). `mode="frozen"` is the paper's depth-frozen inference; an action-only run (model
-.video=False) plans the same way without a video stream.
+the frozen VAE it was trained with. It samples with the run's own sampler settings (`sample_steps`,
+`sample_shift` of its config.json, as export.torch does) unless `steps` / `shift` override them.
+The conditioning latent V_c is the VAE's posterior mean of the current frame (`vae.encode_frame`,
+exactly latent frame 0 of the training clip) standardised like in training, or the distilled
+encoder's regression of it when a train.distill run is given (the onboard path). `mode="frozen"` is
+the paper's depth-frozen inference; an action-only run (model.video=False) plans the same way
+without a video stream.
 
 Shapes: B batch, H x W depth, h x w x C latent grid.
 """
@@ -17,12 +19,16 @@ import jax.numpy as jnp
 
 from fpjax import checkpoint, distill, flow, vae
 from fpjax import model as M
-from train import cli, common
+from fpjax.base import cli
+from train import common
 from train.wam import WAMTrainConfig
 
 
 class Policy:
-    def __init__(self, run_dir: str, mode: str = "full", steps: int = 3, distill_run: str = ""):
+    def __init__(
+        self, run_dir: str, mode: str = "full", steps: int | None = None, distill_run: str = "",
+        shift: float | None = None,
+    ):  # fmt: skip
         step = checkpoint.latest_step(run_dir)
         if step is None:
             raise FileNotFoundError(f"{run_dir} holds no checkpoint of a train.phase2 run")
@@ -34,7 +40,9 @@ class Policy:
         template = M.init(jax.random.key(0), self.cfg)  # shapes only; overwritten by the load
         self.params, _ = common.latest_params(run_dir, template)
         self.vae = common.FrozenVAE(self.train_cfg.vae_run)
-        self.mode, self.steps = mode, steps
+        self.mode = mode
+        self.steps = self.train_cfg.sample_steps if steps is None else steps
+        self.shift = self.train_cfg.sample_shift if shift is None else shift
         self._folded = self._weights = None
         self.distill = None
         if distill_run:
@@ -45,7 +53,7 @@ class Policy:
     def consts(self) -> dict:
         """Every array the policy reads: the model's and the encoder's weights, latent statistics."""
         if self._folded is None:  # once per load: the AdaLN modulations of the sampler's fixed grid
-            self._folded = flow.fold_schedule(self.params, self.cfg, self.steps, self.mode)
+            self._folded = flow.fold_schedule(self.params, self.cfg, self.steps, self.mode, self.shift)
             self._weights = flow.sampling_weights(self.params)  # w1/w3 joined, a few stacked arrays
         return {
             "model": self._weights,
@@ -79,6 +87,7 @@ class Policy:
             prev_valid=prev_valid,
             steps=self.steps,
             mode=self.mode,
+            shift=self.shift,
             folded=c["folded"],
         )
 

@@ -44,10 +44,11 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from envs.mcap_shards import FRAME_DT_S, quat_to_rot
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
-from train.depth_preprocess import DepthConfig, preprocess_depth  # noqa: F401 (re-exported)
+from fpjax.base.depth_preprocess import DepthConfig, preprocess_depth
+from fpjax.base.geometry import quat_to_rot
+from fpjax.base.mcap_shards import FRAME_DT_S
 
 _IMAGE, _ODOMETRY = "sensor_msgs/msg/Image", "nav_msgs/msg/Odometry"
 _DEPTH_DTYPES = {"16UC1": "u2", "mono16": "u2", "32FC1": "f4"}
@@ -60,7 +61,7 @@ class DataError(ValueError):
 @dataclass(frozen=True)
 class BagConfig:
     depth_topic: str = "/camera/depth/image_rect_raw"
-    odom_topic: str = "/odometry"
+    odom_topic: str = "/odom"  # the one default; train.common.DataConfig takes it from here
     depth_scale_m: float | None = None  # m per unit; None: 0.001 for 16UC1/mono16 (D455: mm), 1 for 32FC1
     expected_hw: tuple[int, int] | None = (480, 848)  # None: any size, but constant in a bag
     min_valid_frac: float = 0.1  # of the preprocessed pixels over the bag, else the bag is refused

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax import optim, vae
+from fpjax.mesh import maybe_initialize_distributed
 from train import common, loop
 
 
@@ -26,7 +27,7 @@ class VAETrainConfig:
     data: common.DataConfig = common.DataConfig()
     vae: vae.VAEConfig = vae.PRESETS["small"]
     loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=16, ckpt_every=500)
-    optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, total_steps=2000, ema_decay=0.99)
+    optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, ema_decay=0.99)
     eval_batches: int = 4  # held-out batches for the final reconstruction error
 
 
@@ -35,7 +36,7 @@ PRESETS = {
     "tiny": VAETrainConfig(
         vae=vae.PRESETS["tiny"],
         loop=loop.LoopConfig(steps=20, batch_size=4, log_every=5, ckpt_every=10),
-        optim=optim.OptimConfig(lr=2e-3, warmup_steps=5, total_steps=20, ema_decay=0.9),
+        optim=optim.OptimConfig(lr=2e-3, warmup_steps=5, ema_decay=0.9),
         eval_batches=1,
     ),
     "quick": VAETrainConfig(
@@ -43,13 +44,13 @@ PRESETS = {
         data=common.DataConfig(sim=("runs/quick/data",), cache_dir="runs/quick/cache"),
         vae=vae.PRESETS["tiny"],
         loop=loop.LoopConfig(steps=60, batch_size=4, log_every=10, ckpt_every=60, resume=True),
-        optim=optim.OptimConfig(lr=3e-3, warmup_steps=10, total_steps=60, ema_decay=0.9),
+        optim=optim.OptimConfig(lr=3e-3, warmup_steps=10, ema_decay=0.9),
         eval_batches=2,
     ),
     "base": VAETrainConfig(
         vae=vae.PRESETS["base"],
         loop=loop.LoopConfig(steps=20000, batch_size=64, compute_dtype="bfloat16", ckpt_every=2000),
-        optim=optim.OptimConfig(lr=5e-4, warmup_steps=500, total_steps=20000),
+        optim=optim.OptimConfig(lr=5e-4, warmup_steps=500),
     ),
 }
 
@@ -74,7 +75,7 @@ def evaluate(params, cfg: vae.VAEConfig, batches) -> dict:
 
 
 def main(cfg: VAETrainConfig) -> dict:
-    loop.maybe_initialize_distributed()
+    maybe_initialize_distributed()
     ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
     vcfg = cfg.vae
 
@@ -108,6 +109,6 @@ def main(cfg: VAETrainConfig) -> dict:
 
 
 if __name__ == "__main__":
-    from train import cli
+    from fpjax.base import cli
 
     cli.run_main(main, VAETrainConfig, PRESETS, prog="train.vae")

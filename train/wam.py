@@ -5,7 +5,8 @@ Phase 2 (world-action alignment): initialised from a Phase-1 run, both losses, f
 expert labels. Both encode the 9-frame depth clip with the frozen VAE inside the jitted step
 (train.common.encode_clip), so data augmentation or new data need no latent cache.
 
-After training, `plan_error` measures the 3-step sampler against the expert labels on held-out
+After training, `plan_error` measures the run's sampler (`sample_steps`, `sample_shift`: saved in
+config.json, so evaluation and export plan the same way) against the expert labels on held-out
 batches: mean distance in metres between the sampled and the expert trajectory over the horizon.
 """
 
@@ -22,6 +23,7 @@ import numpy as np
 from fpjax import bernstein, flow, optim
 from fpjax import model as M
 from fpjax import statevec as sv
+from fpjax.mesh import maybe_initialize_distributed
 from train import common, latent_cache, loop
 
 
@@ -34,11 +36,12 @@ class WAMTrainConfig:
     init_from: str = ""  # Phase 2: a train.phase1 run directory (empty: from scratch)
     model: M.ModelConfig = M.PRESETS["small"]
     loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=32, ckpt_every=500)
-    optim: optim.OptimConfig = optim.OptimConfig(lr=3e-4, warmup_steps=100, total_steps=2000, ema_decay=0.995)
+    optim: optim.OptimConfig = optim.OptimConfig(lr=3e-4, warmup_steps=100, ema_decay=0.995)
     lam: float = 1.0  # weight of the video loss
     p_drop_prev: float = flow.P_DROP_PREV  # P(previous-trajectory token -> null embedding), CFG-style
     eval_batches: int = 2  # held-out batches for the end-of-run plan error and video loss
-    sample_steps: int = 3  # Euler steps of the sampler (paper: 3)
+    sample_steps: int = flow.SAMPLE_STEPS  # Euler steps of the sampler (paper: 3); eval and export use it
+    sample_shift: float = flow.SAMPLE_SHIFT  # the sampler grid's shift (1: uniform)
     cache_latents: bool = True  # encode every sample once (train.latent_cache) instead of every step
 
     def __post_init__(self):
@@ -50,6 +53,11 @@ class WAMTrainConfig:
             )
         if self.lam < 0:
             raise ValueError(f"WAMTrainConfig.lam={self.lam!r} must be >= 0")
+        if self.sample_steps < 1 or self.sample_shift <= 0:
+            raise ValueError(
+                f"WAMTrainConfig needs sample_steps >= 1 and sample_shift > 0, got {self.sample_steps}, "
+                f"{self.sample_shift}"
+            )
 
 
 def model_batch(frozen: common.FrozenVAE | None, vae_params, batch):
@@ -120,7 +128,7 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
             s = flow.sample(
                 params, cfg.model, k, cond_latent=fb["cond_latent"], state_goal=sg,
                 speed_cmd=fb["speed_cmd"], prev_ctrl=fb["prev_ctrl"], prev_valid=fb["prev_valid"],
-                steps=cfg.sample_steps, mode=mode,
+                steps=cfg.sample_steps, shift=cfg.sample_shift, mode=mode,
             )  # fmt: skip
             out[mode] = jnp.mean(jnp.linalg.norm(bernstein.position(s["ctrl"], t) - ref, axis=-1))
         return out
@@ -130,7 +138,7 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
 
 
 def train(cfg: WAMTrainConfig, desc: str) -> dict:
-    loop.maybe_initialize_distributed()
+    maybe_initialize_distributed()
     if not cfg.vae_run:
         raise ValueError("--vae_run=DIR is required: a train.vae run directory (the frozen VAE)")
     frozen = common.FrozenVAE(cfg.vae_run)

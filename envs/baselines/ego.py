@@ -33,7 +33,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from envs import closed_loop, depth, quadrotor
+from envs import camera, closed_loop, quadrotor
 from envs import expert as expertlib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
@@ -102,17 +102,17 @@ def recenter(m: Map, pos_x3, cfg: EgoConfig) -> Map:
     return Map(jnp.where(ok, moved, 0.0), new)
 
 
-def depth_points(depth_HxW, pos_x3, quat_x4, cam: depth.CameraConfig):
+def depth_points(depth_HxW, pos_x3, quat_x4, cam: camera.CameraConfig):
     """World points of every pixel, (H*W, 3), and their validity (a return), (H*W,)."""
-    cam_pos, cam_R = depth.camera_pose(pos_x3, quat_x4, cam)
+    cam_pos, cam_R = camera.camera_pose(pos_x3, quat_x4, cam)
     d = depth_HxW.reshape(-1)
     pts = cam_pos + jnp.matmul(
-        d[:, None] * jnp.asarray(depth.pixel_dirs(cam)).reshape(-1, 3), cam_R.T, precision=bz.HIGHEST
+        d[:, None] * jnp.asarray(camera.pixel_dirs(cam)).reshape(-1, 3), cam_R.T, precision=bz.HIGHEST
     )
     return pts, d > 0
 
 
-def fuse(m: Map, depth_HxW, pos_x3, quat_x4, cam: depth.CameraConfig, cfg: EgoConfig) -> Map:
+def fuse(m: Map, depth_HxW, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoConfig) -> Map:
     """Re-centre on the drone, then add one frame's returns in the altitude band."""
     m = recenter(m, pos_x3, cfg)
     pts, valid = depth_points(depth_HxW, pos_x3, quat_x4, cam)
@@ -235,7 +235,7 @@ def optimize(free_Kx5x3, ctx, cfg: EgoConfig):
     return jnp.where(ok[best], x[best], free_Kx5x3[0]), jnp.where(ok[best], total[best], jnp.inf)
 
 
-def plan_one(m: Map, obs, pos_x3, quat_x4, cam: depth.CameraConfig, cfg: EgoConfig):
+def plan_one(m: Map, obs, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoConfig):
     """Fuse this frame, then optimize -> (map, ctrl_8x3 ego frame)."""
     m = fuse(m, obs.depth_HxW, pos_x3, quat_x4, cam, cfg)
     field = distance_field(occupied(m, cfg), cfg)

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import closed_loop, depth
+from envs import camera, closed_loop
 from envs import expert as expertlib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
@@ -105,12 +105,12 @@ def window_min(table_LxHpxWp, row_P, col_P, k_P, max_window: int):
     return jnp.minimum(jnp.minimum(t[a, r0, c0], t[a, r0, c1]), jnp.minimum(t[a, r1, c0], t[a, r1, c1]))
 
 
-def camera_in_ego(q_ego_x4, cam: depth.CameraConfig):
+def camera_in_ego(q_ego_x4, cam: camera.CameraConfig):
     """Camera position and rotation (camera to ego) from the ego attitude (roll and pitch only)."""
-    return depth.camera_pose(jnp.zeros(3), q_ego_x4, cam)
+    return camera.camera_pose(jnp.zeros(3), q_ego_x4, cam)
 
 
-def classify(table, pts_Px3, cam_pos_x3, cam_R_3x3, radius, cfg: YopoConfig, cam: depth.CameraConfig):
+def classify(table, pts_Px3, cam_pos_x3, cam_R_3x3, radius, cfg: YopoConfig, cam: camera.CameraConfig):
     """Per ego-frame point: (hit, unknown) booleans for a sphere of `radius`, (P,), (P,)."""
     pc = jnp.matmul(
         pts_Px3 - cam_pos_x3, cam_R_3x3, precision=bz.HIGHEST
@@ -187,7 +187,7 @@ def score(ctrl_Cx8x3, depth_HxW, s_25, speed, prev_8x3, prev_valid, cfg: YopoCon
     )
 
 
-def plan_one(depth_HxW, s_25, speed, prev_8x3, prev_valid, cfg: YopoConfig, cam: depth.CameraConfig):
+def plan_one(depth_HxW, s_25, speed, prev_8x3, prev_valid, cfg: YopoConfig, cam: camera.CameraConfig):
     """One replan of one world from its observation -> (ctrl_8x3 ego frame, cost)."""
     speed = jnp.maximum(jnp.asarray(speed, jnp.float32), 0.5)
     goal = s_25[sv.PG]

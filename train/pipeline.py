@@ -1,0 +1,424 @@
+"""`python -m train.pipeline`: the whole paper pipeline, time-boxed and resumable.
+
+Expert data -> VAE -> distilled V_c encoder -> Phase 1 -> Phase 2 (-> the action-only variant) ->
+the closed-loop grid (-> the benchmarks), each stage's `main(cfg)` in this process. The `gpu` preset
+(also `base`) sizes it for one GPU, `quick` smoke-tests it on a CPU in minutes. Training stages
+resume (a rerun continues or skips what is done) and stop at their step count or their `*.minutes`
+cap (loop.max_minutes), whichever comes first; every stage also has a hard `*.timeout_s` wall limit.
+Every stage's config is checked before the first one starts.
+
+train.phase2's quick end-to-end job builds its missing upstream runs here too (`upstream_stages`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from fpjax import model as M
+from fpjax import optim
+from fpjax.base import cli
+from fpjax.mesh import maybe_initialize_distributed
+from train import common, loop
+from train.wam import WAMTrainConfig
+
+
+class Stage(NamedTuple):
+    name: str
+    message: str  # printed when it starts
+    run: Callable  # the entry point's main
+    cfg: Any  # its config (or argv for the argparse benchmarks)
+    timeout_s: float = 0.0  # hard wall limit; 0: none
+    required: bool = True  # False: a failure is reported and the pipeline goes on without it
+
+
+class StageTimeout(RuntimeError):
+    pass
+
+
+# ---------------------------------------------------------------------------------------------
+# train.phase2's upstream: whatever the Phase-2 config leaves empty, built on the quick presets
+
+
+def distill_dir(root: str, distill_run: str = "") -> str:
+    """The distilled-encoder run evaluation and export use: the given one, or the one built under root."""
+    if distill_run or not root:
+        return distill_run
+    return os.path.join(root, "distill")
+
+
+def upstream_stages(wam: WAMTrainConfig, root: str, distill_run: str = "") -> tuple[list, WAMTrainConfig]:
+    """The stages that build what `wam` leaves empty under `root` (data, VAE, the distilled encoder
+    unless `distill_run` is given, Phase 1), on the stages' quick presets, and the Phase-2 config
+    they lead to."""
+    from envs import generate
+    from train import distill, phase1, vae
+
+    stages = []
+
+    def stage(name, what, path, run, stage_cfg):
+        found = " (exists: resuming it, or done already)" if os.path.exists(path) else ""
+        stages.append(Stage(name, f"phase2: {what} in {path}{found}", run, stage_cfg))
+
+    data_cfg = wam.data
+    if data_cfg.empty:
+        out = os.path.join(root, "data")
+        stage("generate", "no data given; a small expert dataset", out, generate.main,
+              dataclasses.replace(generate.PRESETS["quick"], out_dir=out))  # fmt: skip
+        data_cfg = common.DataConfig(sim=(out,), cache_dir=os.path.join(root, "cache"))
+    vae_run = wam.vae_run
+    if not vae_run:
+        vae_run = os.path.join(root, "vae")
+        stage("vae", "no --wam.vae_run given; a quick VAE", vae_run, vae.main,
+              dataclasses.replace(vae.PRESETS["quick"], run_dir=vae_run, data=data_cfg))  # fmt: skip
+    if not distill_run:
+        enc = distill_dir(root)
+        enc_cfg = dataclasses.replace(distill.PRESETS["quick"], run_dir=enc, data=data_cfg, vae_run=vae_run)
+        stage("distill", "no --distill_run given; a distilled V_c encoder (for export)", enc, distill.main,
+              enc_cfg)  # fmt: skip
+    init_from = wam.init_from
+    if not init_from and wam.model.video:
+        init_from = os.path.join(root, "phase1")
+        p1 = dataclasses.replace(
+            phase1.PRESETS["quick"], run_dir=init_from, data=data_cfg, vae_run=vae_run, model=wam.model
+        )
+        stage("phase1", "no --wam.init_from given; Phase 1", init_from, phase1.main, p1)
+    return stages, dataclasses.replace(wam, data=data_cfg, vae_run=vae_run, init_from=init_from)
+
+
+def validate(given: WAMTrainConfig | None, stages: list, wam: WAMTrainConfig | None = None) -> None:
+    """Every stage's config against the devices, and the runs given, before the first stage starts:
+    a bad value fails in a second rather than after data generation, the VAE and Phase 1."""
+    import jax
+
+    if wam is not None and wam.phase != 2:
+        raise cli.ConfigError(f"train.phase2 needs --wam.phase=2, got {wam.phase}")
+    if given is not None:
+        for flag, path in (("--wam.vae_run", given.vae_run), ("--wam.init_from", given.init_from)):
+            if path and not os.path.isdir(path):
+                raise cli.ConfigError(f"{flag}={path}: no such run directory")
+    try:
+        for st in stages:
+            if st.name == "generate":
+                if st.cfg.worlds % jax.local_device_count():
+                    raise ValueError(
+                        f"generate: worlds={st.cfg.worlds} is not divisible by the "
+                        f"{jax.local_device_count()} local devices"
+                    )
+            elif hasattr(st.cfg, "loop"):
+                loop.validate(st.cfg.loop, st.name, st.cfg.optim)
+        if wam is not None:
+            loop.validate(wam.loop, "phase2", wam.optim)
+    except ValueError as err:
+        raise cli.ConfigError(str(err)) from None
+
+
+def build_upstream(wam: WAMTrainConfig, root: str, distill_run: str = "") -> WAMTrainConfig:
+    """Fill in the data, VAE, encoder and Phase-1 runs that `wam` leaves empty, building them if needed."""
+    stages, full = upstream_stages(wam, root, distill_run)
+    validate(wam, stages, full)
+    for st in stages:
+        print(st.message, file=sys.stderr)
+        st.run(st.cfg)
+    return full
+
+
+def say_resuming(wam: WAMTrainConfig, prog: str = "phase2") -> None:
+    if wam.loop.resume and not wam.loop.overwrite and os.path.isdir(wam.run_dir):
+        print(
+            f"{prog}: {wam.run_dir} exists; resuming (the quick preset resumes; other presets refuse an "
+            "existing run directory unless --wam.loop.resume=true or --wam.loop.overwrite=true)",
+            file=sys.stderr,
+        )
+
+
+def next_steps(wam: WAMTrainConfig, quick: bool, distill_run: str = "") -> list[str]:
+    """The commands that take the run just written further: closed-loop evaluation and export, both
+    with the distilled encoder when there is one (so the evaluated planner is the exported one)."""
+    root = os.path.dirname(os.path.normpath(wam.run_dir)) or "."
+    eval_dir, model_file = os.path.join(root, "eval"), os.path.join(root, "flowpilot.pt")
+    preset = " --preset=quick" if quick else ""
+    enc_eval = f" --distill_run={distill_run}" if distill_run else ""
+    enc_export = f" --distill={distill_run}" if distill_run else " --distill=DISTILL_RUN"
+    onnx_file = os.path.splitext(model_file)[0] + ".onnx"
+    return [
+        f"python -m train.evaluate --flowpilot_run={wam.run_dir}{enc_eval} --out_dir={eval_dir}{preset}",
+        f"python -m export.torch --ckpt={wam.run_dir}{enc_export} --out={model_file}",
+        f"python -m export.onnx --model={model_file} --out={onnx_file}",
+    ]
+
+
+def report(prog: str, summary: dict, path: str) -> None:
+    """Print a run's summary, one key a line, and write it as JSON."""
+    print(f"{prog} summary:")
+    for k, v in summary.items():
+        print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+    common.write_json_atomic(path, summary)
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole pipeline
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainBox:
+    """One training stage's length, batch and time boxes."""
+
+    steps: int  # loop.steps: also the length of the LR schedule
+    batch_size: int
+    minutes: float = 0.0  # loop.max_minutes: checkpoint and stop at the first log step past it; 0: none
+    timeout_s: float = 0.0  # hard wall limit of the stage (the cap above is the graceful one); 0: none
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    root: str = "runs/gpu"  # every run, the data and the evaluation go under here
+    presets: str = "base"  # which preset of each stage module the hyperparameters start from
+    model: str = "base"  # fpjax.model preset
+    vae_model: str = "base"  # fpjax.vae preset
+    encoder: str = "base"  # fpjax.distill preset of the onboard V_c encoder
+    worlds: int = 1024  # envs.generate: parallel worlds
+    segments: int = 1  # shards per process
+    segment_steps: int = 300  # replans per world per shard (0.1 s each)
+    sample_every: int = 3  # keep every n-th replan as a training sample
+    generate_timeout_s: float = 420.0
+    vae: TrainBox = TrainBox(steps=3000, batch_size=64, minutes=3.5, timeout_s=600)
+    distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
+    phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
+    phase2: TrainBox = TrainBox(steps=16000, batch_size=128, minutes=5.0, timeout_s=900)
+    action_only: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=1.5, timeout_s=600)
+    with_action_only: bool = False  # also train the action-only variant (no video stream, no Phase 1)
+    warmup_steps: int | None = 300  # every training stage's LR warmup; None: each stage preset's own
+    compute_dtype: str = "bfloat16"
+    log_every: int = 50
+    ckpt_every: int = 1000
+    trials: int = 20  # train.evaluate: trials per grid cell
+    speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
+    evaluate_timeout_s: float = 600.0
+    bench: bool = False  # also run envs.bench, train.bench and export.bench, results under root/bench
+    bench_timeout_s: float = 300.0
+
+
+_QUICK_BOXES = dict(
+    vae=TrainBox(steps=60, batch_size=4),
+    distill=TrainBox(steps=60, batch_size=8),
+    phase1=TrainBox(steps=60, batch_size=8),
+    phase2=TrainBox(steps=150, batch_size=8),
+    action_only=TrainBox(steps=150, batch_size=8),
+)
+
+PRESETS = {
+    "gpu": PipelineConfig(),
+    "base": PipelineConfig(),
+    "quick": PipelineConfig(
+        root="runs/quick",
+        presets="quick",
+        model="tiny",
+        vae_model="tiny",
+        encoder="tiny",
+        worlds=8,
+        segment_steps=150,
+        sample_every=1,
+        warmup_steps=None,  # the quick presets' own, so train.phase2's quick runs resume as these
+        compute_dtype="float32",
+        log_every=10,
+        ckpt_every=60,
+        trials=2,
+        speeds=(5.0, 8.0),
+        generate_timeout_s=0.0,  # a CPU's speed varies too much for a wall limit to mean anything
+        evaluate_timeout_s=0.0,
+        bench_timeout_s=0.0,
+        **_QUICK_BOXES,
+    ),
+}
+
+# The Phase-2 hyperparameters of train.phase2's presets of the same name (tests/test_pipeline.py
+# checks they agree; this module cannot import train.phase2, which imports it).
+PHASE2_OPTIM = {
+    "quick": optim.OptimConfig(lr=2e-3, warmup_steps=15, ema_decay=0.95),
+    "base": optim.OptimConfig(lr=2e-4, warmup_steps=1000),
+}
+
+
+def _train_cfg(base, cfg: PipelineConfig, run_dir: str, box: TrainBox, data: common.DataConfig, **kw):
+    lp = dataclasses.replace(
+        base.loop,
+        steps=box.steps,
+        batch_size=box.batch_size,
+        max_minutes=box.minutes,
+        resume=True,
+        overwrite=False,
+        log_every=cfg.log_every,
+        ckpt_every=cfg.ckpt_every,
+        compute_dtype=cfg.compute_dtype,
+    )
+    # The schedule's length is loop.steps; a warmup longer than the run would never end.
+    warmup = base.optim.warmup_steps if cfg.warmup_steps is None else cfg.warmup_steps
+    opt = dataclasses.replace(base.optim, warmup_steps=min(warmup, box.steps))
+    return dataclasses.replace(base, run_dir=run_dir, data=data, loop=lp, optim=opt, **kw)
+
+
+def plan(cfg: PipelineConfig) -> list[Stage]:
+    """Every stage of the pipeline with its full config, paths under `cfg.root`."""
+    from envs import generate
+    from fpjax import distill as fdistill
+    from fpjax import vae as fvae
+    from train import distill, evaluate, phase1, vae, wam
+
+    if cfg.presets not in PHASE2_OPTIM:
+        raise cli.ConfigError(f"--presets={cfg.presets!r}: one of {', '.join(PHASE2_OPTIM)}")
+    for flag, name, table in (("--model", cfg.model, M.PRESETS), ("--vae_model", cfg.vae_model, fvae.PRESETS),
+                              ("--encoder", cfg.encoder, fdistill.PRESETS)):  # fmt: skip
+        if name not in table:
+            raise cli.ConfigError(f"{flag}={name!r}: one of {', '.join(table)}")
+    root, p = cfg.root, cfg.presets
+    path = lambda *parts: os.path.join(root, *parts)  # noqa: E731
+    data = common.DataConfig(sim=(path("data"),), cache_dir=path("cache"))
+    model = M.PRESETS[cfg.model]
+    gen = dataclasses.replace(
+        generate.PRESETS[p], out_dir=path("data"), worlds=cfg.worlds, segments=cfg.segments,
+        segment_steps=cfg.segment_steps, sample_every=cfg.sample_every,
+    )  # fmt: skip
+    vae_cfg = _train_cfg(vae.PRESETS[p], cfg, path("vae"), cfg.vae, data, vae=fvae.PRESETS[cfg.vae_model])
+    enc_cfg = _train_cfg(distill.PRESETS[p], cfg, path("distill"), cfg.distill, data, vae_run=path("vae"),
+                         encoder=fdistill.PRESETS[cfg.encoder])  # fmt: skip
+    p1 = _train_cfg(
+        phase1.PRESETS[p], cfg, path("phase1"), cfg.phase1, data, vae_run=path("vae"), model=model
+    )
+    p2_base = wam.WAMTrainConfig(phase=2, model=model, optim=PHASE2_OPTIM[p], loop=p1.loop)
+    p2 = _train_cfg(
+        p2_base, cfg, path("phase2"), cfg.phase2, data, vae_run=path("vae"), init_from=path("phase1")
+    )
+    ao = _train_cfg(p2_base, cfg, path("action_only"), cfg.action_only, data, vae_run=path("vae"),
+                    model=dataclasses.replace(model, video=False))  # fmt: skip
+    planners = ("flowpilot", "depth_frozen", "expert", "yopo", "ego")
+    ev = dataclasses.replace(
+        evaluate.PRESETS["quick" if p == "quick" else "default"], flowpilot_run=path("phase2"),
+        distill_run=path("distill"), trials=cfg.trials, speeds=cfg.speeds, out_dir=path("eval"),
+        planners=planners + (("action_only",) if cfg.with_action_only else ()),
+        action_only_run=path("action_only") if cfg.with_action_only else "",
+    )  # fmt: skip
+    stages = [
+        Stage("generate", f"expert data in {gen.out_dir}", generate.main, gen, cfg.generate_timeout_s),
+        Stage("vae", f"the VAE in {vae_cfg.run_dir}", vae.main, vae_cfg, cfg.vae.timeout_s),
+        Stage(
+            "distill", f"the V_c encoder in {enc_cfg.run_dir}", distill.main, enc_cfg, cfg.distill.timeout_s
+        ),
+        Stage("phase1", f"Phase 1 in {p1.run_dir}", phase1.main, p1, cfg.phase1.timeout_s),
+        Stage("phase2", f"Phase 2 in {p2.run_dir}", _trainer("phase2"), p2, cfg.phase2.timeout_s),
+    ]
+    if cfg.with_action_only:  # the paper's action-only model: no video stream, so no Phase 1
+        what = f"the action-only model in {ao.run_dir}"
+        stages.append(
+            Stage("action_only", what, _trainer("action_only"), ao, cfg.action_only.timeout_s, False)
+        )
+    stages.append(
+        Stage("evaluate", f"the closed-loop grid in {ev.out_dir}", evaluate.main, ev, cfg.evaluate_timeout_s)
+    )
+    if cfg.bench:
+        stages += _bench_stages(cfg)
+    return stages
+
+
+def _trainer(desc: str) -> Callable:
+    """train.phase2's training (train.wam.train) as a stage, its summary written beside the run."""
+
+    def run(wam_cfg: WAMTrainConfig) -> dict:
+        from train import wam
+
+        summary = wam.train(wam_cfg, desc)
+        report(desc, summary, os.path.join(wam_cfg.run_dir, "summary.json"))
+        return summary
+
+    return run
+
+
+def _bench_stages(cfg: PipelineConfig) -> list[Stage]:
+    from train import bench
+
+    out = os.path.join(cfg.root, "bench")
+    quick = cfg.presets == "quick"
+    tb = dataclasses.replace(
+        bench.PRESETS["cpu" if quick else "default"], out=os.path.join(out, "train_bench.json")
+    )
+
+    def argv_main(module: str) -> Callable:
+        def run(argv):
+            import importlib
+
+            return importlib.import_module(module).main(argv)
+
+        return run
+
+    env_argv = ["--quick"] if quick else []
+    exp_argv = ["--preset=tiny", "--runs=20", "--device=cpu"] if quick else ["--device=cuda"]
+    exp_argv += ["--json", os.path.join(out, "export_bench.json")]
+    t = cfg.bench_timeout_s
+    return [
+        Stage("envs.bench", "envs.bench", argv_main("envs.bench"), env_argv, t, required=False),
+        Stage("train.bench", f"train.bench -> {tb.out}", bench.main, tb, t, required=False),
+        Stage("export.bench", "export.bench", argv_main("export.bench"), exp_argv, t, required=False),
+    ]
+
+
+@contextlib.contextmanager
+def _time_box(name: str, seconds: float):
+    """Raise StageTimeout in the stage once it has run `seconds` (main thread, POSIX only)."""
+    main_thread = threading.current_thread() is threading.main_thread()
+    if seconds <= 0 or not hasattr(signal, "setitimer") or not main_thread:
+        yield
+        return
+
+    def expire(signum, frame):
+        raise StageTimeout(f"{name} ran past its {seconds:g} s time box; a rerun resumes it")
+
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def main(cfg: PipelineConfig) -> dict:
+    maybe_initialize_distributed()
+    stages = plan(cfg)
+    validate(None, stages)
+    done: dict = {}
+    for st in stages:
+        if st.name == "evaluate" and "action_only" in done and done["action_only"]["status"] != "ok":
+            ev = st.cfg
+            planners = tuple(x for x in ev.planners if x != "action_only")
+            st = st._replace(cfg=dataclasses.replace(ev, planners=planners, action_only_run=""))
+        print(f"=== {st.name} start {time.strftime('%H:%M:%S')}: {st.message}", file=sys.stderr)
+        t0 = time.perf_counter()
+        try:
+            with _time_box(st.name, st.timeout_s):
+                st.run(st.cfg)
+            status = "ok"
+        except Exception as err:
+            if st.required:
+                raise
+            status = f"failed: {type(err).__name__}: {err}"
+        done[st.name] = {"status": status, "wall_s": round(time.perf_counter() - t0, 1)}
+        print(f"=== {st.name} {status} in {done[st.name]['wall_s']} s", file=sys.stderr)
+    summary = {"root": cfg.root, "stages": done}
+    common.write_json_atomic(os.path.join(cfg.root, "pipeline.json"), summary)
+    print("pipeline:", ", ".join(f"{k} {v['status']} ({v['wall_s']} s)" for k, v in done.items()))
+    p2 = next(st.cfg for st in stages if st.name == "phase2")
+    print("next (export the planner evaluated above):")
+    for line in next_steps(p2, quick=cfg.presets == "quick", distill_run=distill_dir(cfg.root))[1:]:
+        print(f"  {line}")
+    return summary
+
+
+if __name__ == "__main__":
+    cli.run_main(main, PipelineConfig, PRESETS, prog="train.pipeline")
