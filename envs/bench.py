@@ -80,7 +80,7 @@ def baseline_renderer(world0: forest.World, cam: camera.CameraConfig):
         return jnp.where(hit, dist_P, 0.0).reshape(cam.height, cam.width)
 
     # Geom poses and sizes are arguments, not constants: XLA would otherwise constant-fold the scene
-    # for ages (the infinite ground plane's size test alone took 10 s per compile on the H100).
+    # for ages (the infinite ground plane's size test alone dominated each compile).
     fn = jax.jit(jax.vmap(one, in_axes=(None, None, None, 0, 0)))
     size = jnp.asarray(model.geom_size)
     return (lambda pos_Bx3, quat_Bx4: fn(size, dx.geom_xpos, dx.geom_xmat, pos_Bx3, quat_Bx4)), model.ngeom

@@ -35,7 +35,7 @@ class CameraConfig:
     k_trees: int = 16  # trunks ray-cast per tile before the fallback loop
     k_boxes: int = 12  # boxes ray-cast per tile before the fallback loop
     # "auto": envs.depth_pallas on a GPU (one Triton kernel per tile, looping over that tile's own
-    # culling survivors: 8.6x envs.depth's frames/s on an H100), envs.depth elsewhere;
+    # culling survivors, the faster on a GPU: results/envs_bench.json), envs.depth elsewhere;
     # "xla": envs.depth; "pallas": envs.depth_pallas (interpreted off a GPU: slow).
     backend: str = "auto"
 

@@ -60,7 +60,8 @@ class ExpertConfig:
     refine_steps: int = 3
     refine_lr: float = 0.02
     # Privileged navigation function (envs.guide): progress by path distance, the fan around its
-    # downhill direction. Off by default: the forest grid's 99-100 % was measured without it.
+    # downhill direction. Off by default: the forest grid and the data generator use the plain
+    # expert; train.evaluate turns it on for the indoor expert row.
     guide: bool = False
     guide_grid: guidelib.GuideConfig = guidelib.GuideConfig()
 

@@ -38,8 +38,7 @@ API:
     sampling_weights(params) -> the weights as `sample` reads them fastest, once per checkpoint:
         w1 and w3 joined (fpjax.model.inference_params) and packed into a few stacked arrays, so a
         jitted plan takes ~34 argument buffers instead of ~200 (each costs the runtime host work
-        per call; on an H100 the base plan ran 0.02-0.29 ms faster this way in three runs). `sample`
-        takes either form.
+        per call). `sample` takes either form.
 """
 
 from __future__ import annotations

@@ -272,9 +272,8 @@ def _whole(shape):
 
 # Warps per Triton program, per kernel, read when a layout is first built (`_build` caches: to try
 # others, set them and call `_build.cache_clear()` before tracing).
-# On an H100 8 warps made the batch-256 step's forward 0.75 ms against
-# 0.42 ms and its backward no faster; at batch 1 (8 programs) the forward kernel took 8.1 us per
-# call with 8 warps against 7.5 us with 4 (the plans' wall times differed by less than their noise).
+# Four: more warps per program slowed the large-batch forward and did not speed up the backward or
+# the batch-1 kernel.
 NUM_WARPS = {"joint_attention_fwd": 4, "joint_attention_bwd": 4}
 
 

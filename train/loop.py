@@ -130,8 +130,7 @@ def make_train_step(
         (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
         grads = _cast(grads, jnp.float32)
         # One guard (loss and gradient norm finite), applied element-wise inside the update rather
-        # than as a second selection over the ~800 state arrays (XLA fused both forms alike: the
-        # H100 step kept its 1,588 kernels; its ~180 loop_select ones are likely the update's own).
+        # than as a second selection over every state array.
         new_params, new_opt, opt_metrics = optim.update(
             grads, state.opt, state.params, guarded, total_steps, ok=jnp.isfinite(loss)
         )
