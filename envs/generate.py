@@ -1,6 +1,7 @@
 """`python -m envs.generate`: roll the privileged expert out in many worlds and write MCAP shards.
 
-Work is cut into segments: segment j resets every world slot from key fold_in(seed, process, j),
+Work is cut into segments: segment j resets every world slot from key fold_in(root, process, j), root
+the training scene set's generator stream (envs.scenes: no evaluation scene comes from it),
 flies `segment_steps` replans with auto-reset, and becomes exactly one shard (fpjax.base.mcap_shards,
 written atomically). A rerun counts this process's complete shards and resumes at the next segment,
 so nothing written is redone or lost, and the data are identical to an uninterrupted run.
@@ -32,13 +33,14 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from envs import closed_loop
+from envs import closed_loop, scenes
 from envs import env as envlib
 from envs import expert as expertlib
 from fpjax import bernstein as bz
 from fpjax.base import mcap_shards
 
 FUTURE = 8
+GENERATOR_STREAM = 0  # the expert's flights; train.dagger's rounds use streams 1, 2, ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +52,7 @@ class GenerateConfig:
     chunk_steps: int = 50  # replans per jitted scan
     sample_every: int = 1
     seed: int = 0
+    scene_set: str = "train"  # envs.scenes: training data fly only the "train" set's worlds
     level: int = 0  # pyramid level of the output: 0 sim
     write: bool = True  # False: roll out and count only (benchmark)
     env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
@@ -61,6 +64,7 @@ class GenerateConfig:
                 raise ValueError(f"GenerateConfig.{name}={getattr(self, name)!r} must be >= 1")
         if not self.env.auto_reset:
             raise ValueError("GenerateConfig.env.auto_reset must be True for data generation")
+        scenes.check(self.scene_set, "GenerateConfig.scene_set")
         if self.level not in (0, 1, 2):
             raise ValueError(f"GenerateConfig.level={self.level!r} must be 0, 1 or 2")
 
@@ -162,7 +166,7 @@ def _shard_worlds(tree, mesh):
 def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress):
     """Fly one segment; `on_samples(rows, stamp_ns)` receives sample batches and each sample's
     simulation time in ns (None: only count them). Returns episode counts."""
-    key = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.seed), jax.process_index()), segment)
+    key = scenes.stream_key(cfg.seed, cfg.scene_set, GENERATOR_STREAM, jax.process_index(), segment)
     k_reset, k_run = jax.random.split(key)
     state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
     state = _shard_worlds(state, mesh)

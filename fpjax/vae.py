@@ -150,6 +150,36 @@ def l1_valid(depth_hat, depth):
     return jnp.sum(jnp.abs(depth_hat - depth) * valid) / jnp.maximum(jnp.sum(valid), 1.0)
 
 
+EDGE_JUMP_M = 0.5  # a depth step this large between neighbouring pixels is an object boundary
+
+
+def edge_mask(depth):
+    """Pixels within one pixel (4-neighbourhood) of an object boundary of the target: a depth jump of
+    at least EDGE_JUMP_M between valid neighbours, or a valid pixel beside an invalid (too far) one."""
+    d, valid = depth, depth > 0
+    jump_x = (jnp.abs(d[..., :, 1:] - d[..., :, :-1]) >= EDGE_JUMP_M) | (
+        valid[..., :, 1:] != valid[..., :, :-1]
+    )
+    jump_y = (jnp.abs(d[..., 1:, :] - d[..., :-1, :]) >= EDGE_JUMP_M) | (
+        valid[..., 1:, :] != valid[..., :-1, :]
+    )
+    lead = [(0, 0)] * (d.ndim - 2)
+
+    def pad(a, rows, cols):  # a pair's flag onto each of its two pixels
+        return jnp.pad(a, lead + [rows, cols])
+
+    m = pad(jump_x, (0, 0), (0, 1)) | pad(jump_x, (0, 0), (1, 0))
+    m = m | pad(jump_y, (0, 1), (0, 0)) | pad(jump_y, (1, 0), (0, 0))
+    return m & valid
+
+
+def edge_l1(depth_hat, depth):
+    """Mean |depth_hat - depth| in metres over the target's boundary pixels (`edge_mask`): blurred
+    edges, invisible in a frame-wide mean dominated by smooth ground and sky, show here."""
+    m = edge_mask(depth).astype(depth_hat.dtype)
+    return jnp.sum(jnp.abs(depth_hat - depth) * m) / jnp.maximum(jnp.sum(m), 1.0)
+
+
 def kl_divergence(mean, logvar):
     """KL(N(mean, exp(logvar)) || N(0, 1)) per latent element, averaged."""
     return 0.5 * jnp.mean(jnp.square(mean) + jnp.exp(logvar) - 1.0 - logvar)

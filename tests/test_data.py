@@ -272,3 +272,57 @@ def test_npy_digest_of_a_large_file_sees_lost_pages(tmp_path):
     with open(path, "r+b") as f:
         f.truncate(5 << 20)
     assert "its header ((1048576,), float64) needs" in td.npy_problem(path)
+
+
+# --- the validation split ---------------------------------------------------------------------------
+
+
+def test_validation_holds_out_whole_worlds_that_training_never_draws(tmp_path):
+    rng = np.random.default_rng(4)
+    batches = [episode_batch(rng, 5, world=w, episode=100 + w) for w in range(20)]
+    with ms.ShardWriter(str(tmp_path / "sim"), 1 << 30, {**META, "level": 0}) as w:
+        for b in batches:
+            w.add(b)
+    cfg = td.PyramidConfig(sources=(td.Source((str(tmp_path / "sim"),), 0),), level_weights=(1.0, 0.0, 0.0),
+                           cache_dir=str(tmp_path / "cache"), val_frac=0.25)  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # levels 1, 2 have weight 0 here: no warning expected anyway
+        ds = td.PyramidDataset(cfg, batch_size=6)
+    world_of_row = ds.gather(np.arange(len(ds)), depth=False)["world_id"]
+    val_worlds = set(ds.val_worlds.tolist())
+    # The split is the hash's: world w is held out iff splitmix64(w) / 2^64 < val_frac (float64 here).
+    want = {w for w in range(20) if _splitmix_unit(w) < 0.25}
+    assert val_worlds == want and 0 < len(want) < 20
+    train_rows = np.concatenate([ds.sample_rows(k) for k in range(300)])
+    assert not val_worlds & set(world_of_row[train_rows].tolist())  # training never draws a held-out world
+    assert set(world_of_row[train_rows].tolist()) == set(range(20)) - val_worlds  # and reaches the others
+    val = ds.val_batches(3)
+    seen = np.concatenate([b["world_id"] for b in val])
+    assert set(seen.tolist()) <= val_worlds and len(seen) == 18
+    np.testing.assert_array_equal(val[1]["state_goal"], ds.val_batch(1)["state_goal"])  # fixed order
+    halves = [td.PyramidDataset(cfg, 6, process_index=p, process_count=2).val_batch(2)["episode_id"]
+              for p in (0, 1)]  # fmt: skip
+    np.testing.assert_array_equal(np.concatenate(halves), ds.val_batch(2)["episode_id"])
+    s = ds.split_summary()
+    assert s["val_worlds"] == len(want) and s["train_worlds"] + s["val_worlds"] == 20
+    assert s["val_rows"] == 5 * len(want) and s["train_rows"] + s["val_rows"] == len(ds) == 100
+
+
+def _splitmix_unit(w: int) -> float:
+    """splitmix64 of w in Python integers (the reference for train.data.world_hash)."""
+    m = (1 << 64) - 1
+    z = (w + 0x9E3779B97F4A7C15) & m
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & m
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & m
+    z ^= z >> 31
+    return (z >> 11) / float(1 << 53)
+
+
+def test_validation_worlds_edge_cases():
+    ids = np.arange(10, dtype=np.int64)
+    assert len(td.validation_worlds(ids, 0.0)) == 0
+    assert len(td.validation_worlds(ids[:1], 0.5)) == 0  # one world: it trains, nothing to hold out
+    assert len(td.validation_worlds(ids, 1e-9)) == 1  # at least one world when val_frac > 0
+    assert len(td.validation_worlds(ids, 0.999999)) == 9  # never every world
+    with pytest.raises(ValueError, match="val_frac"):
+        td.PyramidConfig(val_frac=1.0)

@@ -94,10 +94,10 @@ def test_figures_are_turned_off_with_a_note_without_matplotlib(monkeypatch):
 
 
 def test_grid_labels_name_each_episode_of_the_batch():
-    cfg = evaluate.EvalConfig(speeds=(3.0, 5.5), sparsities=(10.0, 15.0), trials=3)
+    cfg = evaluate.EvalConfig(speeds=(3.0, 5.5), sparsities=(10.0, 15.0), trials=3, generalisation=())
     labels = evaluate.grid_labels(cfg)
-    for j, s in enumerate(cfg.sparsities):
-        keys, speeds = evaluate.scenes(cfg, s)
+    for j, (s, f) in enumerate(zip(cfg.sparsities, evaluate.forests(cfg), strict=True)):
+        keys, speeds = evaluate.scenes_of(cfg, f)
         mine = labels[j * 6 : (j + 1) * 6]
         assert [float(m["speed_cmd"]) for _, _, m in mine] == np.asarray(speeds).tolist()
         assert {m["sparsity"] for _, _, m in mine} == {f"{s:g}"}

@@ -131,7 +131,7 @@ def test_distilled_encoder_regresses_the_vae_latent(runs):
     )  # fmt: skip
     summary = distill.main(cfg)
     # Trained, the regression beats predicting the mean (the standardised targets' variance).
-    assert summary["heldout_mse_standardised"] < summary["target_variance"]
+    assert summary["val_mse_standardised"] < summary["target_variance"]
     assert summary["distilled_encoder_ms"] > 0 and summary["vae_encoder_ms"] > 0
     pol = Policy(str(root / "p2"), distill_run=str(root / "distill"))
     z = np.asarray(pol.cond_latent(np.ones((2, 96, 160), np.float32)))
@@ -153,9 +153,10 @@ def test_evaluate_grid_compiles_each_planner_once_and_writes_results(runs, tmp_p
     cfg = evaluate.EvalConfig(
         flowpilot_run=str(root / "p2"), planners=("flowpilot",), speeds=(5.0,), sparsities=(10.0, 15.0),
         trials=2, max_time_s=0.5, indoor=False, figures=False, latency_runs=1, out_dir=str(tmp_path / "eval"),
+        generalisation=(),
     )  # fmt: skip
     # Both sparsities share array shapes (trees padded to the densest cell's count) ...
-    e10, e15 = evaluate.grid_env(cfg, 10.0), evaluate.grid_env(cfg, 15.0)
+    e10, e15 = (evaluate.forest_env(cfg, f) for f in evaluate.forests(cfg))
     assert e15.world.n_trees == e10.world.n_trees == forest.WorldConfig(sparsity=10.0).n_target
     assert e15.world.n_target < e10.world.n_target  # ... but stay different forests
     flyers = []

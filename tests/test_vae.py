@@ -161,3 +161,29 @@ def test_distilled_encoder_shapes_and_regresses_teacher():
         losses.append(float(loss))
     assert losses[-1] < 0.3 * losses[0]
     assert math.isfinite(losses[-1])
+
+
+def test_edge_mask_and_edge_l1_match_a_numpy_reference():
+    rng = np.random.default_rng(3)
+    d = np.full((2, 12, 16), 5.0, np.float32)
+    d[:, 3:9, 4:7] = 1.5  # a trunk: jumps of 3.5 m at its sides
+    d[:, :, 12:] = 0.0  # beyond range (invalid)
+    d += rng.normal(0, 0.05, d.shape).astype(np.float32) * (d > 0)  # texture below the jump threshold
+    want = np.zeros(d.shape, bool)
+    H, W = d.shape[1:]
+    for b in range(2):
+        for y in range(H):
+            for x in range(W):
+                for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+                    yy, xx = y + dy, x + dx
+                    if 0 <= yy < H and 0 <= xx < W:
+                        a, c = d[b, y, x], d[b, yy, xx]
+                        if abs(a - c) >= vae.EDGE_JUMP_M or (a > 0) != (c > 0):
+                            want[b, y, x] = d[b, y, x] > 0
+    got = np.asarray(vae.edge_mask(jnp.asarray(d)))
+    np.testing.assert_array_equal(got, want)
+    assert want[:, 3:9, 3].all() and want[:, 3:9, 4].all() and not want[:, 5, 5].any()  # both sides
+    assert want[:, :, 11].all() and not want[:, :, 12].any()  # the valid side of the range limit
+    hat = d + rng.normal(0, 0.3, d.shape).astype(np.float32)
+    ref = np.abs(hat - d)[want].mean()
+    np.testing.assert_allclose(float(vae.edge_l1(jnp.asarray(hat), jnp.asarray(d))), ref, rtol=1e-5)

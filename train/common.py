@@ -43,6 +43,7 @@ class DataConfig:
     level_weights: tuple[float, ...] = (16 / 26, 8 / 26, 2 / 26)
     cache_dir: str = "data/cache"
     skip_bad: bool = False  # skip unreadable or implausible files; summary.json lists them (skipped_files)
+    val_frac: float = 0.1  # worlds held out for validation (whole worlds: none of their rows train)
 
     @property
     def empty(self) -> bool:
@@ -77,6 +78,7 @@ def build_dataset(cfg: DataConfig, batch_size: int, seed: int) -> data.PyramidDa
         cache_dir=cfg.cache_dir,
         seed=seed,
         skip_bad=cfg.skip_bad,
+        val_frac=cfg.val_frac,
     )
     return data.PyramidDataset(pcfg, batch_size, jax.process_index(), jax.process_count())
 

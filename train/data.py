@@ -8,9 +8,13 @@ renamed into place; later runs memory-map it. Batches are gathered with numpy fa
 vectorized gather per file a batch touches, never a per-sample loop).
 
 Sampling: step `k` draws its global batch from `default_rng([seed, k])`: each row picks a level with
-probability `level_weights` (renormalized over levels that have data), then a uniform row of that
-level, with replacement. A batch is a pure function of (seed, step), so a resumed run sees exactly
+probability `level_weights` (renormalized over levels that have data), then a uniform training row of
+that level, with replacement. A batch is a pure function of (seed, step), so a resumed run sees exactly
 the data order it would have seen, and `batch_at(step)` returns this process's slice of it.
+
+Validation split: whole worlds (`world_id`; a world's episodes with it) are held out, those whose
+hash falls below `val_frac`, so training and validation share no world, episode or frame. Training
+batches never draw a validation row; `val_batch(i)` walks the validation rows in a fixed order.
 
 Bad files (truncated/corrupt MCAP, missing topic, wrong encoding or size, implausible depth) raise a
 DataError naming the file and topic while the index is built, before training starts; with `skip_bad`
@@ -88,6 +92,37 @@ class PyramidConfig:
     seed: int = 0
     skip_bad: bool = False
     prefetch: int = 2
+    val_frac: float = 0.0  # fraction of worlds held out for validation (at least one when > 0)
+
+    def __post_init__(self):
+        if not 0.0 <= self.val_frac < 1.0:
+            raise ValueError(f"val_frac={self.val_frac!r} must be in [0, 1)")
+
+
+def world_hash(world_id: np.ndarray) -> np.ndarray:
+    """A uniform number in [0, 1) per world id (splitmix64): the validation split's coin, stable
+    across runs, file orders and machines."""
+    z = np.asarray(world_id).astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    with np.errstate(over="ignore"):
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+
+def validation_worlds(world_id: np.ndarray, val_frac: float) -> np.ndarray:
+    """The world ids held out: hash below val_frac; with val_frac > 0 at least one world, and never
+    every world (one with the largest hash stays for training)."""
+    worlds = np.unique(world_id)
+    if val_frac <= 0 or len(worlds) < 2:
+        return worlds[:0]
+    u = world_hash(worlds)
+    held = u < val_frac
+    if not held.any():
+        held[np.argmin(u)] = True
+    if held.all():
+        held[np.argmax(u)] = False
+    return worlds[held]
 
 
 def _resolve(source: Source) -> list[str]:
@@ -355,8 +390,14 @@ class PyramidDataset:
         level = self._fields["level"].astype(np.int64)
         if level.min() < 0 or level.max() >= NUM_LEVELS:
             raise DataError(f"levels {np.unique(level)} outside 0..{NUM_LEVELS - 1}")
-        self._rows_by_level = np.argsort(level, kind="stable")
-        self.level_counts = np.bincount(level, minlength=NUM_LEVELS)
+        world = self._fields["world_id"]
+        self.val_worlds = validation_worlds(world, cfg.val_frac)
+        is_val = np.isin(world, self.val_worlds)
+        order = np.lexsort((np.arange(len(world)), world_hash(world)))
+        self.val_rows = order[is_val[order]]  # grouped by world, in the hash's order
+        train_rows = np.flatnonzero(~is_val)
+        self._rows_by_level = train_rows[np.argsort(level[train_rows], kind="stable")]
+        self.level_counts = np.bincount(level[train_rows], minlength=NUM_LEVELS)
         self._level_start = np.concatenate([[0], np.cumsum(self.level_counts)[:-1]])
         w = np.asarray(cfg.level_weights, np.float64)
         if w.shape != (NUM_LEVELS,) or np.any(w < 0):
@@ -377,8 +418,38 @@ class PyramidDataset:
         """The files `skip_bad` left out, as [{path, reason}] for a run's summary.json."""
         return [{"path": p, "reason": r} for p, r in self.bad_files]
 
+    def split_summary(self) -> dict:
+        """Rows and worlds on each side of the validation split (for a run's summary.json)."""
+        n_worlds = len(np.unique(self._fields["world_id"]))
+        n_val = len(self.val_worlds)
+        return {"train_rows": int(len(self) - len(self.val_rows)), "val_rows": int(len(self.val_rows)),
+                "train_worlds": n_worlds - n_val, "val_worlds": n_val}  # fmt: skip
+
+    def val_batch(self, i: int) -> dict[str, np.ndarray]:
+        """This process's rows of validation batch i: rows i*B .. i*B + B - 1 of the validation rows
+        (cycled when there are fewer). No training batch ever holds one of them."""
+        n = len(self.val_rows)
+        if n == 0:
+            raise ValueError(
+                "no validation rows: set --data.val_frac > 0 (whole worlds are held out; needs >= 2 worlds)"
+            )
+        rows = self.val_rows[(i * self.batch_size + np.arange(self.batch_size)) % n]
+        per = self.batch_size // self.process_count
+        return self.gather(rows[self.process_index * per : (self.process_index + 1) * per])
+
+    def val_batches(self, n: int) -> list[dict[str, np.ndarray]]:
+        """Validation batches 0..n-1; none (with a warning) when the split holds no world out."""
+        if len(self.val_rows) == 0:
+            warnings.warn(
+                f"no validation worlds (val_frac={self.cfg.val_frac}, "
+                f"{len(np.unique(self._fields['world_id']))} worlds): validation metrics are skipped",
+                stacklevel=2,
+            )
+            return []
+        return [self.val_batch(i) for i in range(n)]
+
     def sample_rows(self, step: int) -> np.ndarray:
-        """Global batch of row indices for `step`, a pure function of (seed, step)."""
+        """Global batch of training row indices for `step`, a pure function of (seed, step)."""
         rng = np.random.default_rng([self.cfg.seed, step])
         u_level, u_row = rng.random(self.batch_size), rng.random(self.batch_size)
         level = np.searchsorted(np.cumsum(self.level_probs), u_level, side="right")

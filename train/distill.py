@@ -2,8 +2,8 @@
 
 A small 2-D CNN (fpjax.distill) regresses the frozen VAE's posterior mean of the conditioning frame
 (`vae.encode_frame`), MSE in the standardised latent space the model sees. At the end it reports the
-held-out regression error and both encoders' latency at batch 1 on this device (median of 100 jitted
-calls), and writes run_dir/summary.json.
+regression error on validation worlds (train.data) and both encoders' latency at batch 1 on this
+device (median of 100 jitted calls), and writes run_dir/summary.json.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ class DistillTrainConfig:
     encoder: distill.DistillConfig = distill.PRESETS["small"]
     loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=32, ckpt_every=500)
     optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, ema_decay=0.99)
-    eval_batches: int = 4  # held-out batches for the final regression error
+    eval_batches: int = 4  # validation batches for the final regression error
 
 
 PRESETS = {
@@ -91,10 +91,12 @@ def main(cfg: DistillTrainConfig) -> dict:
         return mse, {"mse": mse}
 
     # Distil on every frame of the clip: all of them are conditioning frames of some sample.
-    def batch_at(step):
-        d = ds.batch_at(step)["depth"]
+    def frames_of(d, step=0):
         rng = np.random.default_rng([cfg.loop.seed, step])
-        return {"frame": d[np.arange(len(d)), rng.integers(0, d.shape[1], len(d))]}
+        return d[np.arange(len(d)), rng.integers(0, d.shape[1], len(d))]
+
+    def batch_at(step):
+        return {"frame": frames_of(ds.batch_at(step)["depth"], step)}
 
     state = loop.run(
         cfg.run_dir, cfg.loop, cfg.optim, loss_fn,
@@ -102,13 +104,14 @@ def main(cfg: DistillTrainConfig) -> dict:
         batch_at, dataclasses.asdict(cfg), desc="distill",
     )  # fmt: skip
     params = jax.device_get(optim.ema_params(state.opt))
-    held = [batch_at(10**9 + i)["frame"] for i in range(cfg.eval_batches)]
-    mse = float(np.mean([float(loss_fn(params, {"frame": f}, None)[0]) for f in held]))
-    var = float(np.mean([float(jnp.var(target(f))) for f in held]))
-    one = held[0][:1]
+    held = [frames_of(b["depth"]) for b in ds.val_batches(cfg.eval_batches)]
+    nan = float("nan")
+    mse = float(np.mean([float(loss_fn(params, {"frame": f}, None)[0]) for f in held])) if held else nan
+    var = float(np.mean([float(jnp.var(target(f))) for f in held])) if held else nan
+    one = ds.batch_at(0)["depth"][:1, 0]
     summary = {
         "steps": int(state.step),
-        "heldout_mse_standardised": mse,
+        "val_mse_standardised": mse,
         "target_variance": var,
         # Weights as arguments, as onboard: closed over, jit would bake them in as constants.
         "vae_encoder_ms": _median_ms(

@@ -78,6 +78,10 @@ def _console_rows(results: dict) -> list[list[str]]:
             for v, r in cell["by_speed"].items():
                 add(name, f"sparsity {s}, {v} m/s", counts(r))
         add(name, "grid, all cells", _sum_counts(c["pooled"] for c in by_sparsity.values()))
+    for name, by_forest in results.get("generalisation", {}).items():
+        for f, cell in by_forest.items():
+            add(name, f"{f} forest, all speeds", counts(cell["pooled"]))
+        add(name, "generalisation, all", _sum_counts(c["pooled"] for c in by_forest.values()))
     for name, r in results.get("indoor", {}).items():
         add(name, "indoor", counts(r))
     return rows
@@ -147,6 +151,20 @@ def markdown(results: dict) -> str:
         for n in names:
             row = results["grid"][n][s]["by_speed"]
             lines.append(f"| {n} | " + " | ".join(_rate_ci(counts(row[v])) for v in speeds) + " |")
+        lines.append("")
+    gen = results.get("generalisation", {})
+    if gen:
+        forests = list(next(iter(gen.values())))
+        shown = results.get("config", {}).get("generalisation_forests", {})
+        title = "## Generalisation forests (unlike any training world), all speeds [95 % Wilson interval]"
+        lines += [title, ""]
+        lines += [f"- {f}: {shown[f]}" for f in forests if f in shown] + ([""] if shown else [])
+        lines.append("| Planner | " + " | ".join(forests) + " | all |")
+        lines.append("|---|" + "---|" * (len(forests) + 1))
+        for n, by_forest in gen.items():
+            cells = [_rate_ci(counts(by_forest[f]["pooled"])) for f in forests]
+            total = _rate_ci(_sum_counts(c["pooled"] for c in by_forest.values()))
+            lines.append(f"| {n} | " + " | ".join(cells) + f" | {total} |")
         lines.append("")
     if "indoor" in results:
         lines += ["## Zero-shot man-made layout (boxes and walls)", ""]

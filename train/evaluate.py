@@ -1,7 +1,10 @@
 """`python -m train.evaluate`: the paper's closed-loop grid (Sec. IV-B) in our simulator.
 
-Every planner flies the same scenes and start-goal pairs: for sparsity s, trial i and speed v the
-world key is fold_in(fold_in(seed, s), i) and the speed v, identical across planners. A planner
+Every planner flies the same scenes and start-goal pairs: for forest f, trial i and speed v the world
+key is fold_in(fold_in(root, f), i) and the speed v, identical across planners, where root is the
+`scene_set`'s root key (envs.scenes: "test" by default, "val" for choosing checkpoints and recipes;
+training never flies either). The grid's forests are the paper's sparsities; the generalisation
+forests (`GENERALISATION`) differ from every training world in density or trunk radius. A planner
 replans every 0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
 
   flowpilot       a train.phase2 run, full joint denoising (the run's sample_steps Euler steps)
@@ -35,18 +38,28 @@ import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import closed_loop, forest
+from envs import closed_loop, forest, scenes
 from envs import env as envlib
 from envs import expert as expertlib
 from train import common, flight_mcap
 from train.bench import call_seconds
 
 ALL_PLANNERS = ("flowpilot", "depth_frozen", "action_only", "expert", "yopo", "ego")
+# Forests unlike any training world (envs.generate flies sparsity 10, trunk radius 0.15-0.30 m): denser
+# than the grid's densest cell, trunks thinner than the thinnest, trunks thicker than the thickest.
+GENERALISATION = {
+    "dense": {"sparsity": 7.0},
+    "thin": {"sparsity": 10.0, "radius_min": 0.05, "radius_max": 0.10},
+    "thick": {"sparsity": 12.0, "radius_min": 0.40, "radius_max": 0.60},
+}
+# Key streams of the scene set beside the forests' (which fold in sparsity * 100 or 10_000 + index).
+_REPLAN_STREAM, _INDOOR_STREAM = 1 << 20, 2 << 20
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +70,9 @@ class EvalConfig:
     planners: tuple[str, ...] = ALL_PLANNERS
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     sparsities: tuple[float, ...] = (10.0, 15.0)
-    trials: int = 20
+    generalisation: tuple[str, ...] = tuple(GENERALISATION)  # forests unlike training's; empty: none
+    trials: int = 50  # per cell: 50 give a 95 % interval of about +-8 points at 90 %
+    scene_set: str = "test"  # envs.scenes: "test" for the headline, "val" to choose checkpoints
     seed: int = 0
     max_time_s: float = 30.0
     indoor: bool = True
@@ -78,6 +93,11 @@ class EvalConfig:
             raise ValueError("EvalConfig needs trials >= 1 and at least one speed and sparsity")
         if self.flights_mcap < 0:
             raise ValueError(f"EvalConfig.flights_mcap={self.flights_mcap} must be >= 0")
+        scenes.check(self.scene_set, "EvalConfig.scene_set")
+        unknown = [g for g in self.generalisation if g not in GENERALISATION]
+        if unknown:
+            known = tuple(GENERALISATION)
+            raise ValueError(f"EvalConfig.generalisation: unknown {unknown}; choose from {known}")
 
 
 PRESETS = {
@@ -85,6 +105,7 @@ PRESETS = {
     "quick": EvalConfig(
         speeds=(5.0, 8.0),
         sparsities=(15.0,),
+        generalisation=("dense",),
         trials=2,
         max_time_s=12.0,
         indoor_max_time_s=12.0,
@@ -121,27 +142,41 @@ def make_planners(cfg: EvalConfig) -> dict:
     return out
 
 
-def scenes(cfg: EvalConfig, sparsity: float):
-    """Keys and speeds of every (trial, speed) episode of one sparsity: the same for every planner."""
-    base = jax.random.fold_in(jax.random.key(cfg.seed), int(round(sparsity * 100)))
+class Forest(NamedTuple):
+    group: str  # "grid" or "generalisation": the results section it reports in
+    label: str  # its key there: the sparsity ("10") or the generalisation forest's name
+    world: forest.WorldConfig
+    stream: int  # the scene set's key stream of its trials
+
+
+def forests(cfg: EvalConfig) -> list[Forest]:
+    """Every forest the evaluation flies, grid first, trees padded to the largest count among them:
+    the same array shapes everywhere, so one compiled closed loop per planner serves them all."""
+    specs = [("grid", f"{s:g}", {"sparsity": s}, int(round(s * 100))) for s in cfg.sparsities]
+    specs += [("generalisation", g, GENERALISATION[g], 10_000 + list(GENERALISATION).index(g))
+              for g in cfg.generalisation]  # fmt: skip
+    n_max = max(forest.WorldConfig(**kw).n_target for _, _, kw, _ in specs)
+    return [Forest(g, label, forest.WorldConfig(**kw, max_trees=n_max), stream)
+            for g, label, kw, stream in specs]  # fmt: skip
+
+
+def scenes_of(cfg: EvalConfig, f: Forest):
+    """Keys and speeds of every (trial, speed) episode of one forest: the same for every planner."""
+    base = scenes.stream_key(cfg.seed, cfg.scene_set, f.stream)
     trial_keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(cfg.trials))
     keys = jnp.repeat(trial_keys, len(cfg.speeds), axis=0)
     speeds = jnp.tile(jnp.asarray(cfg.speeds, jnp.float32), cfg.trials)
     return keys, speeds
 
 
-def grid_env(cfg: EvalConfig, sparsity: float) -> envlib.EnvConfig:
-    """The scene config of one sparsity, trees padded to the densest grid cell's count: every sparsity
-    then has the same array shapes, and one compiled closed loop per planner serves the whole grid."""
-    n_max = max(forest.WorldConfig(sparsity=s).n_target for s in cfg.sparsities)
-    world = forest.WorldConfig(sparsity=sparsity, max_trees=n_max)
-    return envlib.EnvConfig(world=world, max_time=cfg.max_time_s)
+def forest_env(cfg: EvalConfig, f: Forest) -> envlib.EnvConfig:
+    return envlib.EnvConfig(world=f.world, max_time=cfg.max_time_s)
 
 
 def _stepping_env(cfg: EvalConfig) -> envlib.EnvConfig:
-    # Stepping reads only the world's extents from the config (bounds), never its sparsity, so the
-    # reset states of every sparsity carry this one config, and the jitted loop is not retraced.
-    return grid_env(cfg, cfg.sparsities[0])
+    # Stepping reads only the world's extents from the config (bounds), never its sparsity or radii,
+    # so the reset states of every forest carry this one config, and the jitted loop is not retraced.
+    return forest_env(cfg, forests(cfg)[0])
 
 
 class Progress:
@@ -209,7 +244,8 @@ class Flyer:
     def __init__(self, cfg: EvalConfig, progress: Progress | None = None):
         self.cfg, self._fns, self.compile_s, self.compile_wall_s = cfg, {}, {}, 0.0
         self.progress = Progress() if progress is None else progress
-        self.key = jax.random.key(cfg.seed + 7)  # the closed loops' replan keys: the same for every planner
+        # The closed loops' replan keys: the same for every planner.
+        self.key = scenes.stream_key(cfg.seed, cfg.scene_set, _REPLAN_STREAM)
 
     def _sig(self, name, state, record):
         steps = int(round(state.cfg.max_time / state.cfg.replan_dt))  # the episodes' own time limit
@@ -270,19 +306,20 @@ class Flyer:
 def indoor_states(cfg: EvalConfig) -> tuple[envlib.State, np.ndarray]:
     """The zero-shot man-made layouts: ``trials`` episodes at ``indoor_speed``."""
     icfg = envlib.EnvConfig(world=forest.WorldConfig(layout="indoor"), max_time=cfg.indoor_max_time_s)
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(cfg.seed + 99), i))(jnp.arange(cfg.trials))
+    base = scenes.stream_key(cfg.seed, cfg.scene_set, _INDOOR_STREAM)
+    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(cfg.trials))
     speeds = np.full((cfg.trials,), cfg.indoor_speed, np.float32)
     return closed_loop.reset_episodes(keys, speeds, icfg), speeds
 
 
 def grid_states(cfg: EvalConfig) -> tuple[envlib.State, np.ndarray]:
-    """The episodes of every sparsity in one batch (sparsity-major) and each episode's speed: one
-    flight per planner covers the whole grid."""
+    """The episodes of every forest in one batch (forest-major, `forests` order) and each episode's
+    speed: one flight per planner covers the grid and the generalisation forests."""
     step_cfg = _stepping_env(cfg)
     states, speeds = [], []
-    for s in cfg.sparsities:
-        keys, v = scenes(cfg, s)
-        st = closed_loop.reset_episodes(keys, v, grid_env(cfg, s))
+    for f in forests(cfg):
+        keys, v = scenes_of(cfg, f)
+        st = closed_loop.reset_episodes(keys, v, forest_env(cfg, f))
         states.append(dataclasses.replace(st, cfg=step_cfg))
         speeds.append(np.asarray(v))
     return jax.tree.map(lambda *a: jnp.concatenate(a), *states), np.concatenate(speeds)
@@ -306,8 +343,13 @@ def plan_latency_ms(planner, ecfg: envlib.EnvConfig, runs: int) -> float:
 
 def grid_labels(cfg: EvalConfig) -> list[tuple[str, int, dict]]:
     """(cell, trial, metadata) of every episode of `grid_states`, in batch order."""
-    return [(f"s{s:g}_v{v:g}", trial, {"sparsity": f"{s:g}", "speed_cmd": f"{v:g}"})
-            for s in cfg.sparsities for trial in range(cfg.trials) for v in cfg.speeds]  # fmt: skip
+    out = []
+    for f in forests(cfg):
+        grid = f.group == "grid"
+        cell, meta = (f"s{f.label}", {"sparsity": f.label}) if grid else (f.label, {"forest": f.label})
+        out += [(f"{cell}_v{v:g}", trial, {**meta, "speed_cmd": f"{v:g}"})
+                for trial in range(cfg.trials) for v in cfg.speeds]  # fmt: skip
+    return out
 
 
 def indoor_labels(cfg: EvalConfig) -> list[tuple[str, int, dict]]:
@@ -361,7 +403,9 @@ def main(cfg: EvalConfig) -> dict:
     progress.status("loading planners")
     planners = make_planners(cfg)
     progress.line(f"planners: {', '.join(planners)}")
-    results = {"config": dataclasses.asdict(cfg), "device": jax.devices()[0].device_kind, "grid": {}}
+    shown = {g: GENERALISATION[g] for g in cfg.generalisation}
+    config = {**dataclasses.asdict(cfg), "generalisation_forests": shown}
+    results = {"config": config, "device": jax.devices()[0].device_kind, "grid": {}}
     traces = {}
     fly = Flyer(cfg)
     fly.progress = progress  # one live line shared with main's (Flyer(cfg) keeps subclasses working)
@@ -393,16 +437,18 @@ def main(cfg: EvalConfig) -> dict:
         t0 = time.perf_counter()
         progress.status(f"{name}: flying {len(speeds)} episodes")
         final, trace = fly(name, planner, state, flights or name == fig_planner)
-        for j, s in enumerate(cfg.sparsities):
+        for j, f in enumerate(forests(cfg)):
             sl = slice(j * n, (j + 1) * n)
             ep = closed_loop.episode_metrics(_rows(final, sl), speeds[sl])
             pooled = closed_loop.pool(ep)
             cells = {f"{v:g}": r for v, r in closed_loop.pool_by_speed(ep, cfg.speeds).items()}
-            results["grid"].setdefault(name, {})[f"{s:g}"] = {"pooled": pooled, "by_speed": cells}
-            if name == fig_planner and trace is not None:
+            by_forest = results.setdefault(f.group, {}).setdefault(name, {})
+            by_forest[f.label] = {"pooled": pooled, "by_speed": cells}
+            if f.group == "grid" and name == fig_planner and trace is not None:
                 tr = jax.tree.map(lambda a, sl=sl: a[:, sl], jax.device_get(trace))
-                traces[(name, s)] = (jax.device_get(_rows(final.world, sl)), tr, ep)
-            progress.line(f"{name} sparsity {s:g}: success {pooled['success_rate']:.2f}")
+                traces[(name, f.world.sparsity)] = (jax.device_get(_rows(final.world, sl)), tr, ep)
+            where = f"sparsity {f.label}" if f.group == "grid" else f"{f.label} forest"
+            progress.line(f"{name} {where}: success {pooled['success_rate']:.2f}")
         wall = time.perf_counter() - t0
         results.setdefault("fly_s", {})[name] = wall
         progress.line(f"{name}: {_count(len(speeds), 'episode')} flown in {wall:.1f} s "

@@ -1,8 +1,9 @@
 """`python -m train.vae`: train the depth-video VAE (L1 in metres on valid pixels + KL), then freeze it.
 
-At the end it measures, on held-out batches, the reconstruction error in metres of the future frames
-against the copy-the-last-frame baseline (predict every future frame as the conditioning frame),
-and stores the per-channel latent statistics that standardise the model's latents
+At the end it measures, on validation batches (worlds training never drew, train.data), the
+reconstruction error in metres of the future frames, over all valid pixels and at object boundaries
+(fpjax.vae.edge_l1), against the copy-the-last-frame baseline (predict every future frame as the
+conditioning frame), and stores the per-channel latent statistics that standardise the model's latents
 (train.common.STATS_FILE). Metrics: run_dir/metrics.jsonl, summary: run_dir/summary.json.
 """
 
@@ -28,7 +29,7 @@ class VAETrainConfig:
     vae: vae.VAEConfig = vae.PRESETS["small"]
     loop: loop.LoopConfig = loop.LoopConfig(steps=2000, batch_size=16, ckpt_every=500)
     optim: optim.OptimConfig = optim.OptimConfig(lr=1e-3, warmup_steps=100, ema_decay=0.99)
-    eval_batches: int = 4  # held-out batches for the final reconstruction error
+    eval_batches: int = 4  # validation batches for the final reconstruction error
 
 
 PRESETS = {
@@ -64,13 +65,16 @@ def evaluate(params, cfg: vae.VAEConfig, batches) -> dict:
         recon = vae.decode(params, cfg, mean)
         fut, fut_hat = depth[:, 1:], recon[:, 1:]
         copy = jnp.broadcast_to(depth[:, :1], fut.shape)
-        return vae.l1_valid(fut_hat, fut), vae.l1_valid(copy, fut), vae.l1_valid(recon, depth)
+        return (vae.l1_valid(fut_hat, fut), vae.l1_valid(copy, fut), vae.l1_valid(recon, depth),
+                vae.edge_l1(fut_hat, fut), vae.edge_l1(copy, fut))  # fmt: skip
 
     out = np.array([[float(x) for x in errors(d)] for d in batches])
     return {
         "vae_future_l1_m": float(out[:, 0].mean()),
         "copy_last_frame_l1_m": float(out[:, 1].mean()),
         "vae_all_frames_l1_m": float(out[:, 2].mean()),
+        "vae_future_edge_l1_m": float(out[:, 3].mean()),
+        "copy_last_frame_edge_l1_m": float(out[:, 4].mean()),
     }
 
 
@@ -97,11 +101,13 @@ def main(cfg: VAETrainConfig) -> dict:
     finally:
         loader.close()
     params = jax.device_get(optim.ema_params(state.opt))
-    # Held-out draws: steps past the end of training are never used by it.
-    held_out = [ds.batch_at(10**9 + i)["depth"] for i in range(cfg.eval_batches)]
-    stats = common.latent_stats(params, vcfg, held_out)
+    # The latent statistics standardise what the model trains on: measured on training draws.
+    train_draws = [ds.batch_at(10**9 + i)["depth"] for i in range(cfg.eval_batches)]
+    stats = common.latent_stats(params, vcfg, train_draws)
     common.write_json_atomic(os.path.join(cfg.run_dir, common.STATS_FILE), stats)
-    summary = {"steps": int(state.step), **evaluate(params, vcfg, held_out)}
+    val = [b["depth"] for b in ds.val_batches(cfg.eval_batches)]
+    summary = {"steps": int(state.step), **ds.split_summary(), **(evaluate(params, vcfg, val) if val else {})}
+    summary["skipped_steps"] = int(state.skipped)  # non-finite steps the loop skipped
     summary["skipped_files"] = ds.skipped_files  # what --data.skip_bad left out, with why
     common.write_json_atomic(os.path.join(cfg.run_dir, "summary.json"), summary)
     print("vae: " + json.dumps(summary))

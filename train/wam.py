@@ -6,8 +6,9 @@ expert labels. Both encode the 9-frame depth clip with the frozen VAE inside the
 (train.common.encode_clip), so data augmentation or new data need no latent cache.
 
 After training, `plan_error` measures the run's sampler (`sample_steps`, `sample_shift`: saved in
-config.json, so evaluation and export plan the same way) against the expert labels on held-out
-batches: mean distance in metres between the sampled and the expert trajectory over the horizon.
+config.json, so evaluation and export plan the same way) against the expert labels on validation
+batches (worlds training never drew, train.data): mean distance in metres between the sampled and
+the expert trajectory over the horizon; `val_loss` gives the training losses on the same batches.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ class WAMTrainConfig:
     optim: optim.OptimConfig = optim.OptimConfig(lr=3e-4, warmup_steps=100, ema_decay=0.995)
     lam: float = 1.0  # weight of the video loss
     p_drop_prev: float = flow.P_DROP_PREV  # P(previous-trajectory token -> null embedding), CFG-style
-    eval_batches: int = 2  # held-out batches for the end-of-run plan error and video loss
+    eval_batches: int = 2  # validation batches for the end-of-run plan error and losses
     sample_steps: int = flow.SAMPLE_STEPS  # Euler steps of the sampler (paper: 3); eval and export use it
     sample_shift: float = flow.SAMPLE_SHIFT  # the sampler grid's shift (1: uniform)
     cache_latents: bool = True  # encode every sample once (train.latent_cache) instead of every step
@@ -137,6 +138,17 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
     return {f"plan_error_{m}_m": float(np.mean([e[m] for e in errs])) for m in modes}
 
 
+def val_loss(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, key) -> dict:
+    """The training objective's terms on validation batches (the flow-matching noise drawn per batch)."""
+    loss_fn = jax.jit(make_loss(cfg, frozen))
+    rows = [jax.device_get(loss_fn(params, b, jax.random.fold_in(key, i))) for i, b in enumerate(batches)]
+    out = {"val_loss": float(np.mean([float(r[0]) for r in rows]))}
+    for k in ("loss_action", "loss_video"):
+        if k in rows[0][1]:
+            out[f"val_{k}"] = float(np.mean([float(r[1][k]) for r in rows]))
+    return out
+
+
 def train(cfg: WAMTrainConfig, desc: str) -> dict:
     maybe_initialize_distributed()
     if not cfg.vae_run:
@@ -164,13 +176,16 @@ def train(cfg: WAMTrainConfig, desc: str) -> dict:
     finally:
         loader.close()
     params = jax.device_get(optim.ema_params(state.opt))
-    summary = {"steps": int(state.step), "params": M.count_params(params), "skipped_files": ds.skipped_files}
+    summary = {"steps": int(state.step), "params": M.count_params(params), **ds.split_summary(),
+               "skipped_steps": int(state.skipped), "skipped_files": ds.skipped_files}  # fmt: skip
     log = os.path.join(cfg.run_dir, "metrics.jsonl")
     with open(log) as f:
         last = [json.loads(line) for line in f][-1]
     summary.update({k: last[k] for k in ("loss", "loss_action", "loss_video") if k in last})
-    if cfg.phase == 2:
-        held_out = [ds.batch_at(10**9 + i) for i in range(cfg.eval_batches)]
-        summary.update(plan_error(params, cfg, frozen, held_out, jax.random.key(cfg.loop.seed + 1)))
+    val = ds.val_batches(cfg.eval_batches)
+    if val:
+        summary.update(val_loss(params, cfg, frozen, val, jax.random.key(cfg.loop.seed + 2)))
+    if val and cfg.phase == 2:
+        summary.update(plan_error(params, cfg, frozen, val, jax.random.key(cfg.loop.seed + 1)))
     common.write_json_atomic(os.path.join(cfg.run_dir, "summary.json"), summary)
     return summary
