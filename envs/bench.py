@@ -1,27 +1,26 @@
-"""Throughput benchmark: ``python -m envs.bench [--worlds 1 64 1024 8192] [--quick]``.
+"""Throughput benchmark: ``python -m envs.bench [--worlds=1,64,1024,8192] [--quick=true]``.
 
 For each world count B it times, on the device JAX has:
 - depth frames/s of envs.depth (B different forests, one camera each, random poses along the route);
 - physics steps/s: mjx.step under the 100 Hz controller, 50 steps (one replan interval) per call;
 - env steps/s: a full envs.env step (control, physics, collision, render, state vector);
 - depth frames/s of the renderer ``--backend`` picks (CameraConfig.backend, default auto: the Pallas
-  one on a GPU) and, with ``--compare`` (default on a GPU), the other backend's on the same scenes,
+  one on a GPU) and, with ``--compare=on`` (default on a GPU), the other backend's on the same scenes,
   their ratio, largest difference and hit/miss agreement;
-- optionally (``--profile-dir``) a kernel table of the render (fpjax.trace_summary);
-- optionally (``--warp``) the second backend, MJX's Warp renderer (envs.depth_warp), on the same scenes;
+- optionally (``--profile_dir``) a kernel table of the render (fpjax.trace_summary);
+- optionally (``--warp=true``) the second backend, MJX's Warp renderer (envs.depth_warp), on the same scenes;
 - the brute-force baseline: every pixel ray-cast with `mjx.ray` against every geom of an MjModel of the
   same scene with capsule trunks (mjx.ray has no cylinders), and our renderer on that identical
-  scene, giving the speed-up ratio. The baseline's world count is capped (``--baseline-max``): its
+  scene, giving the speed-up ratio. The baseline's world count is capped (``--baseline_max``): its
   memory grows as B x pixels x geoms.
 
-``--quick`` runs 1 and 8 worlds with one timed repetition: seconds on a CPU.
+``--quick=true`` runs 1 and 8 worlds with one timed repetition: seconds on a CPU.
 
 Shape legend: B worlds, P pixels, G geoms.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import time
@@ -183,37 +182,44 @@ def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=No
     return rows
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--worlds", type=int, nargs="+", default=[1, 64, 1024, 8192])
-    ap.add_argument("--quick", action="store_true", help="1 and 8 worlds, one repetition (CPU)")
-    ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--baseline-max", type=int, default=1024)
-    ap.add_argument("--sparsity", type=float, default=10.0)
-    ap.add_argument("--depth-only", action="store_true", help="skip the physics and env columns")
-    ap.add_argument("--warp", action="store_true", help="also time envs.depth_warp (needs warp-lang)")
-    ap.add_argument(
-        "--backend", choices=("auto", "xla", "pallas"), default="auto", help="CameraConfig.backend"
-    )
-    ap.add_argument(
-        "--compare",
-        choices=("auto", "on", "off"),
-        default="auto",
-        help="also time the other depth backend on the same scenes (auto: on a GPU; off one, pallas "
-        "runs interpreted, slowly)",
-    )
-    ap.add_argument("--profile-dir", default="", help="trace each render there and print its kernel table")
-    args = ap.parse_args(argv)
-    if args.warp:  # now, not after the first rows' timings
-        cli.require_extra("warp", "--warp")
-    worlds, reps, base_max = args.worlds, args.reps, args.baseline_max
-    if args.quick:
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    worlds: tuple[int, ...] = (1, 64, 1024, 8192)  # world counts B, one row each
+    quick: bool = False  # 1 and 8 worlds, one repetition (seconds on a CPU)
+    reps: int = 5  # timed repetitions per measurement
+    baseline_max: int = 1024  # world cap of the brute-force baseline (its memory is B x pixels x geoms)
+    sparsity: float = 10.0  # the forests' WorldConfig.sparsity
+    depth_only: bool = False  # skip the physics and env columns
+    warp: bool = False  # also time envs.depth_warp (needs the warp extra)
+    backend: str = "auto"  # the renderer, CameraConfig.backend: auto, xla or pallas
+    compare: str = "auto"  # also time the other depth backend: auto (on a GPU), on or off
+    profile_dir: str = ""  # trace each render there and print its kernel table (empty: none)
+
+    def __post_init__(self):
+        if self.backend not in ("auto", "xla", "pallas"):
+            raise ValueError(f"backend must be auto, xla or pallas, got {self.backend!r}")
+        if self.compare not in ("auto", "on", "off"):
+            raise ValueError(f"compare must be auto, on or off, got {self.compare!r}")
+        if not self.worlds or min(self.worlds) < 1 or self.reps < 1 or self.baseline_max < 1:
+            raise ValueError("worlds, reps and baseline_max must be >= 1")
+
+
+PRESETS = {"default": BenchConfig()}
+
+
+def main(cfg: BenchConfig):
+    if not isinstance(cfg, BenchConfig):  # a command line as a list (train.pipeline's bench stage)
+        cfg = cli.parse(BenchConfig, PRESETS, cfg, prog="envs.bench")
+    if cfg.warp:  # now, not after the first rows' timings
+        cli.require_extra("warp", "--warp=true")
+    worlds, reps, base_max = list(cfg.worlds), cfg.reps, cfg.baseline_max
+    if cfg.quick:
         worlds, reps, base_max = [1, 8], 1, min(base_max, 8)
-    cam = camera.CameraConfig(backend=args.backend)
+    cam = camera.CameraConfig(backend=cfg.backend)
     main_be, other_be = _backends(cam)
     print(
         f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); depth {cam.width}x"
-        f"{cam.height}, sparsity {args.sparsity}, renderer {main_be} (backend={args.backend}); baseline: "
+        f"{cam.height}, sparsity {cfg.sparsity}, renderer {main_be} (backend={cfg.backend}); baseline: "
         "mjx.ray per pixel over every geom (capsule trunks + ground) of the batch's first world"
     )
     head = f"{'worlds':>7} {'depth fr/s':>12} {'physics st/s':>13} {'env st/s':>10} "
@@ -234,16 +240,16 @@ def main(argv=None):
         worlds,
         reps,
         base_max,
-        args.sparsity,
+        cfg.sparsity,
         progress=show,
-        depth_only=args.depth_only,
-        warp=args.warp,
-        profile_dir=args.profile_dir,
-        compare=args.compare == "on" or (args.compare == "auto" and jax.default_backend() == "gpu"),
-        backend=args.backend,
+        depth_only=cfg.depth_only,
+        warp=cfg.warp,
+        profile_dir=cfg.profile_dir,
+        compare=cfg.compare == "on" or (cfg.compare == "auto" and jax.default_backend() == "gpu"),
+        backend=cfg.backend,
     )
     return rows
 
 
 if __name__ == "__main__":
-    cli.run_main(main, prog="envs.bench")
+    cli.run_main(main, BenchConfig, PRESETS, prog="envs.bench")

@@ -1,7 +1,7 @@
 """`python -m export.bench`: per-stage latency of the deployment path, as the paper's Table II.
 
-    python -m export.bench [--model flowpilot.pt | --preset base] [--runs 1000] [--warmup 20]
-        [--device all|cpu|cuda] [--threads N] [--json FILE]
+    python -m export.bench [--model=flowpilot.pt | --preset=base] [--runs=1000] [--warmup=20]
+        [--device=all|cpu|cuda] [--threads=N] [--json=FILE]
 
 Stages, batch 1: depth preprocessing (host, opencv: a raw 848x480 16UC1 frame -> 160x96 metres,
 export.runtime's path), the distilled depth encoder with latent standardisation, the 3-step flow
@@ -15,7 +15,6 @@ A ``--preset`` model has random weights: latency does not depend on their values
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -25,8 +24,9 @@ import time
 
 import numpy as np
 
-from export import runtime, spec
+from export import runtime
 from fpjax.base import cli, curve
+from fpjax.base import model_spec as ms
 
 try:
     import torch
@@ -176,28 +176,40 @@ class _Progress(dict):
         print(f"export.bench: {name}: {cells}", flush=True)
 
 
-def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(prog="export.bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", default=None, help="file of python -m export.torch (default: --preset)")
-    ap.add_argument("--preset", default="base", help="fpjax.model / fpjax.distill preset, random weights")
-    ap.add_argument("--runs", type=int, default=1000)
-    ap.add_argument("--warmup", type=int, default=20)
-    ap.add_argument("--device", default="all", choices=["all", "cpu", "cuda"])
-    ap.add_argument("--threads", type=int, default=None, help="CPU threads for torch and onnxruntime")
-    ap.add_argument("--json", default=None, help="also write the results here")
-    a = ap.parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    if a.model:
-        bundle, what = torch.load(a.model, map_location="cpu", weights_only=True), a.model
-    else:
-        from fpjax import distill, flow
-        from fpjax import model as M
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    model: str = ""  # file of python -m export.torch (empty: the preset's model, random weights)
+    preset: str = "base"  # set by --preset=NAME: the model and encoder preset of fpjax.base.model_spec
+    runs: int = 1000  # timed calls per cell
+    warmup: int = 20  # untimed calls before them
+    device: str = "all"  # all, cpu or cuda
+    threads: int | None = None  # CPU threads for torch and onnxruntime (none: their default)
+    json: str = ""  # also write the results here (empty: no file)
 
-        mcfg = spec.from_dict(spec.MoTConfig, dataclasses.asdict(M.PRESETS[a.preset]), a.preset)
-        ecfg = spec.from_dict(spec.EncoderConfig, dataclasses.asdict(distill.PRESETS[a.preset]), a.preset)
-        bundle = export_torch.random_bundle(mcfg, ecfg, steps=flow.SAMPLE_STEPS, shift=flow.SAMPLE_SHIFT)
-        what = f"preset {a.preset} (random weights)"
+    def __post_init__(self):
+        if self.device not in ("all", "cpu", "cuda"):
+            raise ValueError(f"device must be all, cpu or cuda, got {self.device!r}")
+        if self.preset not in ms.MODEL_PRESETS or self.preset not in ms.ENCODER_PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; known: {sorted(ms.MODEL_PRESETS)}")
+        if self.runs < 1 or self.warmup < 0:
+            raise ValueError(f"runs must be >= 1 and warmup >= 0, got {self.runs}, {self.warmup}")
+
+
+# --preset=NAME picks the model of a run without --model; the first is the default.
+PRESETS = {k: BenchConfig(preset=k) for k in ("base", "small", "tiny")}
+
+
+def main(cfg: BenchConfig) -> dict:
+    if not isinstance(cfg, BenchConfig):  # a command line as a list (train.pipeline's bench stage)
+        cfg = cli.parse(BenchConfig, PRESETS, cfg, prog="export.bench")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.model:
+        bundle, what = torch.load(cfg.model, map_location="cpu", weights_only=True), cfg.model
+    else:
+        mcfg, ecfg = ms.MODEL_PRESETS[cfg.preset], ms.ENCODER_PRESETS[cfg.preset]
+        bundle = export_torch.random_bundle(mcfg, ecfg, steps=ms.SAMPLE_STEPS, shift=ms.SAMPLE_SHIFT)
+        what = f"preset {cfg.preset} (random weights)"
     planner = export_torch.build(bundle)
     x = export_onnx.example_inputs(planner.model_cfg, 1)
     n_mot = sum(p.numel() for p in planner.model.parameters())
@@ -205,41 +217,43 @@ def main(argv=None) -> dict:
 
     onboard = runtime.OnboardPlanner(runtime.TorchBackend(planner))
     raw = d455_frame()
-    pre = {STAGES[0]: _stats(lambda: onboard.preprocess(raw), a.runs, a.warmup)}
+    pre = {STAGES[0]: _stats(lambda: onboard.preprocess(raw), cfg.runs, cfg.warmup)}
     results = _Progress()
     results["host (opencv)"] = pre
-    if a.device in ("all", "cpu"):
-        results["torch eager, cpu"] = bench_torch(planner, x, "cpu", a.runs, a.warmup)
+    if cfg.device in ("all", "cpu"):
+        results["torch eager, cpu"] = bench_torch(planner, x, "cpu", cfg.runs, cfg.warmup)
         results["onnxruntime, cpu"] = bench_ort(
-            planner, x, a.runs, a.warmup, ["CPUExecutionProvider"], a.threads
+            planner, x, cfg.runs, cfg.warmup, ["CPUExecutionProvider"], cfg.threads
         )
-    cuda = a.device in ("all", "cuda") and torch.cuda.is_available()
-    if a.device == "cuda" and not cuda:
-        raise SystemExit("export.bench: --device cuda but torch sees no CUDA device")
+    cuda = cfg.device in ("all", "cuda") and torch.cuda.is_available()
+    if cfg.device == "cuda" and not cuda:
+        raise SystemExit("export.bench: --device=cuda but torch sees no CUDA device")
     if cuda:
-        results["torch eager, cuda"] = bench_torch(planner, x, "cuda", a.runs, a.warmup)
-        results["torch+cudagraph, cuda"] = bench_torch(planner, x, "cuda", a.runs, a.warmup, cuda_graph=True)
+        results["torch eager, cuda"] = bench_torch(planner, x, "cuda", cfg.runs, cfg.warmup)
+        results["torch+cudagraph, cuda"] = bench_torch(
+            planner, x, "cuda", cfg.runs, cfg.warmup, cuda_graph=True
+        )
         import onnxruntime as ort
 
         if "CUDAExecutionProvider" in ort.get_available_providers():
             p = ["CUDAExecutionProvider", "CPUExecutionProvider"]
-            results["onnxruntime, cuda"] = bench_ort(planner.cpu(), x, a.runs, a.warmup, p, a.threads)
+            results["onnxruntime, cuda"] = bench_ort(planner.cpu(), x, cfg.runs, cfg.warmup, p, cfg.threads)
     devices = [f"cpu: {cpu_name()}, {os.cpu_count()} cores, torch {torch.get_num_threads()} threads"]
     if cuda:
         devices.append(f"cuda: {torch.cuda.get_device_name()}")
     header = (
         f"FlowPilot deployment latency, {what}: MoT {n_mot / 1e6:.2f} M + encoder "
-        f"{n_enc / 1e6:.3f} M params, batch 1, {a.runs} runs; {'; '.join(devices)}"
+        f"{n_enc / 1e6:.3f} M params, batch 1, {cfg.runs} runs; {'; '.join(devices)}"
     )
     print(table(results, header))
     if cuda and "onnxruntime, cuda" not in results:
         print("(onnxruntime here has no CUDAExecutionProvider: its CUDA row is absent)")
     out = {"header": header, "results": dict(results)}
-    if a.json:
-        with open(a.json, "w") as f:
+    if cfg.json:
+        with open(cfg.json, "w") as f:
             json.dump(out, f, indent=1)
     return out
 
 
 if __name__ == "__main__":
-    cli.run_main(main, prog="export.bench")
+    cli.run_main(main, BenchConfig, PRESETS, prog="export.bench")

@@ -1,18 +1,18 @@
 """`python -m export.onnx`: the deployment path as a fixed-shape ONNX graph, checked with onnxruntime.
 
-    python -m export.onnx --model flowpilot.pt --out flowpilot.onnx [--future] [--fp16] [--mode frozen]
-        [--batch 1] [--opset 17]
+    python -m export.onnx --model=flowpilot.pt --out=flowpilot.onnx [--future=true] [--fp16=true]
+        [--mode=frozen] [--batch=1] [--opset=17]
 
 Graph inputs (fixed shapes, batch B): ``depth`` (B, 96, 160) float32 metres (0 = invalid, after host
 preprocessing), ``state_goal`` (B, 25), ``speed_cmd`` (B,), ``prev_ctrl`` (B, 8, 3) metres in the
 current ego frame, ``prev_valid`` (B,) bool, ``noise_action`` (B, 5, 3) and, for the video model,
 ``noise_video`` (B, F, h, w, C), standard normal. Outputs: ``free`` (B, 5, 3), the control points b3..b7
-in metres, and with ``--future`` the ``future_latent`` (B, F, h, w, C). Inside: the distilled encoder,
+in metres, and with ``--future=true`` the ``future_latent`` (B, F, h, w, C). Inside: the distilled encoder,
 latent standardisation, the MoT and the unrolled Euler sampler; b0..b2 and the curve are the host's.
 
 Checks after export: onnxruntime against the torch module on random inputs (max |diff| <= 1e-4), no
 non-finite constant anywhere in the graph (the attention mask value is finite), opset >= 17. With
-``--fp16`` a second graph FILE_fp16.onnx holds fp16 weights and compute, with the Euler state, the
+``--fp16=true`` a second graph FILE_fp16.onnx holds fp16 weights and compute, with the Euler state, the
 conditioning arithmetic, norms, RoPE and softmax in float32 (explicit casts, for TensorRT's strongly
 typed mode, export/tensorrt.py); its torch twin must reach cosine >= 0.999 against float32.
 The model config travels in the graph's metadata ("flowpilot_config"), for export/runtime.py.
@@ -20,7 +20,6 @@ The model config travels in the graph's metadata ("flowpilot_config"), for expor
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -28,8 +27,8 @@ import warnings
 
 import numpy as np
 
-from export import spec
 from fpjax.base import cli
+from fpjax.base import model_spec as ms
 
 try:
     import onnx
@@ -46,16 +45,16 @@ INPUTS = ("depth", "state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "noise_
 ORT_ATOL, FP16_MIN_COSINE = 1e-4, 0.999
 
 
-def input_names(cfg: spec.MoTConfig) -> list[str]:
+def input_names(cfg: ms.ModelConfig) -> list[str]:
     return list(INPUTS if cfg.video else INPUTS[:-1])
 
 
-def example_inputs(cfg: spec.MoTConfig, batch: int = 1, seed: int = 0) -> dict[str, np.ndarray]:
+def example_inputs(cfg: ms.ModelConfig, batch: int = 1, seed: int = 0) -> dict[str, np.ndarray]:
     """Plausible random inputs: depth with dropouts, a tilted drone flying towards a goal ahead."""
     rng = np.random.default_rng(seed)
-    depth = rng.uniform(0.3, 6.0, (batch, *spec.DEPTH_HW)).astype(np.float32)
+    depth = rng.uniform(0.3, 6.0, (batch, *ms.DEPTH_HW)).astype(np.float32)
     depth[rng.random(depth.shape) < 0.1] = 0.0
-    s = np.zeros((batch, spec.STATE_DIM), np.float32)
+    s = np.zeros((batch, ms.STATE_DIM), np.float32)
     s[:, 3:12] = rng.normal(0, [2, 1, 0.5, 1, 1, 1, 2, 2, 2], (batch, 9))
     q = np.concatenate([np.ones((batch, 1)), rng.normal(0, 0.1, (batch, 3))], -1)
     s[:, 12:16] = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -64,9 +63,9 @@ def example_inputs(cfg: spec.MoTConfig, batch: int = 1, seed: int = 0) -> dict[s
         "depth": depth,
         "state_goal": s,
         "speed_cmd": rng.uniform(1.0, 6.0, batch).astype(np.float32),
-        "prev_ctrl": rng.normal(0, 2, (batch, spec.N_PREV, 3)).astype(np.float32),
+        "prev_ctrl": rng.normal(0, 2, (batch, ms.N_PREV, 3)).astype(np.float32),
         "prev_valid": (np.arange(batch) % 2 == 0),
-        "noise_action": rng.standard_normal((batch, spec.N_FREE, 3)).astype(np.float32),
+        "noise_action": rng.standard_normal((batch, ms.N_FREE, 3)).astype(np.float32),
     }
     if cfg.video:
         x["noise_video"] = rng.standard_normal((batch, *cfg.video_noise_shape)).astype(np.float32)
@@ -167,25 +166,41 @@ def fp16_cosine(bundle: dict, inputs: dict, **build_kw) -> float:
     return cosine(run_torch(p16, inputs)[0], run_torch(p32, inputs)[0])
 
 
-def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(prog="export.onnx", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", required=True, help="file written by python -m export.torch")
-    ap.add_argument("--out", required=True, help="output .onnx file")
-    ap.add_argument("--future", action="store_true", help="also output the future latent")
-    ap.add_argument("--fp16", action="store_true", help="also write and check FILE_fp16.onnx")
-    ap.add_argument("--mode", default=None, choices=["full", "frozen"], help="default: the file's")
-    ap.add_argument("--batch", type=int, default=1)
-    ap.add_argument("--opset", type=int, default=MIN_OPSET)
-    a = ap.parse_args(argv)
-    bundle = torch.load(a.model, map_location="cpu", weights_only=True)
-    kw = dict(mode=a.mode, return_future=a.future)
+@dataclasses.dataclass(frozen=True)
+class OnnxExportConfig:
+    model: str = ""  # file written by python -m export.torch (required)
+    out: str = ""  # output .onnx file (required)
+    future: bool = False  # also output the future latent
+    fp16: bool = False  # also write and check FILE_fp16.onnx
+    mode: str = ""  # the sampler: full or frozen (empty: the file's)
+    batch: int = 1
+    opset: int = MIN_OPSET
+
+    def __post_init__(self):
+        if self.mode not in ("", "full", "frozen"):
+            raise ValueError(f"mode must be full, frozen or empty (the file's), got {self.mode!r}")
+        if self.batch < 1:
+            raise ValueError(f"batch must be >= 1, got {self.batch}")
+        if self.opset < MIN_OPSET:
+            raise ValueError(f"opset must be >= {MIN_OPSET}, got {self.opset}")
+
+
+PRESETS = {"default": OnnxExportConfig()}
+
+
+def main(cfg: OnnxExportConfig) -> dict:
+    missing = [f"--{k}" for k in ("model", "out") if not getattr(cfg, k)]
+    if missing:
+        raise cli.ConfigError(f"{', '.join(missing)} required (see --help)")
+    bundle = torch.load(cfg.model, map_location="cpu", weights_only=True)
+    kw = dict(mode=cfg.mode or None, return_future=cfg.future)
     planner = export_torch.build(bundle, **kw)
-    inputs = example_inputs(planner.model_cfg, a.batch)
-    export(planner, a.out, inputs, a.opset)
-    report = {"onnx": a.out, "ort_max_abs_diff": validate(a.out, planner, inputs)}
-    if a.fp16:
-        path16 = os.path.splitext(a.out)[0] + "_fp16.onnx"
-        export(export_torch.build(bundle, dtype=torch.float16, **kw), path16, inputs, a.opset)
+    inputs = example_inputs(planner.model_cfg, cfg.batch)
+    export(planner, cfg.out, inputs, cfg.opset)
+    report = {"onnx": cfg.out, "ort_max_abs_diff": validate(cfg.out, planner, inputs)}
+    if cfg.fp16:
+        path16 = os.path.splitext(cfg.out)[0] + "_fp16.onnx"
+        export(export_torch.build(bundle, dtype=torch.float16, **kw), path16, inputs, cfg.opset)
         report["onnx_fp16"] = path16
         report["fp16_cosine"] = cos = fp16_cosine(bundle, inputs, **kw)
         if cos < FP16_MIN_COSINE:
@@ -195,4 +210,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    cli.run_main(main, prog="export.onnx")
+    cli.run_main(main, OnnxExportConfig, PRESETS, prog="export.onnx")

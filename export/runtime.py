@@ -39,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 
 from export import spec
+from fpjax.base import model_spec as ms
 from fpjax.base.curve import derivative, full_points
 from fpjax.base.geometry import ego_to_world_points, state_goal, world_to_ego_points, yaw_of_quat
 
@@ -54,7 +55,7 @@ class FlatRef(NamedTuple):
     yaw_rate: float
 
 
-def flat_reference(ctrl_8x3, t: float, yaw_hold: float, T: float = spec.HORIZON_S, yaw_speed_min=0.5):
+def flat_reference(ctrl_8x3, t: float, yaw_hold: float, T: float = ms.HORIZON_S, yaw_speed_min=0.5):
     """p, v, a, j at plan time t; yaw along the horizontal velocity, held below ``yaw_speed_min``."""
     p, v, a, j = (derivative(ctrl_8x3, [t], r, T)[..., 0, :] for r in range(4))
     s2 = v[0] ** 2 + v[1] ** 2
@@ -98,7 +99,7 @@ class OrtBackend:
         opts.log_severity_level = 3  # errors only: constant-folding warnings mean nothing onboard
         self.session = ort.InferenceSession(path, opts, providers=providers or ["CPUExecutionProvider"])
         meta = json.loads(self.session.get_modelmeta().custom_metadata_map["flowpilot_config"])
-        self.model_cfg = spec.from_dict(spec.MoTConfig, meta["model_config"], f"{path} metadata")
+        self.model_cfg = spec.from_dict(ms.ModelConfig, meta["model_config"], f"{path} metadata")
         self.names = [i.name for i in self.session.get_inputs()]
 
     def __call__(self, inputs: dict) -> np.ndarray:
@@ -232,7 +233,7 @@ class OnboardPlanner:
             "speed_cmd": np.asarray([speed], np.float32),
             "prev_ctrl": prev[None].astype(np.float32),
             "prev_valid": np.asarray([prev_ok]),
-            "noise_action": self.rng.standard_normal((1, spec.N_FREE, 3)).astype(np.float32),
+            "noise_action": self.rng.standard_normal((1, ms.N_FREE, 3)).astype(np.float32),
         }
         if self.model_cfg.video:
             shape = (1, *self.model_cfg.video_noise_shape)
@@ -246,8 +247,8 @@ class OnboardPlanner:
         ctrl_ego = full_points(s[0:3], s[3:6], s[6:9], free, self.horizon_s)
         ctrl_world = ego_to_world_points(ctrl_ego, p, np.asarray(yaw))
         host_s = (t_in - t_pre) + (time.perf_counter() - t_inf)  # state, T_p and noise; completion
-        ms = {"preprocess": 1e3 * (t_pre - tic), "inference": 1e3 * (t_inf - t_in), "host": 1e3 * host_s}
-        self.last = Plan(t, ctrl_world, ctrl_ego, p, yaw, ms, tuple(warnings))
+        timing = {"preprocess": 1e3 * (t_pre - tic), "inference": 1e3 * (t_inf - t_in), "host": 1e3 * host_s}
+        self.last = Plan(t, ctrl_world, ctrl_ego, p, yaw, timing, tuple(warnings))
         return self.last
 
     def reference(self, t: float) -> FlatRef:

@@ -2,7 +2,7 @@
 
 Build and time the engine with trtexec (fixed shapes are in the graph, so no --shapes):
 
-    # Recommended: the fp16 graph of `python -m export.onnx --fp16`, strongly typed, so TensorRT
+    # Recommended: the fp16 graph of `python -m export.onnx --fp16=true`, strongly typed, so TensorRT
     # keeps exactly its precisions: fp16 weights and matmuls, fp32 Euler state, norms, RoPE, softmax.
     trtexec --onnx=flowpilot_fp16.onnx --stronglyTyped --useCudaGraph --saveEngine=flowpilot.plan \\
             --warmUp=500 --iterations=1000 --avgRuns=1000 --noDataTransfers
@@ -16,15 +16,18 @@ tensors, execute_async_v3, the enqueue captured once into a CUDA graph and repla
 tensorrt is not installed (our H100 image), ``CudaGraphRunner`` captures the torch module instead,
 which is what export.bench times as "torch+cudagraph".
 
-    python -m export.tensorrt --onnx flowpilot_fp16.onnx --engine flowpilot.plan [--runs 1000]
+    python -m export.tensorrt --onnx=flowpilot_fp16.onnx --engine=flowpilot.plan [--runs=1000]
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import time
 
 import numpy as np
+
+from fpjax.base import cli
+from fpjax.base import model_spec as ms
 
 
 class CudaGraphRunner:
@@ -54,7 +57,7 @@ class CudaGraphRunner:
 
 
 def build_engine(onnx_path: str, engine_path: str, *, fp16: bool = True, workspace_mib: int = 1024) -> str:
-    """Parses the ONNX graph and serialises an engine. A graph with fp16 weights (export.onnx --fp16)
+    """Parses the ONNX graph and serialises an engine. A graph with fp16 weights (export.onnx --fp16=true)
     is built strongly typed; a float32 graph with the FP16 builder flag when ``fp16``."""
     import onnx
     import tensorrt as trt
@@ -117,12 +120,24 @@ class TensorRTRunner:
         return self.buffers["free"].float().cpu().numpy()
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(prog="export.tensorrt", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--onnx", required=True)
-    ap.add_argument("--engine", required=True)
-    ap.add_argument("--runs", type=int, default=1000)
-    a = ap.parse_args(argv)
+@dataclasses.dataclass(frozen=True)
+class TensorRTConfig:
+    onnx: str = ""  # graph of python -m export.onnx, best the --fp16=true one (required)
+    engine: str = ""  # the engine file to write, .plan (required)
+    runs: int = 1000  # timed calls of the engine
+
+    def __post_init__(self):
+        if self.runs < 1:
+            raise ValueError(f"runs must be >= 1, got {self.runs}")
+
+
+PRESETS = {"default": TensorRTConfig()}
+
+
+def main(cfg: TensorRTConfig) -> None:
+    missing = [f"--{k}" for k in ("onnx", "engine") if not getattr(cfg, k)]
+    if missing:
+        raise cli.ConfigError(f"{', '.join(missing)} required (see --help)")
     try:
         import tensorrt  # noqa: F401
     except ImportError:
@@ -137,19 +152,20 @@ def main(argv=None) -> None:
     from export import onnx as export_onnx
     from export import spec
 
-    meta = json.loads({p.key: p.value for p in onnx.load(a.onnx).metadata_props}["flowpilot_config"])
-    cfg = spec.from_dict(spec.MoTConfig, meta["model_config"], a.onnx)
-    runner = TensorRTRunner(build_engine(a.onnx, a.engine), cfg)
-    x = export_onnx.example_inputs(cfg, meta["batch"])
-    ms = []
-    for _ in range(a.runs):
+    meta = json.loads({p.key: p.value for p in onnx.load(cfg.onnx).metadata_props}["flowpilot_config"])
+    model_cfg = spec.from_dict(ms.ModelConfig, meta["model_config"], cfg.onnx)
+    runner = TensorRTRunner(build_engine(cfg.onnx, cfg.engine), model_cfg)
+    x = export_onnx.example_inputs(model_cfg, meta["batch"])
+    times = []
+    for _ in range(cfg.runs):
         t0 = time.perf_counter()
         runner(x)
-        ms.append(1e3 * (time.perf_counter() - t0))
-    print(f"export.tensorrt: {a.engine}: {np.mean(ms):.3f} +- {np.std(ms):.3f} ms, max {np.max(ms):.3f} ms")
+        times.append(1e3 * (time.perf_counter() - t0))
+    print(
+        f"export.tensorrt: {cfg.engine}: {np.mean(times):.3f} +- {np.std(times):.3f} ms, "
+        f"max {np.max(times):.3f} ms"
+    )
 
 
 if __name__ == "__main__":
-    from fpjax.base import cli
-
-    cli.run_main(main, prog="export.tensorrt")
+    cli.run_main(main, TensorRTConfig, PRESETS, prog="export.tensorrt")

@@ -1,12 +1,12 @@
 """`python -m export.torch`: fpjax checkpoints -> one PyTorch file holding the deployment path.
 
-    python -m export.torch --ckpt runs/phase2 --distill runs/distill --out flowpilot.pt \\
-        [--vae runs/vae] [--weights ema|raw] [--mode full|frozen] [--steps N] [--shift S] [--preset base]
+    python -m export.torch --ckpt=runs/phase2 --distill=runs/distill --out=flowpilot.pt \\
+        [--vae=runs/vae] [--weights=ema|raw] [--mode=full|frozen] [--steps=N] [--shift=S] [--preset=base]
 
 ``--ckpt`` is a train.phase2 (or phase1) run directory or one of its step directories, ``--distill``
 a train.distill run (or step) directory, ``--vae`` the train.vae run whose latent_stats.json
 standardises the latents (default: the run's own ``vae_run``). The EMA weights are exported unless
-``--weights raw``. The sampler is the run's own (``sample_steps``, ``sample_shift`` of its config,
+``--weights=raw``. The sampler is the run's own (``sample_steps``, ``sample_shift`` of its config,
 as train.evaluate's Policy reads them) unless ``--steps`` / ``--shift`` override it. A checkpoint
 is refused, with the reason, when its config has fields this exporter does not know or lacks some,
 its arrays do not fit its config, the encoder does not produce the model's latent, the two runs
@@ -19,7 +19,6 @@ with ``load_state_dict(strict=True)``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import sys
@@ -29,6 +28,7 @@ import numpy as np
 
 from export import names, spec
 from fpjax.base import cli
+from fpjax.base import model_spec as ms
 
 try:
     import torch
@@ -64,12 +64,10 @@ def _sampler(run_cfg: dict, steps, shift, what: str) -> tuple[int, float]:
     return int(steps), float(shift)
 
 
-def _check_preset(model_cfg: spec.MoTConfig, preset: str, what: str) -> None:
-    from fpjax import model as M  # only here: the rest of the exporter runs without JAX
-
-    if preset not in M.PRESETS:
-        raise spec.ConfigMismatchError(f"unknown preset {preset!r}; known: {sorted(M.PRESETS)}")
-    want, got = dataclasses.asdict(M.PRESETS[preset]), dataclasses.asdict(model_cfg)
+def _check_preset(model_cfg: ms.ModelConfig, preset: str, what: str) -> None:
+    if preset not in ms.MODEL_PRESETS:
+        raise spec.ConfigMismatchError(f"unknown preset {preset!r}; known: {sorted(ms.MODEL_PRESETS)}")
+    want, got = dataclasses.asdict(ms.MODEL_PRESETS[preset]), dataclasses.asdict(model_cfg)
     diff = {k: (got[k], want[k]) for k in want if got.get(k) != want[k]}
     if diff:
         shown = ", ".join(f"{k}={g!r} (preset {w!r})" for k, (g, w) in diff.items())
@@ -102,9 +100,9 @@ def convert(ckpt, distill, *, vae=None, weights="ema", preset=None, steps=None, 
     if preset:
         _check_preset(model_cfg, preset, f"checkpoint {mot_dir}")
     mot = _read(names.read_arrays, mot_dir, names.WEIGHTS[weights])
-    names.check_shapes(mot, names.mot_shapes(model_cfg), f"checkpoint {mot_dir}", model_cfg)
+    names.check_shapes(mot, ms.model_shapes(model_cfg), f"checkpoint {mot_dir}", model_cfg)
     enc = _read(names.read_arrays, enc_dir, names.WEIGHTS[weights])
-    names.check_shapes(enc, names.encoder_shapes(enc_cfg), f"encoder checkpoint {enc_dir}", enc_cfg)
+    names.check_shapes(enc, ms.encoder_shapes(enc_cfg), f"encoder checkpoint {enc_dir}", enc_cfg)
     vae = vae or _vae_run(mot_run)
     if not vae:
         raise spec.ConfigMismatchError(
@@ -140,8 +138,8 @@ def build(bundle: dict, *, mode=None, return_future=False, dtype=torch.float32) 
     """The Planner of a bundle, loaded with strict=True; ``mode`` overrides the sampler's."""
     if bundle.get("format") != FORMAT or bundle.get("version") != VERSION:
         raise spec.ConfigMismatchError(f"not a {FORMAT} v{VERSION} file (format {bundle.get('format')!r})")
-    model_cfg = spec.from_dict(spec.MoTConfig, bundle["model_config"], "exported model config")
-    enc_cfg = spec.from_dict(spec.EncoderConfig, bundle["encoder_config"], "exported encoder config")
+    model_cfg = spec.from_dict(ms.ModelConfig, bundle["model_config"], "exported model config")
+    enc_cfg = spec.from_dict(ms.DistillConfig, bundle["encoder_config"], "exported encoder config")
     s = bundle["sampler"]
     planner = Planner(
         model_cfg,
@@ -165,9 +163,7 @@ def load(path, **kw) -> Planner:
     return build(torch.load(path, map_location="cpu", weights_only=True), **kw)
 
 
-def random_bundle(
-    model_cfg: spec.MoTConfig, enc_cfg: spec.EncoderConfig, *, steps: int, shift: float, seed=0
-):
+def random_bundle(model_cfg: ms.ModelConfig, enc_cfg: ms.DistillConfig, *, steps: int, shift: float, seed=0):
     """A bundle with torch's random init, for latency measurements where weights do not matter."""
     torch.manual_seed(seed)
     planner = Planner(model_cfg, enc_cfg, steps=steps, shift=shift)
@@ -182,45 +178,58 @@ def random_bundle(
     }
 
 
-def main(argv=None) -> str:
-    ap = argparse.ArgumentParser(prog="export.torch", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--ckpt", required=True, help="train.phase2 run or step directory")
-    ap.add_argument("--distill", required=True, help="distilled-encoder run or step directory")
-    ap.add_argument("--out", required=True, help="output file (.pt)")
-    ap.add_argument("--vae", default=None, help="train.vae run with latent_stats.json (default: the run's)")
-    ap.add_argument("--weights", default="ema", choices=sorted(names.WEIGHTS))
-    ap.add_argument("--mode", default="full", choices=["full", "frozen"])
-    ap.add_argument("--steps", type=int, default=None, help="Euler steps (default: the run's sample_steps)")
-    ap.add_argument(
-        "--shift", type=float, default=None, help="sampler grid shift (default: the run's sample_shift)"
-    )
-    ap.add_argument("--preset", default=None, help="refuse unless the model config equals this preset")
-    a = ap.parse_args(argv)
+@dataclasses.dataclass(frozen=True)
+class TorchExportConfig:
+    ckpt: str = ""  # train.phase2 (or phase1) run or step directory (required)
+    distill: str = ""  # train.distill run or step directory (required)
+    out: str = ""  # output file, .pt (required)
+    vae: str = ""  # train.vae run with latent_stats.json (empty: the run's vae_run)
+    weights: str = "ema"  # ema or raw
+    mode: str = "full"  # the sampler: full or frozen
+    steps: int | None = None  # Euler steps (none: the run's sample_steps)
+    shift: float | None = None  # sampler grid shift (none: the run's sample_shift)
+    preset: str = ""  # set by --preset=NAME: refuse unless the model config equals that preset
+
+    def __post_init__(self):
+        if self.weights not in names.WEIGHTS:
+            raise ValueError(f"weights must be one of {sorted(names.WEIGHTS)}, got {self.weights!r}")
+        if self.mode not in ("full", "frozen"):
+            raise ValueError(f"mode must be full or frozen, got {self.mode!r}")
+
+
+# --preset=NAME also checks the checkpoint against fpjax.base.model_spec's preset NAME; "any" checks none.
+PRESETS = {"any": TorchExportConfig()} | {k: TorchExportConfig(preset=k) for k in ms.MODEL_PRESETS}
+
+
+def main(cfg: TorchExportConfig) -> str:
+    missing = [f"--{k}" for k in ("ckpt", "distill", "out") if not getattr(cfg, k)]
+    if missing:
+        raise cli.ConfigError(f"{', '.join(missing)} required (see --help)")
     try:
         bundle = convert(
-            a.ckpt,
-            a.distill,
-            vae=a.vae,
-            weights=a.weights,
-            preset=a.preset,
-            steps=a.steps,
-            shift=a.shift,
-            mode=a.mode,
+            cfg.ckpt,
+            cfg.distill,
+            vae=cfg.vae or None,
+            weights=cfg.weights,
+            preset=cfg.preset or None,
+            steps=cfg.steps,
+            shift=cfg.shift,
+            mode=cfg.mode,
         )
     except (spec.ConfigMismatchError, FileNotFoundError) as err:
         sys.exit(f"export.torch: refused: {err}")
-    save(bundle, a.out)
+    save(bundle, cfg.out)
     n = {
         k: sum(v.numel() for key, v in bundle["state_dict"].items() if key.startswith(k))
         for k in ("model", "encoder")
     }
     print(
-        f"export.torch: wrote {a.out} (MoT {n['model']:,} + encoder {n['encoder']:,} parameters, "
-        f"{bundle['sampler']['steps']}-step {a.mode} sampler, {a.weights} weights of "
+        f"export.torch: wrote {cfg.out} (MoT {n['model']:,} + encoder {n['encoder']:,} parameters, "
+        f"{bundle['sampler']['steps']}-step {cfg.mode} sampler, {cfg.weights} weights of "
         f"{bundle['source']['ckpt']})"
     )
-    return a.out
+    return cfg.out
 
 
 if __name__ == "__main__":
-    cli.run_main(main, prog="export.torch")
+    cli.run_main(main, TorchExportConfig, PRESETS, prog="export.torch")

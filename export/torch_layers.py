@@ -1,7 +1,8 @@
 """PyTorch twins of fpjax's layers (fpjax/nn.py, attention.py, conv.py) and the distilled encoder.
 
 Each module's parameter names equal the JAX tree's keys (``nn.Linear`` weight (out, in), Conv2d
-OIHW), so a state dict is the checkpoint's arrays under '.'-joined keys (export/names.py lists them).
+OIHW), so a state dict is the checkpoint's arrays under '.'-joined keys (export/names.py maps them,
+fpjax.base.model_spec gives their shapes).
 Norms, the timestep sinusoid, RoPE and the softmax run in float32 and cast back, as fpjax does, so a
 half-precision copy keeps the same numerics where fp16 would lose them.
 
@@ -17,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from export import spec
+from fpjax.base import model_spec as ms
 
 
 class RMSNorm(nn.Module):
@@ -30,7 +31,7 @@ class RMSNorm(nn.Module):
 
     def forward(self, x):
         xf = x.float()
-        y = xf * torch.rsqrt(torch.mean(xf * xf, dim=self.dim, keepdim=True) + spec.NORM_EPS)
+        y = xf * torch.rsqrt(torch.mean(xf * xf, dim=self.dim, keepdim=True) + ms.NORM_EPS)
         w = self.weight.float()
         if self.dim == 1:
             w = w[:, None, None]
@@ -42,7 +43,7 @@ def layernorm(x):
     xf = x.float()
     mu = xf.mean(-1, keepdim=True)
     var = ((xf - mu) ** 2).mean(-1, keepdim=True)
-    return ((xf - mu) * torch.rsqrt(var + spec.NORM_EPS)).to(x.dtype)
+    return ((xf - mu) * torch.rsqrt(var + ms.NORM_EPS)).to(x.dtype)
 
 
 def modulate(x, shift, scale):
@@ -77,12 +78,12 @@ class TimeEmbed(nn.Module):
         self.fc1 = nn.Linear(freq_dim, d)
         self.fc2 = nn.Linear(d, d)
         half = freq_dim // 2
-        freqs = torch.exp(-math.log(spec.TIME_MAX_PERIOD) * torch.arange(half, dtype=torch.float32) / half)
+        freqs = torch.exp(-math.log(ms.TIME_MAX_PERIOD) * torch.arange(half, dtype=torch.float32) / half)
         self.register_buffer("freqs", freqs, persistent=False)
         self.odd = freq_dim % 2 == 1
 
     def forward(self, t_B):
-        args = spec.TIME_SCALE * t_B.float()[:, None] * self.freqs
+        args = ms.TIME_SCALE * t_B.float()[:, None] * self.freqs
         emb = torch.cat([torch.cos(args), torch.sin(args)], -1)
         if self.odd:
             emb = torch.cat([emb, torch.zeros_like(emb[:, :1])], -1)
@@ -139,11 +140,11 @@ def apply_rope(x_BxNxHxK, cos_NxK2, sin_NxK2):
     return out.reshape(B, N, H, K).to(x_BxNxHxK.dtype)
 
 
-def rope_tables(cfg: spec.MoTConfig):
+def rope_tables(cfg: ms.ModelConfig):
     """cos, sin (N, K/2) of the 3-D RoPE angles, each axis on its own frequency ladder (fpjax)."""
-    pos = torch.from_numpy(spec.positions(cfg))
+    pos = torch.from_numpy(ms.positions(cfg))
     parts = []
-    for a, d in enumerate(spec.rope_split_3d(cfg.head_dim)):
+    for a, d in enumerate(ms.rope_split_3d(cfg.head_dim)):
         inv = torch.from_numpy(cfg.rope_theta ** (-np.arange(0, d, 2, dtype=np.float64) / d)).float()
         parts.append(pos[:, a : a + 1] * inv)
     ang = torch.cat(parts, -1)
@@ -155,7 +156,7 @@ def attend(q, k, v, mask=None):
     scale = 1.0 / math.sqrt(q.shape[-1])
     logits = torch.matmul(q.permute(0, 2, 1, 3), k.permute(0, 2, 3, 1)).float() * scale
     if mask is not None:
-        logits = torch.where(mask, logits, torch.full_like(logits, spec.MASK_VALUE))
+        logits = torch.where(mask, logits, torch.full_like(logits, ms.MASK_VALUE))
     w = torch.softmax(logits, dim=-1).to(v.dtype)
     return torch.matmul(w, v.permute(0, 2, 1, 3)).permute(0, 2, 1, 3)
 
@@ -180,7 +181,7 @@ class ResBlock2d(nn.Module):
 class DistilledEncoder(nn.Module):
     """fpjax.distill: depth (B, H, W) metres -> VAE posterior-mean estimate (B, H/16, W/16, C)."""
 
-    def __init__(self, cfg: spec.EncoderConfig):
+    def __init__(self, cfg: ms.DistillConfig):
         super().__init__()
         self.cfg = cfg
         stages, c = {}, 2

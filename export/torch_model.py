@@ -23,7 +23,6 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from export import spec
 from export.torch_layers import (
     MLP,
     AdaLN,
@@ -36,17 +35,18 @@ from export.torch_layers import (
     modulate,
     rope_tables,
 )
+from fpjax.base import model_spec as ms
 
 
 def reference_points(p0, v0, a0, T: float):
     """fpjax.bernstein.reference_points: the constrained start, then v0 held -> (B, 8, 3)."""
-    k = torch.arange(spec.N_POINTS, dtype=p0.dtype, device=p0.device)[:, None]
+    k = torch.arange(ms.N_POINTS, dtype=p0.dtype, device=p0.device)[:, None]
     m = torch.clamp(k, max=2.0)
     return p0[:, None] + (k / 7.0) * T * v0[:, None] + (m * (m - 1.0) / 84.0) * T * T * a0[:, None]
 
 
 def length_scale(speed_B, T: float):
-    return (torch.clamp(speed_B, min=spec.MIN_SPEED_SCALE) * T)[:, None, None]
+    return (torch.clamp(speed_B, min=ms.MIN_SPEED_SCALE) * T)[:, None, None]
 
 
 def denormalize(z_Bx5x3, state_goal, speed_B, T: float):
@@ -58,19 +58,19 @@ def denormalize(z_Bx5x3, state_goal, speed_B, T: float):
 def normalize_conditioning(state_goal, speed_B, prev_ctrl, T: float):
     """SI conditioning -> the model's scaled inputs (fpjax.model.normalize_conditioning)."""
     s = state_goal.float()
-    goal = s[:, 16:19] / spec.STATE_SCALE
+    goal = s[:, 16:19] / ms.STATE_SCALE
     norm = torch.sqrt(torch.sum(goal * goal, -1, keepdim=True))
-    goal = goal / torch.clamp(norm / spec.GOAL_CLIP, min=1.0)
-    state = torch.cat([s[:, 0:12] / spec.STATE_SCALE, s[:, 12:16], goal, s[:, 19:25] / spec.STATE_SCALE], -1)
+    goal = goal / torch.clamp(norm / ms.GOAL_CLIP, min=1.0)
+    state = torch.cat([s[:, 0:12] / ms.STATE_SCALE, s[:, 12:16], goal, s[:, 19:25] / ms.STATE_SCALE], -1)
     base = reference_points(s[:, 0:3], s[:, 3:6], s[:, 6:9], T)
     prev = (prev_ctrl.float() - base) / length_scale(speed_B.float(), T)
-    return state, (speed_B.float() / spec.SPEED_SCALE)[:, None], prev.reshape(-1, 3 * spec.N_PREV)
+    return state, (speed_B.float() / ms.SPEED_SCALE)[:, None], prev.reshape(-1, 3 * ms.N_PREV)
 
 
 class StreamBlock(nn.Module):
     """One stream's half of an MoT layer: AdaLN-Zero (6 chunks), attention projections, FFN."""
 
-    def __init__(self, cfg: spec.MoTConfig, d: int):
+    def __init__(self, cfg: ms.ModelConfig, d: int):
         super().__init__()
         self.adaln = AdaLN(d, 6)
         self.attn = Attention(d, cfg.n_heads, cfg.head_dim, cfg.qk_norm)
@@ -93,17 +93,17 @@ class Head(nn.Module):
 class MoT(nn.Module):
     """fpjax.model.apply: velocity predictions (v_video (B, F, h, w, C) or None, v_action (B, 5, 3))."""
 
-    def __init__(self, cfg: spec.MoTConfig):
+    def __init__(self, cfg: ms.ModelConfig):
         super().__init__()
         self.cfg = cfg
         da = cfg.d_action
         self.t_embed_action = TimeEmbed(da, cfg.time_freq_dim)
-        self.state_in = nn.Linear(spec.STATE_DIM, da)
+        self.state_in = nn.Linear(ms.STATE_DIM, da)
         self.speed_in = nn.Linear(1, da)
-        self.prev_in = nn.Linear(3 * spec.N_PREV, da)
+        self.prev_in = nn.Linear(3 * ms.N_PREV, da)
         self.prev_null = nn.Parameter(0.02 * torch.randn(da))
         self.action_in = nn.Linear(3, da)
-        self.action_pos = nn.Parameter(0.02 * torch.randn(spec.N_FREE, da))
+        self.action_pos = nn.Parameter(0.02 * torch.randn(ms.N_FREE, da))
         self.registers = nn.Parameter(0.02 * torch.randn(cfg.n_registers, da))
         self.action_out = Head(da, 3)
         if cfg.video:
@@ -112,7 +112,8 @@ class MoT(nn.Module):
             self.video_type = nn.Parameter(0.02 * torch.randn(2, dv))  # 0: clean V_c, 1: noisy V
             self.t_embed_video = TimeEmbed(dv, cfg.time_freq_dim)
             self.video_out = Head(dv, cfg.patch_dim)
-            self.register_buffer("phase1_mask", torch.from_numpy(spec.phase1_mask(cfg)), persistent=False)
+            mask = torch.from_numpy(ms.attention_mask(cfg, "phase1"))
+            self.register_buffer("phase1_mask", mask, persistent=False)
         else:
             self.cond_in = nn.Linear(cfg.patch_dim, da)
         dims = {"video": cfg.d_video, "action": da}
@@ -198,7 +199,7 @@ class MoT(nn.Module):
         for i in range(cfg.n_layers):
             xs = self._layer(self.blocks[str(i)], xs, cs, mask)
         a0 = 3 + (0 if cfg.video else cfg.n_cond)  # A follows P, S, T_p in the action stream
-        v_action = self.action_out(xs["action"][:, a0 : a0 + spec.N_FREE], cs["action"])
+        v_action = self.action_out(xs["action"][:, a0 : a0 + ms.N_FREE], cs["action"])
         if not cfg.video:
             return None, v_action
         v_tokens = self.video_out(xs["video"][:, cfg.n_cond :], cs["video"])
@@ -211,8 +212,8 @@ class Planner(nn.Module):
 
     def __init__(
         self,
-        model_cfg: spec.MoTConfig,
-        enc_cfg: spec.EncoderConfig,
+        model_cfg: ms.ModelConfig,
+        enc_cfg: ms.DistillConfig,
         *,
         steps: int,  # the sampler's, from the export bundle (the run's sample_steps and sample_shift)
         shift: float,
@@ -228,7 +229,7 @@ class Planner(nn.Module):
             raise ValueError(f"steps must be >= 1, got {steps}")
         self.model_cfg, self.enc_cfg = model_cfg, enc_cfg
         self.steps, self.shift, self.mode, self.return_future = steps, shift, mode, return_future
-        self.grid = spec.sigma_grid(steps, shift)
+        self.grid = [float(s) for s in ms.sigma_grid(steps, shift)]
         self.encoder = DistilledEncoder(enc_cfg)
         self.model = MoT(model_cfg)
         self.register_buffer("latent_mean", torch.zeros(model_cfg.latent_channels))

@@ -25,8 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fpjax import nn
-
-MASK_VALUE = -30000.0  # finite; fp16 max is 65504
+from fpjax.base.model_spec import MASK_VALUE, rope_split_3d
 
 
 def rope_inv_freq(dim: int, theta: float = 10000.0):
@@ -34,12 +33,6 @@ def rope_inv_freq(dim: int, theta: float = 10000.0):
     if dim % 2:
         raise ValueError(f"RoPE needs an even dimension, got {dim}")
     return theta ** (-np.arange(0, dim, 2, dtype=np.float64) / dim)
-
-
-def rope_split_3d(head_dim: int) -> tuple[int, int, int]:
-    """Channels of (t, h, w) in a head: h = w = 2 * (K // 6), t = K - 4 * (K // 6)."""
-    hw = 2 * (head_dim // 6)
-    return head_dim - 2 * hw, hw, hw
 
 
 def rope_angles(pos_NxA, head_dim: int, theta: float = 10000.0):

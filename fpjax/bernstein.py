@@ -38,13 +38,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fpjax.base.model_spec import DEGREE, HORIZON_S, MIN_SPEED_SCALE
+
 HIGHEST = jax.lax.Precision.HIGHEST  # true float32 dots on every device (module docstring)
-DEGREE = 7
 NUM_POINTS = DEGREE + 1
 NUM_FIXED = 3
 NUM_FREE = NUM_POINTS - NUM_FIXED
-HORIZON_S = 1.6
-MIN_SPEED_SCALE = 1.0  # m/s; keeps the normalization finite when hovering
 
 
 def basis(u, degree: int = DEGREE):

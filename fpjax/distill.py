@@ -15,26 +15,14 @@ Shape legend: B batch, H, W pixels, h, w latent grid, Cz latent channels.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
 from fpjax import conv, nn
 
-
-@dataclasses.dataclass(frozen=True)
-class DistillConfig:
-    latent_channels: int = 16
-    widths: tuple[int, ...] = (16, 32, 48, 64)  # one stride-2 stage each: 16x for four stages
-    max_range: float = 6.0
-
-
-PRESETS = {
-    "tiny": DistillConfig(widths=(4, 8, 8, 8)),
-    "small": DistillConfig(widths=(8, 16, 32, 32)),
-    "base": DistillConfig(),
-}
+# The config and its presets live in the JAX-free fpjax.base.model_spec, which the exporter reads too.
+from fpjax.base.model_spec import ENCODER_PRESETS as PRESETS  # noqa: F401
+from fpjax.base.model_spec import DistillConfig
 
 
 def init(key, cfg: DistillConfig):

@@ -45,21 +45,15 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from fpjax import bernstein, statevec
+from fpjax import bernstein
 from fpjax import model as M
+from fpjax.base import geometry as geo
+from fpjax.base.model_spec import SAMPLE_SHIFT, SAMPLE_STEPS, shift_sigma, sigma_grid
 from fpjax.packed import Packed, unpacked
 
 SHIFT = 5.0
 P_DROP_PREV = 0.2
-SAMPLE_STEPS = 3  # Euler steps of the sampler (paper: 3); the one default, a run saves its own
-SAMPLE_SHIFT = 1.0  # the sampler grid's shift (1: uniform), unlike training's SHIFT
-
-
-def shift_sigma(sigma, s: float = SHIFT):
-    """sigma' = s sigma / (1 + (s - 1) sigma); monotone, fixes 0 and 1, s = 1 is the identity."""
-    return s * sigma / (1.0 + (s - 1.0) * sigma)
 
 
 def sample_sigma(key, shape, s: float = SHIFT):
@@ -81,17 +75,12 @@ def velocity_target(z0, eps):
     return eps - z0
 
 
-def sigma_grid(steps: int, shift: float = 1.0) -> np.ndarray:
-    """The sampler's static grid sigma_0 = 1 > ... > sigma_steps = 0, optionally shifted."""
-    return shift_sigma(np.linspace(1.0, 0.0, steps + 1), shift)
-
-
 def _conditioning(batch):
     return {k: batch[k] for k in ("cond_latent", "state_goal", "speed_cmd", "prev_ctrl")}
 
 
 def _ego_state(state_goal):
-    return state_goal[..., statevec.P0], state_goal[..., statevec.V0], state_goal[..., statevec.A0]
+    return state_goal[..., geo.P0], state_goal[..., geo.V0], state_goal[..., geo.A0]
 
 
 def loss(

@@ -50,150 +50,30 @@ D stream width, gh = h / ph, gw = w / pw patch grid.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from fpjax import attention as att
 from fpjax import bernstein, nn, statevec
 from fpjax import joint_attention as ja
 
-N_FREE = 5  # free Bernstein control points b3..b7
-N_PREV = 8  # control points of the previous plan
-STATE_DIM = statevec.DIM
-SPEED_SCALE = 10.0  # m/s
-STATE_SCALE = 10.0  # m, m/s, m/s^2, m/s^3 for the state-goal entries
-GOAL_CLIP = 4.0  # goal distance cap after scaling (40 m)
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    d_video: int = 64
-    d_action: int = 64
-    n_layers: int = 2
-    n_heads: int = 2
-    head_dim: int = 32
-    mlp_ratio: float = 4.0
-    ffn: str = "swiglu"  # or "gelu"
-    qk_norm: bool = True
-    latent_channels: int = 16
-    latent_hw: tuple[int, int] = (6, 10)
-    future_frames: int = 2
-    patch: tuple[int, int] = (2, 2)
-    n_registers: int = 4
-    time_freq_dim: int = 256
-    rope_theta: float = 10000.0
-    horizon_s: float = bernstein.HORIZON_S
-    video: bool = True  # False: the action-only variant
-
-    def __post_init__(self):
-        (h, w), (ph, pw) = self.latent_hw, self.patch
-        if h % ph or w % pw:
-            raise ValueError(f"latent grid {self.latent_hw} not divisible by patch {self.patch}")
-        if self.ffn not in ("swiglu", "gelu"):
-            raise ValueError(f"unknown ffn {self.ffn!r}")
-
-    @property
-    def grid(self) -> tuple[int, int]:
-        return self.latent_hw[0] // self.patch[0], self.latent_hw[1] // self.patch[1]
-
-    @property
-    def patch_dim(self) -> int:
-        return self.patch[0] * self.patch[1] * self.latent_channels
-
-    @property
-    def n_cond(self) -> int:
-        return self.grid[0] * self.grid[1]
-
-    @property
-    def n_future(self) -> int:
-        return self.future_frames * self.n_cond if self.video else 0
-
-    @property
-    def n_action(self) -> int:
-        return 3 + N_FREE + self.n_registers
-
-    def hidden(self, d: int) -> int:
-        if self.ffn == "swiglu":
-            return nn.swiglu_hidden(d, self.mlp_ratio)
-        return int(self.mlp_ratio * d)
-
-
-PRESETS = {
-    # CI: seconds on a CPU.
-    "tiny": ModelConfig(
-        d_video=32, d_action=32, n_layers=2, n_heads=2, head_dim=16, n_registers=2, time_freq_dim=32
-    ),
-    # Minutes on a CPU.
-    "small": ModelConfig(d_video=128, d_action=96, n_layers=4, n_heads=4, head_dim=32, time_freq_dim=128),
-    # GPU / Jetson Orin NX: 62.3 M parameters, 2.76 GFLOP per denoising step, about 10 ms for the
-    # 3-step plan plus the distilled encoder on an Orin NX (estimate: fpjax.model_cost.summary).
-    "base": ModelConfig(d_video=512, d_action=384, n_layers=8, n_heads=8, head_dim=64),
-}
-
-
-def streams(cfg: ModelConfig) -> tuple[str, ...]:
-    return ("video", "action") if cfg.video else ("action",)
-
-
-def stream_sizes(cfg: ModelConfig) -> dict[str, int]:
-    if cfg.video:
-        return {"video": cfg.n_cond + cfg.n_future, "action": cfg.n_action}
-    return {"action": cfg.n_cond + cfg.n_action}
-
-
-def layout(cfg: ModelConfig) -> dict[str, slice]:
-    """Static slices of every token group in the joint sequence (video stream first)."""
-    sizes = [
-        ("V_c", cfg.n_cond),
-        ("V", cfg.n_future),
-        ("P", 1),
-        ("S", 1),
-        ("T_p", 1),
-        ("A", N_FREE),
-        ("R", cfg.n_registers),
-    ]
-    out, start = {}, 0
-    for name, n in sizes:
-        out[name] = slice(start, start + n)
-        start += n
-    return out
-
-
-def n_tokens(cfg: ModelConfig) -> int:
-    return sum(stream_sizes(cfg).values())
-
-
-def attention_mask(cfg: ModelConfig, mode: str) -> np.ndarray:
-    """Boolean (N, N) mask, rows are queries; see the module docstring for the modes."""
-    N = n_tokens(cfg)
-    mask = np.ones((N, N), bool)
-    if mode == "full":
-        return mask
-    if mode != "phase1":
-        raise ValueError(f"unknown mask mode {mode!r}")
-    if not cfg.video:
-        raise ValueError("the phase-1 mask needs the video stream")
-    lay = layout(cfg)
-    world = np.zeros(N, bool)
-    for name in ("V_c", "V", "P"):
-        world[lay[name]] = True
-    mask[world] = world  # world queries see world keys only
-    return mask
-
-
-def positions(cfg: ModelConfig) -> np.ndarray:
-    """(N, 3) RoPE positions (t, h, w): video patches on their grid, action tokens at 0."""
-    gh, gw = cfg.grid
-    t, i, j = np.meshgrid(np.arange(1 + cfg.future_frames), np.arange(gh), np.arange(gw), indexing="ij")
-    grid = np.stack([t, i, j], -1).reshape(-1, 3)
-    pos = np.zeros((n_tokens(cfg), 3), np.float32)
-    pos[layout(cfg)["V_c"]] = grid[: cfg.n_cond]
-    pos[layout(cfg)["V"]] = grid[cfg.n_cond : cfg.n_cond + cfg.n_future]
-    return pos
+# The configs, presets, constants and token layout live in the JAX-free fpjax.base.model_spec, which the
+# onboard exporter reads too; this module re-exports what its callers use under their names here.
+from fpjax.base.model_spec import (  # noqa: F401
+    GOAL_CLIP,
+    N_FREE,
+    N_PREV,
+    SPEED_SCALE,
+    STATE_DIM,
+    STATE_SCALE,
+    ModelConfig,
+    attention_mask,
+    layout,
+    positions,
+)
+from fpjax.base.model_spec import MODEL_PRESETS as PRESETS  # noqa: F401
 
 
 def patchify(cfg: ModelConfig, z_BxTxhxwxC):
@@ -265,7 +145,7 @@ def init(key, cfg: ModelConfig):
         p["cond_in"] = nn.linear_init(next(keys), cfg.patch_dim, da)
     dims = {"video": cfg.d_video, "action": da}
     p["blocks"] = {
-        str(i): {s: _block_init(next(keys), cfg, dims[s]) for s in streams(cfg)} for i in range(cfg.n_layers)
+        str(i): {s: _block_init(next(keys), cfg, dims[s]) for s in cfg.streams} for i in range(cfg.n_layers)
     }
     return p
 
@@ -283,7 +163,7 @@ def modulations(params, cfg: ModelConfig, t_video, t_action):
         cs["video"] = nn.time_embed(params["t_embed_video"], t_video)
     out = {
         "blocks": {
-            str(i): {s: nn.adaln(params["blocks"][str(i)][s]["adaln"], cs[s], 6) for s in streams(cfg)}
+            str(i): {s: nn.adaln(params["blocks"][str(i)][s]["adaln"], cs[s], 6) for s in cfg.streams}
             for i in range(cfg.n_layers)
         },
         "action_out": nn.adaln(params["action_out"]["adaln"], cs["action"], 2),
@@ -309,7 +189,7 @@ def _block(p, cfg: ModelConfig, xs, mods, ang_NxK2, mask):
     """One MoT layer: per-stream modulation and projections around one joint attention
     (fpjax.joint_attention: XLA, or one Pallas kernel per head on a GPU)."""
     qkvs, norms = [], []
-    for s in streams(cfg):
+    for s in cfg.streams:
         shift, scale = mods[s][0], mods[s][1]
         h = nn.modulate(nn.layernorm({}, xs[s]), shift, scale)
         qkvs.append(nn.linear(p[s]["attn"]["qkv"], h))
@@ -319,7 +199,7 @@ def _block(p, cfg: ModelConfig, xs, mods, ang_NxK2, mask):
         tuple(qkvs), tuple(norms) if cfg.qk_norm else None, ang_NxK2, mask, cfg.n_heads
     )
     out = {}
-    for s, o in zip(streams(cfg), heads, strict=True):
+    for s, o in zip(cfg.streams, heads, strict=True):
         _, _, gate1, shift2, scale2, gate2 = mods[s]
         x = xs[s] + gate1[:, None] * nn.linear(p[s]["attn"]["proj"], o)
         h = nn.modulate(nn.layernorm({}, x), shift2, scale2)

@@ -56,7 +56,7 @@ def param_count(cfg: M.ModelConfig) -> int:
 
 def flops_per_step(cfg: M.ModelConfig, batch: int = 1) -> int:
     """Matmul FLOPs of one forward evaluation (one Euler step) for ``batch`` samples."""
-    a, sizes = cfg.n_heads * cfg.head_dim, M.stream_sizes(cfg)
+    a, sizes = cfg.n_heads * cfg.head_dim, cfg.stream_sizes()
     dims = {"video": cfg.d_video, "action": cfg.d_action}
     macs = 0
     for s, n_tok in sizes.items():
@@ -96,7 +96,7 @@ def summary(cfg: M.ModelConfig, steps: int = 3) -> dict[str, float]:
     plan_ms = orin_nx_latency_ms(cfg, steps)
     return {
         "params": param_count(cfg),
-        "tokens": M.n_tokens(cfg),
+        "tokens": cfg.n_tokens,
         "gflops_per_step": flops_per_step(cfg, 1) / 1e9,
         "orin_nx_plan_ms": plan_ms,
         "orin_nx_total_ms": plan_ms + DISTILLED_ENCODER_MS,

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-NORM_EPS = 1e-6
+from fpjax.base.model_spec import NORM_EPS, TIME_MAX_PERIOD, TIME_SCALE
 
 
 def rng_from_key(key) -> np.random.Generator:
@@ -102,12 +102,6 @@ def rmsnorm(p, x_xD, eps: float = NORM_EPS):
     return (y * p["weight"].astype(jnp.float32)).astype(x_xD.dtype)
 
 
-def swiglu_hidden(d: int, ratio: float = 4.0, multiple: int = 32) -> int:
-    """LLaMA's hidden width: 2/3 of ratio*d (same parameter count as a GELU MLP), rounded up."""
-    h = int(2 * ratio * d / 3)
-    return multiple * ((h + multiple - 1) // multiple)
-
-
 def mlp_init(key, d: int, hidden: int, *, kind: str = "gelu", d_out: int | None = None):
     """Two-layer MLP; ``kind`` is "gelu" (fc1, fc2) or "swiglu" (w1, w2, w3)."""
     d_out = d if d_out is None else d_out
@@ -141,7 +135,7 @@ def join_swiglu(p):
     return {"w13": {"weight": w13}, "w2": p["w2"]}
 
 
-def timestep_sinusoid(t_B, dim: int, *, max_period: float = 10000.0, scale: float = 1000.0):
+def timestep_sinusoid(t_B, dim: int, *, max_period: float = TIME_MAX_PERIOD, scale: float = TIME_SCALE):
     """DiT's embedding [cos(s t f_i), sin(s t f_i)], f_i = max_period^(-i/half): (B,) -> (B, dim).
 
     ``scale`` maps flow time sigma in [0, 1] onto the 0..1000 range the frequencies were designed for.

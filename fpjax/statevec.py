@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-# The layout is defined once, in the JAX-free bottom layer (its numpy twin builds the same vector).
-from fpjax.base.geometry import A0, AG, DIM, FIELDS, J0, P0, PG, V0, VG, Q  # noqa: F401
+# The layout (P0, ..., AG, DIM) has its one home in the JAX-free fpjax.base.geometry, whose numpy twin
+# builds the same vector; `split` below reads it from there.
+from fpjax.base.geometry import A0, AG, FIELDS, J0, P0, PG, V0, VG, Q
 
 
 def quat_mul(a_x4, b_x4):

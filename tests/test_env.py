@@ -10,6 +10,7 @@ import pytest
 from envs import depth, env, forest
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
+from fpjax.base import geometry as geo
 
 CFG = env.EnvConfig()
 AUTO = env.EnvConfig(auto_reset=True, max_time=0.2)
@@ -20,7 +21,7 @@ RESET = jax.jit(env.reset, static_argnums=1)
 def _goto(obs: env.Obs, speed=3.0):
     """Plan (ego frame) toward the goal at `speed`, stopping on it: a constrained least-squares fit."""
     s = obs.state_goal_25
-    v0, a0, pg = s[sv.V0], s[sv.A0], s[sv.PG]
+    v0, a0, pg = s[geo.V0], s[geo.A0], s[geo.PG]
     t = jnp.linspace(0.05, bz.HORIZON_S, 32)
     dist = jnp.linalg.norm(pg)
     path = (pg / dist)[None] * jnp.minimum(speed * t, dist)[:, None]
@@ -36,12 +37,12 @@ def test_reset_observation_layout_and_batch():
     states = env.reset_batch(jax.random.split(jax.random.PRNGKey(0), 2), CFG)
     obs = states.obs
     assert obs.depth_HxW.shape == (2, 96, 160) and obs.depth_HxW.dtype == jnp.float32
-    assert obs.state_goal_25.shape == (2, sv.DIM)
+    assert obs.state_goal_25.shape == (2, geo.DIM)
     s = np.asarray(obs.state_goal_25)
-    np.testing.assert_allclose(s[:, sv.P0], 0.0)
-    np.testing.assert_allclose(s[:, sv.V0], 0.0, atol=1e-6)
-    np.testing.assert_allclose(s[:, sv.Q], [[1, 0, 0, 0]] * 2, atol=1e-6)
-    np.testing.assert_allclose(s[:, sv.PG], [[CFG.world.route_length, 0, 0]] * 2, atol=1e-4)
+    np.testing.assert_allclose(s[:, geo.P0], 0.0)
+    np.testing.assert_allclose(s[:, geo.V0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(s[:, geo.Q], [[1, 0, 0, 0]] * 2, atol=1e-6)
+    np.testing.assert_allclose(s[:, geo.PG], [[CFG.world.route_length, 0, 0]] * 2, atol=1e-4)
     assert np.all((obs.speed_cmd >= 3.0) & (obs.speed_cmd <= 8.0))
     assert not np.any(obs.prev_valid) and not np.any(states.status.done)
     assert not np.allclose(states.world.trees_Nx3[0], states.world.trees_Nx3[1])
@@ -68,8 +69,8 @@ def test_ego_frame_plan_reaches_goal_with_success():
     assert float(m.progress) > 0.8 and float(m.max_speed) > 2.0
     # The observed velocity is in the ego frame: forward, not along world y.
     s = np.asarray(state.obs.state_goal_25)
-    assert s[sv.V0][0] > 0.5 and abs(s[sv.V0][1]) < 0.2
-    np.testing.assert_allclose(s[sv.PG], [6.0 - pos[1], pos[0], 0.0], atol=0.1)
+    assert s[geo.V0][0] > 0.5 and abs(s[geo.V0][1]) < 0.2
+    np.testing.assert_allclose(s[geo.PG], [6.0 - pos[1], pos[0], 0.0], atol=0.1)
     assert bool(state.obs.prev_valid)
 
 
@@ -114,7 +115,7 @@ def test_receding_horizon_tracking_at_5ms():
         tt = jnp.linspace(0.05, bz.HORIZON_S, 32)
         path = sv.world_to_ego_points(ref(t_now + tt), qs[:3], sv.yaw_of_quat(qs[3:7]))
         zero = jnp.zeros(3)
-        v0, a0 = s[sv.V0], s[sv.A0]
+        v0, a0 = s[geo.V0], s[geo.A0]
         return bz.full_points(zero, v0, a0, bz.fit_free_points(tt, path, zero, v0, a0))
 
     errs, speeds = [], []
@@ -162,9 +163,9 @@ def test_state_goal_vector_is_in_the_yaw_only_ego_frame():
     p, v, goal = jnp.array([1.0, 2.0, 1.5]), jnp.array([3.0, -1.0, 0.5]), jnp.array([10.0, 5.0, 2.0])
     s = np.asarray(sv.build(p, v, v * 0.5, v * 0.1, q, goal))
     rz = Rotation.from_euler("Z", yaw)
-    np.testing.assert_allclose(s[sv.V0], rz.inv().apply(np.asarray(v)), atol=1e-5)
-    np.testing.assert_allclose(s[sv.PG], rz.inv().apply(np.asarray(goal - p)), atol=1e-5)
-    w, x, y, z = s[sv.Q]
+    np.testing.assert_allclose(s[geo.V0], rz.inv().apply(np.asarray(v)), atol=1e-5)
+    np.testing.assert_allclose(s[geo.PG], rz.inv().apply(np.asarray(goal - p)), atol=1e-5)
+    w, x, y, z = s[geo.Q]
     np.testing.assert_allclose(
         Rotation.from_quat([x, y, z, w]).as_euler("ZYX"), [0.0, pitch, roll], atol=1e-5
     )

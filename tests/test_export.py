@@ -1,5 +1,6 @@
-"""Export: the torch mirror against fpjax (full, frozen, action-only, Phase-1 mask), the name map, strict
-loading and refusals, ONNX against torch, fp16, host math against fpjax, the onboard runtime."""
+"""Export: the torch twin against fpjax (full, frozen, action-only, Phase-1 mask), the name map and the
+shape table against both trees, strict loading and refusals, ONNX against torch, fp16, host math
+against fpjax, the onboard runtime."""
 
 import dataclasses
 import json
@@ -22,10 +23,11 @@ from export import torch as et  # noqa: E402
 from export.bench import d455_frame  # noqa: E402
 from export.runtime import OnboardPlanner, OrtBackend, PlannerInputError, RuntimeConfig, TorchBackend  # noqa: E402
 from export.torch_layers import attend  # noqa: E402
-from fpjax import attention, bernstein, checkpoint, distill, flow, nn, optim, statevec  # noqa: E402
+from fpjax import bernstein, checkpoint, distill, flow, optim, statevec  # noqa: E402
 from fpjax import model as M  # noqa: E402
-from fpjax.base import curve  # noqa: E402
+from fpjax.base import cli, curve  # noqa: E402
 from fpjax.base import geometry as geo  # noqa: E402
+from fpjax.base import model_spec as ms  # noqa: E402
 from train import loop  # noqa: E402
 from train.distill import DistillTrainConfig  # noqa: E402
 from train.wam import WAMTrainConfig  # noqa: E402
@@ -85,7 +87,7 @@ def inputs_and_key(cfg, seed=5):
     """Random deployment inputs whose noise is exactly what flow.sample draws from the key."""
     key = jax.random.key(seed)
     k_a, k_v = jax.random.split(key)
-    x = eo.example_inputs(spec.from_dict(spec.MoTConfig, dataclasses.asdict(cfg), "cfg"), B, seed)
+    x = eo.example_inputs(cfg, B, seed)
     x["noise_action"] = np.array(jax.random.normal(k_a, (B, M.N_FREE, 3)))
     if cfg.video:
         x["noise_video"] = np.array(
@@ -162,30 +164,16 @@ def test_phase1_mask_forward_matches_jax(bundle, runs):
         np.testing.assert_allclose(g.numpy(), np.asarray(w_), rtol=1e-5, atol=1e-5)
 
 
-def test_config_mirrors_and_constants():
-    for ours, theirs in ((spec.MoTConfig, M.ModelConfig), (spec.EncoderConfig, distill.DistillConfig)):
-        assert [(f.name, f.default) for f in dataclasses.fields(ours)] == [
-            (f.name, f.default) for f in dataclasses.fields(theirs)
-        ]
-    consts = [
-        (spec.N_FREE, M.N_FREE), (spec.N_PREV, M.N_PREV), (spec.STATE_DIM, M.STATE_DIM),
-        (spec.SPEED_SCALE, M.SPEED_SCALE), (spec.STATE_SCALE, M.STATE_SCALE), (spec.GOAL_CLIP, M.GOAL_CLIP),
-        (spec.HORIZON_S, bernstein.HORIZON_S), (curve.HORIZON_S, bernstein.HORIZON_S),
-        (spec.MIN_SPEED_SCALE, bernstein.MIN_SPEED_SCALE),
-        (spec.NORM_EPS, nn.NORM_EPS), (spec.MASK_VALUE, attention.MASK_VALUE),
-    ]  # fmt: skip
-    assert all(a == b for a, b in consts)
-    assert np.isfinite(np.float16(spec.MASK_VALUE))
-    for cfg in (CFG, ACTION_ONLY, M.PRESETS["base"], dataclasses.replace(CFG, ffn="gelu")):
-        ours = spec.from_dict(spec.MoTConfig, dataclasses.asdict(cfg), "cfg")
-        np.testing.assert_array_equal(spec.positions(ours), M.positions(cfg))
-        assert ours.hidden(cfg.d_video) == cfg.hidden(cfg.d_video) and ours.n_tokens == M.n_tokens(cfg)
-    mirror = spec.from_dict(spec.MoTConfig, dataclasses.asdict(CFG), "cfg")
-    np.testing.assert_array_equal(spec.phase1_mask(mirror), M.attention_mask(CFG, "phase1"))
-    np.testing.assert_allclose(spec.sigma_grid(3), flow.sigma_grid(3))
-    np.testing.assert_allclose(spec.sigma_grid(4, 5.0), flow.sigma_grid(4, 5.0))
+def test_from_dict_is_strict_and_the_mask_value_finite():
+    assert np.isfinite(np.float16(ms.MASK_VALUE))
+    saved = dataclasses.asdict(CFG)
+    assert spec.from_dict(ms.ModelConfig, json.loads(json.dumps(saved)), "cfg") == CFG  # lists -> tuples
     with pytest.raises(spec.ConfigMismatchError, match="unknown fields"):
-        spec.from_dict(spec.MoTConfig, {**dataclasses.asdict(CFG), "rope_axes": 3}, "cfg")
+        spec.from_dict(ms.ModelConfig, {**saved, "rope_axes": 3}, "cfg")
+    with pytest.raises(spec.ConfigMismatchError, match=r"missing fields \['patch'\]"):
+        spec.from_dict(ms.ModelConfig, {k: v for k, v in saved.items() if k != "patch"}, "cfg")
+    with pytest.raises(spec.ConfigMismatchError, match="not divisible by patch"):
+        spec.from_dict(ms.ModelConfig, {**saved, "patch": [4, 4]}, "cfg")
 
 
 def flat(tree):
@@ -196,15 +184,18 @@ def flat(tree):
 
 def test_name_map_matches_both_trees():
     for cfg in (CFG, ACTION_ONLY, dataclasses.replace(CFG, ffn="gelu", qk_norm=False)):
-        mcfg = spec.from_dict(spec.MoTConfig, dataclasses.asdict(cfg), "cfg")
-        assert names.mot_shapes(mcfg) == flat(M.init(jax.random.key(0), cfg))
-        planner = et.Planner(mcfg, spec.EncoderConfig(**dataclasses.asdict(DCFG)), steps=1, shift=1.0)
+        assert ms.model_shapes(cfg) == flat(M.init(jax.random.key(0), cfg))
+        planner = et.Planner(cfg, DCFG, steps=1, shift=1.0)
         sd = {k: tuple(v.shape) for k, v in planner.state_dict().items()}
-        mapped = {e.torch_key: e.shape for e in names.name_map(mcfg, planner.enc_cfg)}
+        mapped = {e.torch_key: e.shape for e in names.name_map(cfg, DCFG)}
         assert sd == mapped | {"latent_mean": (16,), "latent_std": (16,)}
-    assert names.encoder_shapes(spec.EncoderConfig(**dataclasses.asdict(DCFG))) == flat(
-        distill.init(jax.random.key(0), DCFG)
-    )
+    assert ms.encoder_shapes(DCFG) == flat(distill.init(jax.random.key(0), DCFG))
+
+
+def export_cli(module, argv):
+    """``python -m export.torch`` / ``export.onnx`` with ``argv``, in this process."""
+    cls = {et: et.TorchExportConfig, eo: eo.OnnxExportConfig}[module]
+    return cli.run_main(module.main, cls, module.PRESETS, prog=module.__name__, argv=argv)
 
 
 def edited_copy(src, dst, edit):
@@ -218,7 +209,7 @@ def edited_copy(src, dst, edit):
 
 def test_cli_strict_load_and_refusals(runs, bundle, tmp_path, capsys):
     root, out = runs["root"], tmp_path / "fp.pt"
-    et.main(["--ckpt", str(root / "phase2"), "--distill", str(root / "distill"), "--out", str(out)])
+    export_cli(et, [f"--ckpt={root / 'phase2'}", f"--distill={root / 'distill'}", f"--out={out}"])
     assert "wrote" in capsys.readouterr().out
     planner = et.load(out)
     assert planner.steps == 3 and planner.mode == "full"
@@ -237,16 +228,16 @@ def test_cli_strict_load_and_refusals(runs, bundle, tmp_path, capsys):
         et.convert(wider, root / "distill")
     newer = edited_copy(root / "phase2", tmp_path / "newer", lambda c: c["model"].update(rope_axes=3))
     with pytest.raises(SystemExit, match="refused.*unknown fields"):
-        et.main(["--ckpt", str(newer), "--distill", str(root / "distill"), "--out", str(tmp_path / "x.pt")])
+        export_cli(et, [f"--ckpt={newer}", f"--distill={root / 'distill'}", f"--out={tmp_path / 'x.pt'}"])
     with pytest.raises(spec.ConfigMismatchError, match="not the 'small' preset"):
         et.convert(root / "phase2", root / "distill", preset="small")
     other = edited_copy(root / "distill", tmp_path / "other", lambda c: c.update(vae_run=str(tmp_path)))
     with pytest.raises(spec.ConfigMismatchError, match="distilled from the VAE"):
         et.convert(root / "phase2", other)
     mcfg, ones = planner.model_cfg, np.ones(16)
-    for enc, std, msg in ((spec.EncoderConfig(latent_channels=8), ones, "latent_channels=8"),
-                          (spec.EncoderConfig(widths=(4, 8, 8)), ones, r"grid \(12, 20\)"),
-                          (spec.EncoderConfig(), -ones, "std must be > 0")):  # fmt: skip
+    for enc, std, msg in ((ms.DistillConfig(latent_channels=8), ones, "latent_channels=8"),
+                          (ms.DistillConfig(widths=(4, 8, 8)), ones, r"grid \(12, 20\)"),
+                          (ms.DistillConfig(), -ones, "std must be > 0")):  # fmt: skip
         with pytest.raises(spec.ConfigMismatchError, match=msg):
             spec.check_compatible(mcfg, enc, np.zeros(16), std)
     assert not (tmp_path / "x.pt").exists()
@@ -264,7 +255,7 @@ def test_the_sampler_is_the_runs(runs, tmp_path):
     planner = et.build(bundle)
     assert planner.steps == 2 and planner.grid == pytest.approx(flow.sigma_grid(2, 2.0).tolist())
     out = tmp_path / "fp.pt"
-    et.main(["--ckpt", str(run), "--distill", str(root / "distill"), "--out", str(out), "--steps", "4"])
+    export_cli(et, [f"--ckpt={run}", f"--distill={root / 'distill'}", f"--out={out}", "--steps=4"])
     assert et.load(out).steps == 4 and et.load(out).shift == 2.0  # an explicit flag still wins
     # A run saved before sample_shift existed sampled on the uniform grid; one without sample_steps
     # has no sampler to take, so it needs --steps.
@@ -280,7 +271,8 @@ def test_the_sampler_is_the_runs(runs, tmp_path):
 def test_onnx_matches_torch_fp16_and_finite_constants(bundle, tmp_path, capsys):
     model = tmp_path / "fp.pt"
     et.save(bundle, model)
-    report = eo.main(["--model", str(model), "--out", str(tmp_path / "fp.onnx"), "--future", "--batch", "2"])
+    argv = [f"--model={model}", f"--out={tmp_path / 'fp.onnx'}", "--future=true", "--batch=2"]
+    report = export_cli(eo, argv)
     assert report["ort_max_abs_diff"] <= 1e-4
     graph = onnx.load(tmp_path / "fp.onnx")
     assert min(o.version for o in graph.opset_import if o.domain in ("", "ai.onnx")) >= 17

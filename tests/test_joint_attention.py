@@ -16,7 +16,7 @@ from fpjax import model as M
 from tests.test_model import make_inputs, randomize
 
 CFG = M.PRESETS["tiny"]
-SIZES = tuple(M.stream_sizes(CFG).values())  # (45, 10): neither a power of two
+SIZES = tuple(CFG.stream_sizes().values())  # (45, 10): neither a power of two
 H, K = CFG.n_heads, CFG.head_dim
 ANG = att.rope_angles(jnp.asarray(M.positions(CFG)), K, CFG.rope_theta)
 PHASE1 = M.attention_mask(CFG, "phase1")

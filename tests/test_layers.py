@@ -1,6 +1,7 @@
 """Every import points down: the layer order of the folder tree, checked on the source with `ast`.
 
-  0  fpjax.base    shared tools and formats, numpy only (cli, geometry, curve, depth preprocessing, shards)
+  0  fpjax.base    shared tools, formats and the model's spec, numpy only (cli, geometry, curve, model_spec,
+                   depth preprocessing, shards)
   1  fpjax         the model library (JAX)
   2  envs          the simulator, expert and data generation
   3  train.rosbag, train.data    reading the data
@@ -9,8 +10,9 @@
 
 A module may import its own layer or any lower one, never a higher one, and modules never import each
 other in a cycle. Imports inside functions count too (a lazy import is still a dependency). fpjax.base
-and export import no JAX at all; export's only other imports are the function-local ones listed in
-EXPORT_EXCEPTIONS, each with its reason.
+and export import no JAX at all; export imports nothing else of ours (the model's configs, constants
+and parameter shapes are fpjax.base.model_spec), unless a function-local import is listed in
+EXPORT_EXCEPTIONS with its reason.
 """
 
 from __future__ import annotations
@@ -25,13 +27,8 @@ PACKAGES = ("fpjax", "envs", "train", "export")
 # Longest matching prefix wins.
 LAYERS = {"fpjax.base": 0, "fpjax": 1, "envs": 2, "train.rosbag": 3, "train.data": 3, "train": 4, "export": 5}
 JAX_FREE = ("fpjax.base", "export")
-# (importer, imported) -> why export may import it, inside a function only.
-EXPORT_EXCEPTIONS = {
-    ("export.torch", "fpjax.model"): "_check_preset compares a bundle with the JAX model's presets",
-    ("export.bench", "fpjax.model"): "the benchmark's preset mode takes the model's preset configs",
-    ("export.bench", "fpjax.distill"): "and the distilled encoder's, never on the onboard path",
-    ("export.bench", "fpjax.flow"): "and the sampler's default steps and shift",
-}
+# (importer, imported) -> why export may import it, inside a function only (none needed today).
+EXPORT_EXCEPTIONS: dict[tuple[str, str], str] = {}
 
 
 def _module_name(path: str) -> str:

@@ -138,9 +138,9 @@ def test_adaln_zero_blocks_are_identity_at_init():
     assert float(jnp.abs(v_video).max()) == 0.0 and float(jnp.abs(v_action).max()) == 0.0
     rng = np.random.default_rng(4)
     dims = {"video": CFG.d_video, "action": CFG.d_action}
-    xs = {s: jnp.asarray(rng.standard_normal((2, n, dims[s]))) for s, n in M.stream_sizes(CFG).items()}
-    cs = {s: jnp.asarray(rng.standard_normal((2, dims[s]))) for s in M.streams(CFG)}
-    ang = jnp.zeros((M.n_tokens(CFG), CFG.head_dim // 2))
+    xs = {s: jnp.asarray(rng.standard_normal((2, n, dims[s]))) for s, n in CFG.stream_sizes().items()}
+    cs = {s: jnp.asarray(rng.standard_normal((2, dims[s]))) for s in CFG.streams}
+    ang = jnp.zeros((CFG.n_tokens, CFG.head_dim // 2))
     mods = {s: nn.adaln(p["blocks"]["0"][s]["adaln"], c, 6) for s, c in cs.items()}  # zero-init: all 0
     out = M._block(p["blocks"]["0"], CFG, xs, mods, ang, None)
     for s in xs:

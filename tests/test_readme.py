@@ -1,7 +1,6 @@
 """The README's onboard example runs as written: it is executed against a randomly initialised tiny
 export (the weights do not matter here, the calls, shapes and frames do)."""
 
-import dataclasses
 import re
 import types
 from pathlib import Path
@@ -11,11 +10,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export import runtime, spec  # noqa: E402
+from export import runtime  # noqa: E402
 from export import torch as export_torch  # noqa: E402
 from export.bench import d455_frame  # noqa: E402
-from fpjax import distill, flow  # noqa: E402
-from fpjax import model as M  # noqa: E402
+from fpjax.base import model_spec as ms  # noqa: E402
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -27,9 +25,8 @@ def onboard_example() -> str:
 
 
 def test_readme_onboard_example_runs(tmp_path, monkeypatch):
-    mcfg = spec.from_dict(spec.MoTConfig, dataclasses.asdict(M.PRESETS["tiny"]), "tiny")
-    ecfg = spec.from_dict(spec.EncoderConfig, dataclasses.asdict(distill.PRESETS["tiny"]), "tiny")
-    bundle = export_torch.random_bundle(mcfg, ecfg, steps=flow.SAMPLE_STEPS, shift=flow.SAMPLE_SHIFT)
+    mcfg, ecfg = ms.MODEL_PRESETS["tiny"], ms.ENCODER_PRESETS["tiny"]
+    bundle = export_torch.random_bundle(mcfg, ecfg, steps=ms.SAMPLE_STEPS, shift=ms.SAMPLE_SHIFT)
     export_torch.save(bundle, tmp_path / "flowpilot.pt")
     monkeypatch.chdir(tmp_path)
     scope: dict = {}

@@ -13,8 +13,8 @@ from envs import forest
 from fpjax import bernstein as bz
 from fpjax import model as M
 from fpjax import optim
-from fpjax import statevec as sv
 from fpjax.base import cli, mcap_shards
+from fpjax.base import geometry as geo
 from train import common, distill, loop, phase1, phase2, vae, wam
 from train.policy import Policy
 from train.wam import WAMTrainConfig, initial_params
@@ -25,9 +25,9 @@ def _write_shards(out_dir, n=24, seed=0):
     depth = rng.uniform(0.5, 6.0, size=(n, 9, 96, 160)).astype(np.float32)
     depth[:, :, :10] = 0.0  # invalid rows, as the sky reads
     sg = np.zeros((n, 25), np.float32)
-    sg[:, sv.V0] = rng.normal(size=(n, 3)) * [3, 0.5, 0.2]
-    sg[:, sv.Q] = [1, 0, 0, 0]
-    sg[:, sv.PG] = [30, 0, 0]
+    sg[:, geo.V0] = rng.normal(size=(n, 3)) * [3, 0.5, 0.2]
+    sg[:, geo.Q] = [1, 0, 0, 0]
+    sg[:, geo.PG] = [30, 0, 0]
     batch = {
         "depth": depth,
         "state_goal": sg,
@@ -106,16 +106,16 @@ def test_policy_plans_from_a_checkpoint(runs, mode):
     rng = np.random.default_rng(1)
     B = 3
     sg = np.zeros((B, 25), np.float32)
-    sg[:, sv.V0] = rng.normal(size=(B, 3))
-    sg[:, sv.A0] = rng.normal(size=(B, 3))
-    sg[:, sv.Q] = [1, 0, 0, 0]
+    sg[:, geo.V0] = rng.normal(size=(B, 3))
+    sg[:, geo.A0] = rng.normal(size=(B, 3))
+    sg[:, geo.Q] = [1, 0, 0, 0]
     depth = rng.uniform(0, 6, (B, 96, 160)).astype(np.float32)
     speed, prev = np.full(B, 5.0, np.float32), np.zeros((B, 8, 3), np.float32)
     out = pol.plan(jax.random.key(0), depth, sg, speed, prev, np.zeros(B, bool))
     ctrl = np.asarray(out["ctrl"])
     assert ctrl.shape == (B, 8, 3) and np.all(np.isfinite(ctrl))
-    np.testing.assert_allclose(np.asarray(bz.velocity(ctrl, 0.0)), sg[:, sv.V0], atol=1e-4)
-    np.testing.assert_allclose(np.asarray(bz.acceleration(ctrl, 0.0)), sg[:, sv.A0], atol=1e-3)
+    np.testing.assert_allclose(np.asarray(bz.velocity(ctrl, 0.0)), sg[:, geo.V0], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(bz.acceleration(ctrl, 0.0)), sg[:, geo.A0], atol=1e-3)
     frames = np.asarray(
         pol.decode_future(pol.cond_latent(np.ones((1, 96, 160), np.float32)), out["future_latent"][:1])
     )

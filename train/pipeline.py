@@ -357,9 +357,9 @@ def _bench_stages(cfg: PipelineConfig) -> list[Stage]:
 
         return run
 
-    env_argv = ["--quick"] if quick else []
+    env_argv = ["--quick=true"] if quick else []
     exp_argv = ["--preset=tiny", "--runs=20", "--device=cpu"] if quick else ["--device=cuda"]
-    exp_argv += ["--json", os.path.join(out, "export_bench.json")]
+    exp_argv += ["--json=" + os.path.join(out, "export_bench.json")]
     t = cfg.bench_timeout_s
     return [
         Stage("envs.bench", "envs.bench", argv_main("envs.bench"), env_argv, t, required=False),

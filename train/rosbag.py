@@ -46,6 +46,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
+from fpjax.base import geometry as geo
 from fpjax.base.depth_preprocess import DepthConfig, preprocess_depth
 from fpjax.base.geometry import quat_to_rot
 from fpjax.base.mcap_shards import FRAME_DT_S
@@ -129,7 +130,7 @@ def _ego_labels(p, v, a, j, q, pg, vg, ag, path_world_SxNx3, tau_N, horizon_s):
     s = sv.build(p, v, a, j, q, pg, vg, ag)
     yaw = sv.yaw_of_quat(q)
     path_ego = sv.world_to_ego_points(path_world_SxNx3, p, yaw)
-    p0, v0, a0 = s[:, sv.P0], s[:, sv.V0], s[:, sv.A0]
+    p0, v0, a0 = s[:, geo.P0], s[:, geo.V0], s[:, geo.A0]
     free = bz.fit_free_points(tau_N, path_ego, p0, v0, a0, horizon_s)
     ctrl = bz.full_points(p0, v0, a0, free, horizon_s)
     # Sample i-1's curve in sample i's frame: with x_w = R_i x + p_i, p' = R p + t where

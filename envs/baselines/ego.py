@@ -37,6 +37,7 @@ from envs import camera, closed_loop, quadrotor
 from envs import expert as expertlib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
+from fpjax.base import geometry as geo
 
 BIG = 1.0e8  # squared cells: "no obstacle" in the distance transform
 
@@ -240,7 +241,7 @@ def plan_one(m: Map, obs, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoCon
     m = fuse(m, obs.depth_HxW, pos_x3, quat_x4, cam, cfg)
     field = distance_field(occupied(m, cfg), cfg)
     s = obs.state_goal_25
-    v0, a0, goal = s[sv.V0], s[sv.A0], s[sv.PG]
+    v0, a0, goal = s[geo.V0], s[geo.A0], s[geo.PG]
     speed = jnp.maximum(jnp.asarray(obs.speed_cmd, jnp.float32), 0.5)
     fan = expertlib.ExpertConfig(
         horizon_s=cfg.horizon_s, n_yaw=cfg.n_fan, max_yaw_deg=cfg.fan_deg if cfg.n_fan > 1 else 0.0,

@@ -31,7 +31,7 @@ import numpy as np
 from envs import camera, closed_loop
 from envs import expert as expertlib
 from fpjax import bernstein as bz
-from fpjax import statevec as sv
+from fpjax.base import geometry as geo
 
 FREE = 1.0e3  # m, depth given to pixels without a return and to the padding: never nearer than a point
 
@@ -149,7 +149,7 @@ def score(ctrl_Cx8x3, depth_HxW, s_25, speed, prev_8x3, prev_valid, cfg: YopoCon
     acc = bz.acceleration(ctrl_Cx8x3, t_M, T)
     jrk = bz.jerk(ctrl_Cx8x3, t_M, T)
     table = min_table(depth_HxW, cfg.max_window)
-    cam_pos, cam_R = camera_in_ego(s_25[sv.Q], cam)
+    cam_pos, cam_R = camera_in_ego(s_25[geo.Q], cam)
     pts = pos.reshape(-1, 3)
     r = cfg.drone_radius
     hard, unknown = classify(table, pts, cam_pos, cam_R, r + cfg.hard_margin, cfg, cam)
@@ -158,7 +158,7 @@ def score(ctrl_Cx8x3, depth_HxW, s_25, speed, prev_8x3, prev_valid, cfg: YopoCon
     # Earlier trouble costs more (less time to react); when every candidate hits, the latest hit wins.
     urgency_M = 1.2 - t_M / T
     c_hard = jnp.max(hard * urgency_M, axis=-1)
-    goal = s_25[sv.PG]
+    goal = s_25[geo.PG]
     d_goal = jnp.linalg.norm(goal - pos, axis=-1)
     c_prog = (d_goal[:, -1] - jnp.linalg.norm(goal)) / (speed * T) + 1.0
     speed_ = jnp.linalg.norm(vel, axis=-1)
@@ -190,9 +190,9 @@ def score(ctrl_Cx8x3, depth_HxW, s_25, speed, prev_8x3, prev_valid, cfg: YopoCon
 def plan_one(depth_HxW, s_25, speed, prev_8x3, prev_valid, cfg: YopoConfig, cam: camera.CameraConfig):
     """One replan of one world from its observation -> (ctrl_8x3 ego frame, cost)."""
     speed = jnp.maximum(jnp.asarray(speed, jnp.float32), 0.5)
-    goal = s_25[sv.PG]
+    goal = s_25[geo.PG]
     aim = jnp.array([jnp.linalg.norm(goal[:2]), 0.0, goal[2]])  # fan around body x at the goal's range
-    ctrl = expertlib.candidates(jnp.zeros(3), s_25[sv.V0], s_25[sv.A0], aim, speed, cfg.lattice)
+    ctrl = expertlib.candidates(jnp.zeros(3), s_25[geo.V0], s_25[geo.A0], aim, speed, cfg.lattice)
     cost = score(ctrl, depth_HxW, s_25, speed, prev_8x3, prev_valid, cfg, cam)
     best = jnp.argmin(cost)
     return ctrl[best], cost[best]

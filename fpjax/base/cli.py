@@ -4,9 +4,9 @@ Every entry point is `main(cfg)`; `parse(ConfigClass, PRESETS, argv)` builds the
 `--preset=NAME` picks a registry entry (default: the first), then each `--field=value` (or
 `--section.field=value` for nested dataclasses) overrides one field, converted to the field's
 declared type. `--section=NAME` replaces a whole nested config by the preset NAME of the module
-that defines its class (`--model=tiny` takes fpjax.model.PRESETS["tiny"]); field overrides of that
-section apply on top, whatever their order. Unknown keys and bad values raise a clear error naming
-the key and value. Tuple fields take comma-separated values: `--data.sim=a,b`.
+that defines its class (`--model=tiny` takes fpjax.base.model_spec.MODEL_PRESETS["tiny"]); field
+overrides of that section apply on top, whatever their order. Unknown keys and bad values raise a
+clear error naming the key and value. Tuple fields take comma-separated values: `--data.sim=a,b`.
 
 `run_main(main, ConfigClass, PRESETS, prog)` is every `__main__` block: expected failures (bad
 options, bad data, missing files, a missing optional extra) print one line and exit with status 2
@@ -90,9 +90,17 @@ _PRESET_KEY = "\0preset"  # a section's own value inside the override tree (no f
 
 
 def _section_preset(cls, name: str, key: str):
-    """The preset `name` of a nested config class, from its module's PRESETS registry."""
-    registry = getattr(sys.modules.get(cls.__module__), "PRESETS", {})
-    choices = [k for k, v in registry.items() if isinstance(v, cls)]
+    """The preset `name` of a nested config class, from its module's registries: PRESETS, or
+    NAME_PRESETS where one module defines several configs (fpjax.base.model_spec)."""
+    module = vars(sys.modules.get(cls.__module__, types.ModuleType("_")))
+    registry = {
+        k: v
+        for reg_name, reg in module.items()
+        if (reg_name == "PRESETS" or reg_name.endswith("_PRESETS")) and isinstance(reg, Mapping)
+        for k, v in reg.items()
+        if isinstance(v, cls)
+    }
+    choices = list(registry)
     if name not in choices:
         raise ConfigError(
             f"--{key}={name!r}: {cls.__name__} has no such preset; choose one of {choices} "

@@ -10,7 +10,8 @@ from math import comb
 
 import numpy as np
 
-HORIZON_S = 1.6  # s, DESIGN.md; the value of fpjax.bernstein.HORIZON_S and export.spec.HORIZON_S
+from fpjax.base.model_spec import HORIZON_S
+
 _FALLING = {0: 1.0, 1: 7.0, 2: 42.0, 3: 210.0}  # 7! / (7 - r)!
 
 
