@@ -3,7 +3,7 @@
 Optional: it needs warp-lang (`pip install -e '.[warp]'`; it runs on the CPU too). It renders the
 same scenes as `envs.depth` (the reference backend, used by `envs.env`) and exists to cross-check it
 against an independent ray tracer with a BVH (tests/test_depth_warp.py) and to be timed beside it
-(`python -m envs.bench --warp`).
+(`python -m envs.bench --warp=true`).
 
 One MjModel serves a batch of B different worlds: a ground plane, `n_trees` cylinder slots and
 `n_boxes` box slots of the WorldConfig, and one camera on a mocap body. Per world, the slots' poses go
