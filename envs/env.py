@@ -249,6 +249,30 @@ def step(state: State, ctrl_8x3) -> State:
     return _select(state.status.done, state, _with_obs(_advance(state, ctrl_8x3)))
 
 
+def plan_future(state: State, ctrl_8x3, n_frames: int, stride: int):
+    """What the camera sees while the vehicle flies ``ctrl_8x3`` (ego frame of ``state.obs``) open
+    loop, with no replanning, from ``state``: the depth after every ``stride`` replan intervals,
+    ``n_frames`` frames -> (depth_FxHxW, pos_Fx3, quat_Fx4). The controller tracks the plan at 100 Hz as in
+    `step`, from plan time 0 on; the state itself is not changed (a branch of the simulation).
+    Collisions are not checked: the frames are those of the plan, wherever it goes."""
+    cfg = state.cfg
+    qs = quadrotor.read_state(state.data)
+    yaw0 = sv.yaw_of_quat(qs.quat_x4)
+    plan = sv.ego_to_world_points(jnp.asarray(ctrl_8x3, jnp.float32), qs.pos_x3, yaw0)
+    if n_frames * stride * cfg.replan_dt > cfg.horizon_s + 1e-6:
+        raise ValueError(f"{n_frames} frames {stride} steps apart run past the plan's {cfg.horizon_s} s")
+
+    def frame(data, j):
+        t0 = j * stride * cfg.replan_dt
+        data, _ = controller.track(_model(cfg.quad), data, plan, t0, yaw0, stride * cfg.ticks, cfg.quad,
+                                   cfg.control)  # fmt: skip
+        q = quadrotor.read_state(data)
+        return data, (depth.render_body(state.world, q.pos_x3, q.quat_x4, cfg.camera), q.pos_x3, q.quat_x4)
+
+    _, out = jax.lax.scan(frame, state.data, jnp.arange(n_frames))
+    return out
+
+
 @functools.partial(jax.jit, static_argnums=1)
 def reset_batch(keys_B, cfg: EnvConfig) -> State:
     """Batched reset: one world per key."""

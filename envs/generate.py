@@ -208,7 +208,7 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
     return counts
 
 
-class _Background:
+class Background:
     """Calls fn(*args) in order on one worker thread, at most `depth` batches queued, so shard writing
     (zstd and SHA-1, which release the GIL) overlaps the next chunk's fetch and assembly. The first
     error is raised in the caller's thread at the next call or at join()."""
@@ -260,7 +260,7 @@ def _flatten(tree: dict, prefix: str = "") -> dict:
     return flat
 
 
-def config_json(cfg: GenerateConfig) -> str:
+def config_json(cfg) -> str:
     """The config as the shards' metadata records it."""
     return json.dumps(dataclasses.asdict(cfg), sort_keys=True)
 
@@ -282,9 +282,10 @@ def config_changes(old: dict, new: dict) -> list[str]:
     ]
 
 
-def check_out_dir(cfg: GenerateConfig):
+def check_out_dir(cfg):
     """Raise OutDirMismatch if cfg.out_dir holds shards written with a config that differs from cfg
-    in a field that changes the data. One shard stands for all: each run checks before it writes."""
+    (a config dataclass with out_dir, as its shards record it) in a field that changes the data. One
+    shard stands for all: each run checks before it writes."""
     shards = mcap_shards.list_complete_shards(cfg.out_dir)
     if not shards:
         return
@@ -354,7 +355,7 @@ def main(cfg: GenerateConfig) -> dict:
                 f"{rate * cfg.env.replan_dt * 60 / 3600:.2f} flight-h/min"
             )
 
-        background = _Background(writer.add) if writer else None
+        background = Background(writer.add) if writer else None
         try:
             counts = run_segment(cfg, segment, chunk_fn, mesh, background, progress)
             if background:

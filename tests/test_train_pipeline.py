@@ -209,3 +209,37 @@ def test_latent_cache_gives_the_encoders_numbers_and_is_reused(runs):
     later = copy.copy(frozen)
     later.step = frozen.step + 1
     assert latent_cache.cache_file(ds, later, p1.data.cache_dir) != path
+
+
+@pytest.mark.slow  # compiles the policy, the expert and the branches in one chunk: ~1 min on 2 cores
+def test_dagger_round_writes_shards_training_reads_and_resumes(runs, tmp_path):
+    from envs import env as envlib
+    from envs import generate
+    from train import dagger, data
+
+    root = runs[0]
+    world = forest.WorldConfig(sparsity=12.0, length=24.0, width=10.0, route_length=20.0)
+    cfg = dagger.DaggerConfig(
+        policy_run=str(root / "p2"), out_dir=str(tmp_path / "agg"), round=3, beta=0.5, worlds=2,
+        samples_per_segment=3, chunk_samples=2, sample_every=2,
+        env=envlib.EnvConfig(world=world, auto_reset=True, speed_range=(3.0, 5.0)),
+    )  # fmt: skip
+    summary = dagger.main(cfg)
+    assert summary["samples"] + summary["dropped_infeasible"] == 2 * 3
+    assert summary["flight_hours"] == pytest.approx(2 * 3 * 2 * 0.1 / 3600)
+    assert 0.0 <= summary["expert_fraction"] <= 1.0
+    (shard,) = mcap_shards.list_complete_shards(cfg.out_dir)
+    pcfg = data.PyramidConfig(sources=(data.Source((cfg.out_dir,), 0),), level_weights=(1, 0, 0),
+                              cache_dir=str(tmp_path / "cache"))  # fmt: skip
+    ds = data.PyramidDataset(pcfg, batch_size=2)
+    rows = ds.gather(np.arange(len(ds)))
+    assert len(ds) == summary["samples"] > 0
+    ids = rows["world_id"]
+    assert np.all(ids >> 62 == 1) and np.all((ids >> 54) & 0xFF == 3)  # apart from envs.generate's ids
+    np.testing.assert_array_equal(rows["episode_id"], ids)
+    assert np.all(np.isfinite(rows["depth"])) and rows["depth"].shape[1:] == (9, 96, 160)
+    assert (rows["depth"][:, 1:] != rows["depth"][:, :1]).any()  # the future is not the present
+    again = dagger.main(cfg)  # a rerun finds its segment written and adds nothing
+    assert again["samples"] == 0 and mcap_shards.list_complete_shards(cfg.out_dir) == [shard]
+    with pytest.raises(generate.OutDirMismatch, match="beta"):
+        dagger.main(dataclasses.replace(cfg, beta=0.25))

@@ -1,0 +1,98 @@
+"""On-policy data aggregation (DAgger-style) in the batched simulator: mixed rollouts and their labels.
+
+Behaviour cloning on expert flights never shows a policy the states its own errors lead to. Here a
+policy flies, mixed with the privileged expert: at every replan each world executes the expert's plan
+with probability `beta` and the policy's otherwise (a fresh coin per world and replan). Every
+`sample_every` replans the visited state is recorded with the expert's plan from that state as its
+label, and the label's 8 future depth frames come from a branch of the simulation that flies the
+labelled plan open loop (`envs.env.plan_future`): the future depth of the label, never of the path the
+mixture went on to fly. A sample is kept only where the expert found a collision-free plan.
+
+Everything runs in one jitted program per chunk: the policy's network, the expert, the branches and
+the physics (`make_chunk_fn`); its weights come in as arguments (`closed_loop.Planner.consts`).
+The policy's memory (none for the learned planner) is carried across auto-resets unchanged, so
+`policy` should be stateless.
+
+Shapes: B worlds, M sampled replans in a chunk, F future frames, H x W depth.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs import closed_loop
+from envs import env as envlib
+from envs import expert as expertlib
+from fpjax import bernstein as bz
+
+FUTURE = 8  # future frames per sample (DESIGN.md), 0.2 s apart
+
+
+def _mixed_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta):
+    """One replan of the mixture -> (memory, state, ctrl_expert, expert info, executed-by-expert)."""
+
+    def step(memory, state, key, ctrl_exp=None, info=None):
+        k_exp, k_pol, k_mix = jax.random.split(key, 3)
+        if ctrl_exp is None:
+            ctrl_exp, info = closed_loop.expert_plan_batch(state, k_exp, ecfg)
+        memory, ctrl_pol = policy.plan(memory, state, k_pol)
+        use_exp = jax.random.uniform(k_mix, state.speed_cmd.shape) < beta
+        ctrl = jnp.where(use_exp[:, None, None], ctrl_exp, ctrl_pol)
+        return memory, jax.vmap(envlib.step)(state, ctrl), ctrl_exp, info, use_exp
+
+    return step
+
+
+def sample_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta, sample_every: int,
+                frame_stride: int):  # fmt: skip
+    """(memory, state), key -> (memory, state), record: one labelled sample per world, then
+    `sample_every` replans of the mixture (the first at the sampled state)."""
+    mixed = _mixed_step(policy, ecfg, beta)
+
+    def body(carry, key):
+        memory, state = carry
+        k_label, k_first, k_rest = jax.random.split(key, 3)
+        ctrl_exp, info = closed_loop.expert_plan_batch(state, k_label, ecfg)
+        future = jax.vmap(lambda s, c: envlib.plan_future(s, c, FUTURE, frame_stride)[0])(state, ctrl_exp)
+        obs = state.obs
+        rec = {
+            "depth": jnp.concatenate([obs.depth_HxW[:, None], future], axis=1),
+            "state_goal": obs.state_goal_25,
+            "speed_cmd": obs.speed_cmd,
+            "prev_ctrl": obs.prev_ctrl_8x3,
+            "prev_valid": obs.prev_valid,
+            "label_free": ctrl_exp[:, bz.NUM_FIXED :],
+            "episode": state.episode,
+            "keep": info["feasible"],
+        }
+        memory, state, _, _, use = mixed(memory, state, k_first, ctrl_exp, info)
+        ends = [state.status.done]
+        by_expert = [use]
+        outcome = {"success": state.status.success, "collision": state.status.collision}
+        outcomes = [outcome]
+        for k in jax.random.split(k_rest, sample_every - 1):
+            memory, state, _, _, use = mixed(memory, state, k)
+            ends.append(state.status.done)
+            by_expert.append(use)
+            outcomes.append({"success": state.status.success, "collision": state.status.collision})
+        done = jnp.stack(ends)  # (sample_every, B): an episode ended at that replan
+        rec["episodes_ended"] = jnp.sum(done, axis=0)
+        rec["successes"] = jnp.sum(done & jnp.stack([o["success"] for o in outcomes]), axis=0)
+        rec["collisions"] = jnp.sum(done & jnp.stack([o["collision"] for o in outcomes]), axis=0)
+        rec["expert_replans"] = jnp.sum(jnp.stack(by_expert), axis=0)
+        return (memory, state), rec
+
+    return body
+
+
+def make_chunk_fn(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, sample_every: int,
+                  frame_stride: int, n_samples: int):  # fmt: skip
+    """jit(consts, memory, state, key, beta) -> ((memory, state), records with leading dim n_samples);
+    beta is traced, so one compiled chunk serves every round's mixture."""
+
+    def chunk(consts, memory, state, key, beta):
+        body = sample_step(closed_loop.bind(policy, consts), ecfg, beta, sample_every, frame_stride)
+        return jax.lax.scan(body, (memory, state), jax.random.split(key, n_samples))
+
+    return jax.jit(chunk)

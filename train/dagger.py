@@ -1,0 +1,190 @@
+"""`python -m train.dagger`: one round of on-policy data aggregation for a train.phase2 run.
+
+The run's policy (its own sampler, V_c from the distilled encoder when given, as onboard) flies mixed
+with the privileged expert (`beta`: the chance that a replan executes the expert's plan); the states it
+visits are labelled with the expert's plan and the labelled plan's own future depth (envs.aggregate).
+The samples are written as level-0 shards in the format of envs.generate, so a later train.phase2 run
+trains on the base data and every round's together (`--data.sim=BASE,ROUND1,...`).
+
+Worlds come from the training scene set's stream `round` (envs.scenes; envs.generate's expert flights
+are stream 0), so a round never repeats the base data's worlds or another round's, and the episode
+and world ids carry the round, so the validation split (train.data) holds out whole worlds here too.
+Work is cut into segments, one shard each, written atomically; a rerun resumes at the next segment
+and refuses an out_dir written with another config, as envs.generate does.
+
+Shapes: B worlds, M sampled states in a chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from envs import aggregate, generate, scenes
+from envs import env as envlib
+from envs import expert as expertlib
+from fpjax.base import cli, mcap_shards
+
+
+@dataclasses.dataclass(frozen=True)
+class DaggerConfig:
+    policy_run: str = "runs/phase2"  # the train.phase2 run that flies
+    distill_run: str = ""  # its V_c from this train.distill encoder (as onboard); empty: the VAE's
+    out_dir: str = "data/dagger1"
+    round: int = 1  # aggregation round, 1..255: its worlds are the train scene set's stream `round`
+    beta: float = 0.5  # P(a replan executes the expert's plan), per world and replan
+    worlds: int = 8  # parallel world slots (over all local devices)
+    segments: int = 1  # shards per process
+    samples_per_segment: int = 40  # labelled states per world per segment
+    chunk_samples: int = 10  # labelled states per world per jitted call
+    sample_every: int = 4  # replans between labelled states (0.1 s each)
+    seed: int = 0
+    env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
+    expert: expertlib.ExpertConfig = expertlib.ExpertConfig()
+
+    def __post_init__(self):
+        for name in ("worlds", "segments", "samples_per_segment", "chunk_samples", "sample_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DaggerConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if not 1 <= self.round <= 255:
+            raise ValueError(f"DaggerConfig.round={self.round!r} must be in 1..255 (0 is envs.generate's)")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"DaggerConfig.beta={self.beta!r} must be in [0, 1]")
+        if not self.env.auto_reset:
+            raise ValueError("DaggerConfig.env.auto_reset must be True: finished episodes restart")
+
+    @property
+    def frame_stride(self) -> int:
+        return round(mcap_shards.FRAME_DT_S / self.env.replan_dt)
+
+
+PRESETS = {
+    "quick": DaggerConfig(
+        policy_run="runs/quick/phase2",
+        out_dir="runs/quick/dagger1",
+        worlds=4,
+        samples_per_segment=8,
+        chunk_samples=4,
+    ),  # fmt: skip
+    "base": DaggerConfig(worlds=2048, segments=2, samples_per_segment=40, chunk_samples=4),
+}
+
+
+def ids(round_: int, process: int, segment: int, episode_N: np.ndarray, slot_N: np.ndarray, worlds: int):
+    """Episode (= world) ids, disjoint from envs.generate's (bit 62 set) and between rounds, processes
+    and segments: every auto-reset episode flies a freshly generated world."""
+    base = (1 << 62) + (round_ << 54) + (process << 44) + (segment << 32)
+    return base + episode_N.astype(np.int64) * worlds + slot_N.astype(np.int64)
+
+
+def rows_of(rec: dict, keep_MxB: np.ndarray, cfg: DaggerConfig, process: int, segment: int) -> dict:
+    """The kept samples of one chunk's records as DESIGN.md rows, sample-major then world."""
+    m, b = np.nonzero(keep_MxB)
+    world = ids(cfg.round, process, segment, rec["episode"][m, b], b, cfg.worlds)
+    return {
+        "depth": rec["depth"][m, b].astype(np.float32),
+        "state_goal": rec["state_goal"][m, b].astype(np.float32),
+        "speed_cmd": rec["speed_cmd"][m, b].astype(np.float32),
+        "prev_ctrl": rec["prev_ctrl"][m, b].astype(np.float32),
+        "prev_valid": rec["prev_valid"][m, b].astype(bool),
+        "label_free": rec["label_free"][m, b].astype(np.float32),
+        "episode_id": world,
+        "world_id": world,
+        "level": np.zeros(len(m), np.int8),
+    }
+
+
+def main(cfg: DaggerConfig) -> dict:
+    from fpjax.mesh import data_mesh, maybe_initialize_distributed
+    from train.policy import Policy
+
+    maybe_initialize_distributed()
+    mesh = data_mesh(jax.local_devices())
+    if cfg.worlds % jax.local_device_count():
+        raise ValueError(
+            f"DaggerConfig.worlds={cfg.worlds} is not divisible by {jax.local_device_count()} devices"
+        )
+    pid = jax.process_index()
+    generate.check_out_dir(cfg)
+    first = len(mcap_shards.list_complete_shards(cfg.out_dir, pid))
+    policy = Policy(cfg.policy_run, distill_run=cfg.distill_run)
+    planner = policy.planner()
+    consts = jax.device_put(planner.consts)
+    chunks = [min(cfg.chunk_samples, cfg.samples_per_segment - s)
+              for s in range(0, cfg.samples_per_segment, cfg.chunk_samples)]  # fmt: skip
+    fns = {n: aggregate.make_chunk_fn(planner, cfg.expert, cfg.sample_every, cfg.frame_stride, n)
+           for n in set(chunks)}  # fmt: skip
+    step_ns = round(cfg.env.replan_dt * 1e9)
+    meta = {"config": generate.config_json(cfg), "seed": cfg.seed, "level": 0, "round": cfg.round}
+    total = dict.fromkeys(("samples", "dropped", "replans", "expert_replans", "episodes", "success",
+                           "collision"), 0)  # fmt: skip
+    t0 = time.perf_counter()
+    for segment in range(first, cfg.segments):
+        key = scenes.stream_key(cfg.seed, "train", cfg.round, pid, segment)
+        k_reset, k_run = jax.random.split(key)
+        state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
+        state = jax.device_put(state, NamedSharding(mesh, P("data")))
+        memory = planner.init(state)
+        writer = mcap_shards.ShardWriter(cfg.out_dir, 1 << 40, {**meta, "segment": segment}, pid,
+                                         frame_dt_ns=cfg.frame_stride * step_ns)  # fmt: skip
+        background = generate.Background(writer.add)
+        try:
+            done = 0
+            # The next chunk is dispatched before this one's records are fetched and written.
+            nxt = fns[chunks[0]](consts, memory, state, jax.random.fold_in(k_run, 0), cfg.beta)
+            for c, n in enumerate(chunks):
+                (memory, state), rec_dev = nxt
+                if c + 1 < len(chunks):
+                    nxt = fns[chunks[c + 1]](
+                        consts, memory, state, jax.random.fold_in(k_run, c + 1), cfg.beta
+                    )
+                rec = jax.device_get(rec_dev)
+                keep = np.asarray(rec["keep"])
+                rows = rows_of(rec, keep, cfg, pid, segment)
+                m = np.nonzero(keep)[0]
+                background(rows, (done + m) * cfg.sample_every * step_ns)  # sorted: m is non-decreasing
+                total["samples"] += int(keep.sum())
+                total["dropped"] += int((~keep).sum())
+                total["replans"] += n * cfg.sample_every * cfg.worlds
+                total["expert_replans"] += int(rec["expert_replans"].sum())
+                total["episodes"] += int(rec["episodes_ended"].sum())
+                total["success"] += int(rec["successes"].sum())
+                total["collision"] += int(rec["collisions"].sum())
+                done += n
+                secs = time.perf_counter() - t0
+                cli.progress_print(f"dagger round {cfg.round}: segment {segment + 1}/{cfg.segments}, "
+                                   f"{total['samples']} samples, {secs:.0f} s")  # fmt: skip
+            background.join()
+        except BaseException:
+            background.join(raise_errors=False)
+            writer.abort()
+            raise
+        writer.close()
+    cli.progress_close()
+    wall = time.perf_counter() - t0
+    episodes = max(total["episodes"], 1)
+    summary = {
+        "round": cfg.round,
+        "beta": cfg.beta,
+        "samples": total["samples"],
+        "dropped_infeasible": total["dropped"],
+        "flight_hours": total["replans"] * cfg.env.replan_dt / 3600,
+        "expert_fraction": total["expert_replans"] / max(total["replans"], 1),
+        "episodes_finished": total["episodes"],
+        "mixture_success_rate": total["success"] / episodes,
+        "mixture_collision_rate": total["collision"] / episodes,
+        "wall_s": wall,
+        "out_dir": cfg.out_dir,
+    }
+    print("dagger: " + json.dumps(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    cli.run_main(main, DaggerConfig, PRESETS, prog="train.dagger")
