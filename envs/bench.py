@@ -208,8 +208,6 @@ PRESETS = {"default": BenchConfig()}
 
 
 def main(cfg: BenchConfig):
-    if not isinstance(cfg, BenchConfig):  # a command line as a list (train.pipeline's bench stage)
-        cfg = cli.parse(BenchConfig, PRESETS, cfg, prog="envs.bench")
     if cfg.warp:  # now, not after the first rows' timings
         cli.require_extra("warp", "--warp=true")
     worlds, reps, base_max = list(cfg.worlds), cfg.reps, cfg.baseline_max

@@ -200,8 +200,6 @@ PRESETS = {k: BenchConfig(preset=k) for k in ("base", "small", "tiny")}
 
 
 def main(cfg: BenchConfig) -> dict:
-    if not isinstance(cfg, BenchConfig):  # a command line as a list (train.pipeline's bench stage)
-        cfg = cli.parse(BenchConfig, PRESETS, cfg, prog="export.bench")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.model:

@@ -52,6 +52,24 @@ def test_console_table_gives_counts_and_intervals_per_planner_and_cell():
     assert "| ego | 100% [84%, 100%] | 50% [30%, 70%] |" in eval_report.markdown(_results())
 
 
+def test_flight_json_keys_cells_by_sparsity_and_speed_with_pooled_intervals():
+    r = _results()
+    thin = {"pooled": _pool(20, 5, 15, 0), "by_speed": {"5": _pool(20, 5, 15, 0)}}
+    r["grid"]["flowpilot_bc"] = r["grid"]["flowpilot"] = r["grid"]["ego"]
+    r["generalisation"] = {"ego": {"thin": thin}}
+    r["config"] = {"trials": 20, "scene_set": "test", "seed": 3, "generalisation_forests": {"thin": {"x": 1}}}
+    done = {"dagger1": {"wall_s": 30.0}, "phase2_agg1": {"wall_s": 50.0}, "phase2_bc": {"wall_s": 79.0},
+            "phase2": {"wall_s": 100.0}}  # fmt: skip
+    out = json.loads(json.dumps(eval_report.flight_json(r, (), done), allow_nan=False))  # valid JSON
+    ego = out["test_grid"]["planners"]["ego"]
+    assert ego["cells"] == {"15/5": 1.0, "15/8": 0.5} and ego["pooled_success"] == 0.75
+    np.testing.assert_allclose(ego["pooled_ci95"], eval_report.wilson(30, 40))
+    assert out["test_grid"]["trials_per_cell"] == 20 and "'test', seed 3" in out["test_grid"]["seeds"]
+    assert out["generalization"]["planners"]["ego"]["cells"] == {"thin/5": 0.25}
+    assert out["bc_vs_aggregation"]["rounds_wall_s"] == 80.0 and out["bc_vs_aggregation"]["bc_wall_s"] == 79.0
+    assert out["recipe_minutes"] == pytest.approx(180.0 / 60)  # the ablation is not part of the recipe
+
+
 class _Tty(io.StringIO):
     def isatty(self):
         return True

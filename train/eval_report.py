@@ -3,6 +3,7 @@ rates with 95 % Wilson intervals for the terminal, Fig. 4, 5 and 6 as PNG."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 
@@ -100,6 +101,70 @@ def console_table(results: dict) -> str:
     lines = ["Success rate with 95 % Wilson intervals; failures by kind (other: left the world or diverged)",
              fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _cell_rates(by_forest: dict) -> dict:
+    """{"<sparsity or forest>/<speed>": success fraction} of one planner's section."""
+    return {
+        f"{f}/{v}": r["success_rate"] for f, cell in by_forest.items() for v, r in cell["by_speed"].items()
+    }
+
+
+def _planner_entry(by_forest: dict) -> dict:
+    c = _sum_counts(cell["pooled"] for cell in by_forest.values())
+    lo, hi = wilson(c["success"], c["episodes"])
+    return {"pooled_success": c["success"] / max(c["episodes"], 1), "pooled_ci95": [lo, hi],
+            "episodes": c["episodes"], "collisions": c["collision"],
+            "cells": _cell_rates(by_forest)}  # fmt: skip
+
+
+def flight_json(results: dict, stages=(), done=None) -> dict:
+    """The flight-quality summary (results/flight.json's layout) of one train.evaluate result, with
+    the training runs' validation figures and wall times when a train.pipeline run gives them."""
+    cfg = results.get("config", {})
+    seeds = f"scene set {cfg.get('scene_set', 'test')!r}, seed {cfg.get('seed', 0)} (envs.scenes)"
+    grid = {n: _planner_entry(by) for n, by in results["grid"].items()}
+    for n in results["grid"]:
+        pooled = _pooled_over_sparsity(results, n)
+        means = {k: pooled[k][0] for k in ("mean_speed", "v_cmd_ratio", "norm_jerk")}
+        grid[n].update({k: v if math.isfinite(v) else None for k, v in means.items()})  # JSON has no NaN
+    out = {
+        "device": results.get("device"),
+        "test_grid": {"trials_per_cell": cfg.get("trials"), "seeds": seeds, "planners": grid},
+        "generalization": {"forests": cfg.get("generalisation_forests", {}),
+                           "planners": {n: _planner_entry(by)
+                                        for n, by in results.get("generalisation", {}).items()}},
+        "evaluate_wall_s": results.get("wall_s"),
+    }  # fmt: skip
+    done = done or {}
+    runs = {
+        st.name: st.cfg.run_dir
+        for st in stages
+        if st.name.startswith("phase2") and hasattr(st.cfg, "run_dir")
+    }
+    val = {}
+    for name, run_dir in runs.items():
+        path = os.path.join(run_dir, "summary.json")
+        if os.path.isfile(path):
+            with open(path) as f:
+                summary = json.load(f)
+            val[name] = {
+                k: v for k, v in summary.items() if k.startswith(("val_", "plan_error", "train_", "steps"))
+            }
+    out["validation"] = val
+    if "flowpilot_bc" in grid:
+        rounds = [n for n in done if n.startswith(("dagger", "phase2_agg"))]
+        out["bc_vs_aggregation"] = {
+            "aggregation": grid["flowpilot"]["pooled_success"],
+            "aggregation_ci95": grid["flowpilot"]["pooled_ci95"],
+            "bc": grid["flowpilot_bc"]["pooled_success"], "bc_ci95": grid["flowpilot_bc"]["pooled_ci95"],
+            "rounds_wall_s": sum(done[n]["wall_s"] for n in rounds),
+            "bc_wall_s": done.get("phase2_bc", {}).get("wall_s"),
+        }  # fmt: skip
+    if done:
+        out["stages_wall_s"] = {n: d["wall_s"] for n, d in done.items()}
+        out["recipe_minutes"] = sum(d["wall_s"] for n, d in done.items() if n != "phase2_bc") / 60
+    return out
 
 
 def _fmt(fmt: str, value) -> str:

@@ -8,6 +8,8 @@ forests (`GENERALISATION`) differ from every training world in density or trunk 
 replans every 0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
 
   flowpilot       a train.phase2 run, full joint denoising (the run's sample_steps Euler steps)
+  flowpilot_bc    a second FlowPilot run (`bc_run`), flown the same way: behaviour cloning alone at the
+                  GPU minutes the first spent on aggregation rounds (train.pipeline's ablation)
   depth_frozen    the same run, video latents held at noise, t_v = 1 (paper Table I ablation)
   action_only     a train.phase2 run of ModelConfig(video=False)
   expert          the privileged planner (upper bound; it sees every obstacle)
@@ -50,7 +52,7 @@ from envs import expert as expertlib
 from train import common, flight_mcap
 from train.bench import call_seconds
 
-ALL_PLANNERS = ("flowpilot", "depth_frozen", "action_only", "expert", "yopo", "ego")
+ALL_PLANNERS = ("flowpilot", "flowpilot_bc", "depth_frozen", "action_only", "expert", "yopo", "ego")
 # Forests unlike any training world (envs.generate flies sparsity 10, trunk radius 0.15-0.30 m): denser
 # than the grid's densest cell, trunks thinner than the thinnest, trunks thicker than the thickest.
 GENERALISATION = {
@@ -66,6 +68,7 @@ _REPLAN_STREAM, _INDOOR_STREAM = 1 << 20, 2 << 20
 class EvalConfig:
     flowpilot_run: str = "runs/quick/phase2"
     action_only_run: str = ""  # empty: the action_only planner is skipped
+    bc_run: str = ""  # the flowpilot_bc planner's train.phase2 run; empty: skipped
     distill_run: str = ""  # empty: V_c from the VAE encoder
     planners: tuple[str, ...] = ALL_PLANNERS
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
@@ -129,6 +132,10 @@ def make_planners(cfg: EvalConfig) -> dict:
             if name == "depth_frozen" and not pol.cfg.video:
                 continue
             out[name] = (pol.planner(), pol)
+        elif name == "flowpilot_bc":
+            if cfg.bc_run:
+                pol = Policy(cfg.bc_run, distill_run=cfg.distill_run)
+                out[name] = (pol.planner(), pol)
         elif name == "action_only":
             if cfg.action_only_run:
                 pol = Policy(cfg.action_only_run, distill_run=cfg.distill_run)

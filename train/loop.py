@@ -332,7 +332,8 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
     progress = _Progress(loop_cfg.steps, start, desc)
     log_path = os.path.join(run_dir, "metrics.jsonl")
     _truncate_log(log_path, start)
-    deadline = time.perf_counter() + 60 * loop_cfg.max_minutes if loop_cfg.max_minutes > 0 else None
+    t_start = time.perf_counter()
+    deadline = t_start + 60 * loop_cfg.max_minutes if loop_cfg.max_minutes > 0 else None
     pending, skipped_seen = [], int(state.skipped)  # metrics since the last log line, still on the device
     with open(log_path, "a") as log:
         for step in range(start, loop_cfg.steps):
@@ -354,6 +355,7 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
                 host = _to_host(metrics)
                 host["step"] = done
                 host["skipped_total"] = skipped_now
+                host["wall_s"] = round(time.perf_counter() - t_start, 3)  # since this invocation's start
                 log.write(json.dumps(host) + "\n")
                 log.flush()
                 progress.update(done, host, loop_cfg.batch_size)

@@ -1,7 +1,10 @@
 """`python -m train.pipeline`: the whole paper pipeline, time-boxed and resumable.
 
-Expert data -> VAE -> distilled V_c encoder -> Phase 1 -> Phase 2 (-> the action-only variant) ->
-the closed-loop grid (-> the benchmarks), each stage's `main(cfg)` in this process. The `gpu` preset
+Expert data -> VAE -> distilled V_c encoder -> Phase 1 -> Phase 2 (behaviour cloning) -> on-policy
+aggregation rounds (train.dagger: fly the latest run mixed with the expert, label what it visits,
+train on everything so far) -> behaviour cloning alone for the same GPU minutes, the ablation (->
+the action-only variant) -> the closed-loop grid (-> the benchmarks), each stage's `main(cfg)` in
+this process. The `gpu` preset
 (also `base`) sizes it for one GPU, `quick` smoke-tests it on a CPU in minutes. Training stages
 resume (a rerun continues or skips what is done) and stop at their step count or their `*.minutes`
 cap (loop.max_minutes), whichever comes first; every stage also has a hard `*.timeout_s` wall limit.
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import os
 import signal
 import sys
@@ -21,6 +25,8 @@ import threading
 import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
+
+import numpy as np
 
 from fpjax import model as M
 from fpjax import optim
@@ -34,7 +40,7 @@ class Stage(NamedTuple):
     name: str
     message: str  # printed when it starts
     run: Callable  # the entry point's main
-    cfg: Any  # its config (or argv for the argparse benchmarks)
+    cfg: Any  # its config
     timeout_s: float = 0.0  # hard wall limit; 0: none
     required: bool = True  # False: a failure is reported and the pipeline goes on without it
 
@@ -193,13 +199,22 @@ class PipelineConfig:
     distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
     phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
     phase2: TrainBox = TrainBox(steps=16000, batch_size=128, minutes=5.0, timeout_s=900)
+    dagger_rounds: int = 2  # on-policy aggregation rounds after Phase 2; 0: behaviour cloning only
+    dagger_beta: float = 0.5  # round r executes the expert's plan with probability beta * decay^(r-1)
+    dagger_beta_decay: float = 0.5
+    dagger_worlds: int = 1024  # train.dagger: parallel worlds
+    dagger_samples: int = 40  # labelled states per world per round (sample_every replans apart)
+    dagger_timeout_s: float = 300.0
+    dagger_train: TrainBox = TrainBox(steps=4000, batch_size=128, minutes=1.5, timeout_s=600)  # per round
+    bc_ablation: bool = True  # also continue Phase 2 on the base data alone for the rounds' GPU minutes
     action_only: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=1.5, timeout_s=600)
     with_action_only: bool = False  # also train the action-only variant (no video stream, no Phase 1)
     warmup_steps: int | None = 300  # every training stage's LR warmup; None: each stage preset's own
     compute_dtype: str = "bfloat16"
     log_every: int = 50
     ckpt_every: int = 1000
-    trials: int = 20  # train.evaluate: trials per grid cell
+    trials: int = 50  # train.evaluate: trials per grid cell (and per generalisation forest and speed)
+    eval_indoor: bool = True  # train.evaluate: also the zero-shot indoor layouts
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     evaluate_timeout_s: float = 600.0
     bench: bool = False  # also run envs.bench, train.bench and export.bench, results under root/bench
@@ -212,6 +227,7 @@ _QUICK_BOXES = dict(
     phase1=TrainBox(steps=60, batch_size=8),
     phase2=TrainBox(steps=150, batch_size=8),
     action_only=TrainBox(steps=150, batch_size=8),
+    dagger_train=TrainBox(steps=40, batch_size=8),
 )
 
 PRESETS = {
@@ -226,6 +242,10 @@ PRESETS = {
         worlds=8,
         segment_steps=150,
         sample_every=1,
+        dagger_rounds=1,
+        dagger_worlds=4,
+        dagger_samples=8,
+        dagger_timeout_s=0.0,
         warmup_steps=None,  # the quick presets' own, so train.phase2's quick runs resume as these
         compute_dtype="float32",
         log_every=10,
@@ -270,7 +290,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     from envs import generate
     from fpjax import distill as fdistill
     from fpjax import vae as fvae
-    from train import distill, evaluate, phase1, vae, wam
+    from train import dagger, distill, evaluate, phase1, vae, wam
 
     if cfg.presets not in PHASE2_OPTIM:
         raise cli.ConfigError(f"--presets={cfg.presets!r}: one of {', '.join(PHASE2_OPTIM)}")
@@ -298,11 +318,45 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     )
     ao = _train_cfg(p2_base, cfg, path("action_only"), cfg.action_only, data, vae_run=path("vae"),
                     model=dataclasses.replace(model, video=False))  # fmt: skip
-    planners = ("flowpilot", "depth_frozen", "expert", "yopo", "ego")
+    rounds, policy_run, agg_data = [], path("phase2"), data
+    for r in range(1, cfg.dagger_rounds + 1):
+        collect = dataclasses.replace(
+            dagger.PRESETS["quick" if p == "quick" else "base"], policy_run=policy_run,
+            distill_run=path("distill"), out_dir=path(f"data_agg{r}"), round=r,
+            beta=cfg.dagger_beta * cfg.dagger_beta_decay ** (r - 1), worlds=cfg.dagger_worlds, segments=1,
+            samples_per_segment=cfg.dagger_samples,
+        )  # fmt: skip
+        agg_data = dataclasses.replace(agg_data, sim=(*agg_data.sim, collect.out_dir))
+        train_r = _train_cfg(p2_base, cfg, path(f"phase2_agg{r}"), cfg.dagger_train, agg_data,
+                             vae_run=path("vae"), init_from=policy_run)  # fmt: skip
+        rounds += [
+            Stage(
+                f"dagger{r}",
+                f"aggregation round {r}: {policy_run} flies, beta {collect.beta:g}",
+                dagger.main,
+                collect,
+                cfg.dagger_timeout_s,
+            ),  # fmt: skip
+            Stage(
+                f"phase2_agg{r}",
+                f"Phase 2 on the base data and rounds 1..{r} in {train_r.run_dir}",
+                _trainer("phase2"),
+                train_r,
+                cfg.dagger_train.timeout_s,
+            ),  # fmt: skip
+        ]
+        policy_run = train_r.run_dir
+    # The ablation: Phase 2 continued on the base data alone; `main` sets its minutes and steps to the
+    # rounds' measured wall time once they have run.
+    bc = _train_cfg(p2_base, cfg, path("phase2_bc"), cfg.dagger_train, data, vae_run=path("vae"),
+                    init_from=path("phase2"))  # fmt: skip
+    with_bc = cfg.bc_ablation and cfg.dagger_rounds > 0
+    planners = ("flowpilot", "flowpilot_bc") if with_bc else ("flowpilot",)
+    planners += ("depth_frozen", "expert", "yopo", "ego") + (("action_only",) if cfg.with_action_only else ())
     ev = dataclasses.replace(
-        evaluate.PRESETS["quick" if p == "quick" else "default"], flowpilot_run=path("phase2"),
-        distill_run=path("distill"), trials=cfg.trials, speeds=cfg.speeds, out_dir=path("eval"),
-        planners=planners + (("action_only",) if cfg.with_action_only else ()),
+        evaluate.PRESETS["quick" if p == "quick" else "default"], flowpilot_run=policy_run,
+        bc_run=bc.run_dir if with_bc else "", distill_run=path("distill"), trials=cfg.trials,
+        speeds=cfg.speeds, out_dir=path("eval"), planners=planners, indoor=cfg.eval_indoor,
         action_only_run=path("action_only") if cfg.with_action_only else "",
     )  # fmt: skip
     stages = [
@@ -313,7 +367,12 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         ),
         Stage("phase1", f"Phase 1 in {p1.run_dir}", phase1.main, p1, cfg.phase1.timeout_s),
         Stage("phase2", f"Phase 2 in {p2.run_dir}", _trainer("phase2"), p2, cfg.phase2.timeout_s),
+        *rounds,
     ]
+    if with_bc:
+        what = f"the behaviour-cloning ablation in {bc.run_dir}"
+        limit = (cfg.dagger_train.timeout_s + cfg.dagger_timeout_s) * cfg.dagger_rounds  # the rounds' own
+        stages.append(Stage("phase2_bc", what, _trainer("phase2"), bc, limit))
     if cfg.with_action_only:  # the paper's action-only model: no video stream, so no Phase 1
         what = f"the action-only model in {ao.run_dir}"
         stages.append(
@@ -349,23 +408,55 @@ def _bench_stages(cfg: PipelineConfig) -> list[Stage]:
         bench.PRESETS["cpu" if quick else "default"], out=os.path.join(out, "train_bench.json")
     )
 
-    def argv_main(module: str) -> Callable:
-        def run(argv):
-            import importlib
+    from envs import bench as envs_bench
+    from export import bench as export_bench
 
-            return importlib.import_module(module).main(argv)
-
-        return run
-
-    env_argv = ["--quick=true"] if quick else []
-    exp_argv = ["--preset=tiny", "--runs=20", "--device=cpu"] if quick else ["--device=cuda"]
-    exp_argv += ["--json=" + os.path.join(out, "export_bench.json")]
+    env_cfg = envs_bench.BenchConfig(quick=quick)
+    exp_cfg = dataclasses.replace(
+        export_bench.PRESETS["tiny" if quick else "base"], runs=20 if quick else 1000,
+        device="cpu" if quick else "cuda", json=os.path.join(out, "export_bench.json"),
+    )  # fmt: skip
     t = cfg.bench_timeout_s
     return [
-        Stage("envs.bench", "envs.bench", argv_main("envs.bench"), env_argv, t, required=False),
+        Stage("envs.bench", "envs.bench", envs_bench.main, env_cfg, t, required=False),
         Stage("train.bench", f"train.bench -> {tb.out}", bench.main, tb, t, required=False),
-        Stage("export.bench", "export.bench", argv_main("export.bench"), exp_argv, t, required=False),
+        Stage("export.bench", "export.bench", export_bench.main, exp_cfg, t, required=False),
     ]
+
+
+def steady_rate(run_dir: str) -> tuple[float, float] | None:
+    """(steps per second after compilation, seconds before the first logged step) of a train.loop run
+    from its metrics.jsonl (rows of one invocation, `wall_s` since its start); None if it cannot tell."""
+    try:
+        with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+            rows = [r for r in map(json.loads, f) if "wall_s" in r and r.get("finite", True)]
+    except OSError:
+        return None
+    if len(rows) < 2 or rows[-1]["wall_s"] <= rows[0]["wall_s"]:
+        return None
+    rate = (rows[-1]["step"] - rows[0]["step"]) / (rows[-1]["wall_s"] - rows[0]["wall_s"])
+    return rate, rows[0]["wall_s"]
+
+
+def equal_minutes(bc: WAMTrainConfig, stages: list, done: dict) -> WAMTrainConfig:
+    """The ablation's run given the GPU minutes the aggregation rounds took (collection and training,
+    as measured): that time cap, and a step count (the schedule's length) that fills it at the rounds'
+    steady training rate after the overhead (compilation, latent cache) one training stage had."""
+    rounds = [st for st in stages if st.name.startswith(("dagger", "phase2_agg")) and st.name in done]
+    wall = sum(done[st.name]["wall_s"] for st in rounds)
+    trains = [st for st in rounds if st.name.startswith("phase2_agg")]
+    rates = [steady_rate(st.cfg.run_dir) for st in trains]
+    if trains and all(rates):
+        rate = float(np.mean([r for r, _ in rates]))
+        overhead = float(np.mean([done[st.name]["wall_s"] - st.cfg.loop.steps / rate for st in trains]))
+        steps = rate * max(wall - max(overhead, 0.0), 0.0)
+    else:  # no timing in the logs: the rounds' steps per second of wall time
+        train_wall = sum(done[st.name]["wall_s"] for st in trains)
+        steps = sum(st.cfg.loop.steps for st in trains) * wall / max(train_wall, 1e-9)
+    steps = max(1, round(steps))
+    loop_cfg = dataclasses.replace(bc.loop, steps=steps, max_minutes=wall / 60)
+    opt = dataclasses.replace(bc.optim, warmup_steps=min(bc.optim.warmup_steps, steps))
+    return dataclasses.replace(bc, loop=loop_cfg, optim=opt)
 
 
 @contextlib.contextmanager
@@ -398,6 +489,8 @@ def main(cfg: PipelineConfig) -> dict:
             ev = st.cfg
             planners = tuple(x for x in ev.planners if x != "action_only")
             st = st._replace(cfg=dataclasses.replace(ev, planners=planners, action_only_run=""))
+        if st.name == "phase2_bc":
+            st = st._replace(cfg=equal_minutes(st.cfg, stages, done))
         print(f"=== {st.name} start {time.strftime('%H:%M:%S')}: {st.message}", file=sys.stderr)
         t0 = time.perf_counter()
         try:
@@ -412,8 +505,16 @@ def main(cfg: PipelineConfig) -> dict:
         print(f"=== {st.name} {status} in {done[st.name]['wall_s']} s", file=sys.stderr)
     summary = {"root": cfg.root, "stages": done}
     common.write_json_atomic(os.path.join(cfg.root, "pipeline.json"), summary)
+    ev = next(st.cfg for st in stages if st.name == "evaluate")
+    results_path = os.path.join(ev.out_dir, "results.json")
+    if done.get("evaluate", {}).get("status") == "ok" and os.path.isfile(results_path):
+        from train import eval_report
+
+        with open(results_path) as f:
+            flight = eval_report.flight_json(json.load(f), stages, done)
+        common.write_json_atomic(os.path.join(cfg.root, "flight.json"), flight)
     print("pipeline:", ", ".join(f"{k} {v['status']} ({v['wall_s']} s)" for k, v in done.items()))
-    p2 = next(st.cfg for st in stages if st.name == "phase2")
+    p2 = next(st.cfg for st in stages if getattr(st.cfg, "run_dir", None) == ev.flowpilot_run)
     print("next (export the planner evaluated above):")
     for line in next_steps(p2, quick=cfg.presets == "quick", distill_run=distill_dir(cfg.root))[1:]:
         print(f"  {line}")
