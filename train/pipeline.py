@@ -215,6 +215,7 @@ class PipelineConfig:
     ckpt_every: int = 1000
     trials: int = 50  # train.evaluate: trials per grid cell (and per generalisation forest and speed)
     eval_indoor: bool = True  # train.evaluate: also the zero-shot indoor layouts
+    eval_generalisation: bool = True  # train.evaluate: also the forests unlike training's
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     evaluate_timeout_s: float = 600.0
     bench: bool = False  # also run envs.bench, train.bench and export.bench, results under root/bench
@@ -357,6 +358,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         evaluate.PRESETS["quick" if p == "quick" else "default"], flowpilot_run=policy_run,
         bc_run=bc.run_dir if with_bc else "", distill_run=path("distill"), trials=cfg.trials,
         speeds=cfg.speeds, out_dir=path("eval"), planners=planners, indoor=cfg.eval_indoor,
+        generalisation=tuple(evaluate.GENERALISATION) if cfg.eval_generalisation else (),
         action_only_run=path("action_only") if cfg.with_action_only else "",
     )  # fmt: skip
     stages = [
