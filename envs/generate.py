@@ -55,11 +55,12 @@ class GenerateConfig:
     scene_set: str = "train"  # envs.scenes: training data fly only the "train" set's worlds
     level: int = 0  # pyramid level of the output: 0 sim
     write: bool = True  # False: roll out and count only (benchmark)
+    write_threads: int = 4  # segments' shards written side by side while the next segments fly
     env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
     expert: expertlib.ExpertConfig = expertlib.ExpertConfig()
 
     def __post_init__(self):
-        for name in ("worlds", "segments", "segment_steps", "chunk_steps", "sample_every"):
+        for name in ("worlds", "segments", "segment_steps", "chunk_steps", "sample_every", "write_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"GenerateConfig.{name}={getattr(self, name)!r} must be >= 1")
         if not self.env.auto_reset:
@@ -89,9 +90,10 @@ class GenerateConfig:
 
 # Fields a rerun may change against the shards already in out_dir, because they do not change what
 # any shard holds: `segments` is how many shards to make (more extends the dataset), `out_dir` where
-# they live (moved, or spelled relative vs absolute), `write` bookkeeping (False writes nothing).
-# Everything else changes the data, `chunk_steps` included (it sets the expert's per-chunk keys).
-RESUMABLE_FIELDS = frozenset({"segments", "out_dir", "write"})
+# they live (moved, or spelled relative vs absolute), `write` bookkeeping (False writes nothing),
+# `write_threads` how many shards are written at once. Everything else changes the data,
+# `chunk_steps` included (it sets the expert's per-chunk keys).
+RESUMABLE_FIELDS = frozenset({"segments", "out_dir", "write", "write_threads"})
 
 
 PRESETS = {
@@ -164,8 +166,9 @@ def _shard_worlds(tree, mesh):
 
 
 def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress):
-    """Fly one segment; `on_samples(rows, stamp_ns)` receives sample batches and each sample's
-    simulation time in ns (None: only count them). Returns episode counts."""
+    """Fly one segment; `on_samples(rows, stamp_ns, frame_keys)` receives sample batches, each sample's
+    simulation time in ns and its frames' keys (the frame's step in the segment and its world slot:
+    equal keys, the same render; None: only count them). Returns episode counts."""
     key = scenes.stream_key(cfg.seed, cfg.scene_set, GENERATOR_STREAM, jax.process_index(), segment)
     k_reset, k_run = jax.random.split(key)
     state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
@@ -196,7 +199,9 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
             counts["samples"] += len(pairs)
             if on_samples is not None:  # None: count only (write=False); assembly is the writer's cost
                 stamp_ns = (buf_start + pairs[:, 0]) * cfg.step_ns  # pairs are sorted by step
-                on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds), stamp_ns)
+                steps = buf_start + pairs[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
+                keys = steps * cfg.worlds + pairs[:, 1:]
+                on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds), stamp_ns, keys)
         # Steps whose future window is not complete yet carry over to the next chunk.
         cut = max(buf["episode"].shape[0] - cfg.window, 0)
         buf = {k: v[cut:] for k, v in buf.items()}
@@ -235,6 +240,14 @@ class Background:
         finally:
             self._pending = []
             self._pool.shutdown(wait=True)
+
+
+def segments_written(out_dir: str, process_index: int) -> list[int]:
+    """Segments of this process with a complete shard (shard j holds segment j): a rerun does the rest,
+    also where a later segment finished before an earlier one was interrupted."""
+    return [
+        int(mcap_shards.shard_index_of(p)) for p in mcap_shards.list_complete_shards(out_dir, process_index)
+    ]
 
 
 def _steady(marks: dict, steps: int, dt: float) -> float:
@@ -312,11 +325,10 @@ def main(cfg: GenerateConfig) -> dict:
     pid = jax.process_index()
     if cfg.write:
         check_out_dir(cfg)
-    first = len(mcap_shards.list_complete_shards(cfg.out_dir, pid)) if cfg.write else 0
-    if first >= cfg.segments:
-        print(
-            f"generate: {cfg.out_dir} already holds {first} complete shards for process {pid}; nothing to do"
-        )
+    written = set(segments_written(cfg.out_dir, pid)) if cfg.write else set()
+    todo = [j for j in range(cfg.segments) if j not in written]
+    if not todo:
+        print(f"generate: {cfg.out_dir} already holds all {cfg.segments} shards of process {pid}; done")
     fns: dict[int, object] = {}
 
     def chunk_fn(n):
@@ -332,44 +344,60 @@ def main(cfg: GenerateConfig) -> dict:
         "seed": cfg.seed,
         "level": cfg.level,
     }
-    for segment in range(first, cfg.segments):
-        writer = (
-            mcap_shards.ShardWriter(
-                cfg.out_dir, 1 << 40, {**meta, "segment": segment}, pid, frame_dt_ns=cfg.frame_dt_ns
-            )
-            if cfg.write
-            else None
-        )
+    # Segment j is shard j. Its writer (one thread: message encoding, then zstd, which releases the
+    # GIL) keeps writing while the next segments fly; up to write_threads shards are open at once.
+    open_writers: list[tuple[object, Background]] = []
 
-        def progress(c, segment=segment):
-            steps = total["steps"] + c["steps"]
-            if "first" not in marks:  # after the first chunk: compilation is behind us
-                marks["first"] = (time.perf_counter(), steps)
-            rate = steps / max(time.perf_counter() - t0, 1e-9)
-            frac = (segment - first + c["steps"] / (cfg.worlds * cfg.segment_steps)) / max(
-                cfg.segments - first, 1
-            )
-            bar = "#" * int(24 * frac) + "." * (24 - int(24 * frac))
-            cli.progress_print(
-                f"generate [{bar}] segment {segment + 1}/{cfg.segments} {rate:,.0f} frames/s "
-                f"{rate * cfg.env.replan_dt * 60 / 3600:.2f} flight-h/min"
-            )
-
-        background = Background(writer.add) if writer else None
+    def finish(writer, background, ok=True):
         try:
-            counts = run_segment(cfg, segment, chunk_fn, mesh, background, progress)
-            if background:
+            if ok:
                 background.join()  # every batch written (or its error raised) before the shard closes
-        except BaseException:
-            if background:
+                writer.close()
+        finally:
+            if not ok:
                 background.join(raise_errors=False)
-            if writer:
                 writer.abort()
-            raise
-        if writer:
-            writer.close()
-        for k in total:
-            total[k] += counts[k]
+
+    try:
+        for n_done, segment in enumerate(todo):
+            writer = background = None
+            if cfg.write:
+                seg_meta = {**meta, "segment": segment}
+                writer = mcap_shards.ShardWriter(
+                    cfg.out_dir, 1 << 40, seg_meta, pid, frame_dt_ns=cfg.frame_dt_ns, shard_index=segment
+                )
+                background = Background(writer.add)
+
+            def progress(c, n_done=n_done, segment=segment):
+                steps = total["steps"] + c["steps"]
+                if "first" not in marks:  # after the first chunk: compilation is behind us
+                    marks["first"] = (time.perf_counter(), steps)
+                rate = steps / max(time.perf_counter() - t0, 1e-9)
+                frac = (n_done + c["steps"] / (cfg.worlds * cfg.segment_steps)) / len(todo)
+                bar = "#" * int(24 * frac) + "." * (24 - int(24 * frac))
+                cli.progress_print(
+                    f"generate [{bar}] segment {segment + 1}/{cfg.segments} {rate:,.0f} frames/s "
+                    f"{rate * cfg.env.replan_dt * 60 / 3600:.2f} flight-h/min"
+                )
+
+            try:
+                counts = run_segment(cfg, segment, chunk_fn, mesh, background, progress)
+            except BaseException:
+                if writer:
+                    finish(writer, background, ok=False)
+                raise
+            for k in total:
+                total[k] += counts[k]
+            if writer:
+                open_writers.append((writer, background))
+                while len(open_writers) >= cfg.write_threads:
+                    finish(*open_writers.pop(0))
+        while open_writers:
+            finish(*open_writers.pop(0))
+    except BaseException:
+        for w, b in open_writers:  # shards still being written stay invisible; a rerun redoes them
+            finish(w, b, ok=False)
+        raise
     cli.progress_close()
     wall = time.perf_counter() - t0
     hours = total["steps"] * cfg.env.replan_dt / 3600

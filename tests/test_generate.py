@@ -50,8 +50,16 @@ def test_generate_then_read_identical_and_resume(tmp_path):
     stamps = []
     for seg in range(2):
         calls = fly(seg)
-        captured.append({k: np.concatenate([r[k] for r, _ in calls]) for k in calls[0][0]})
-        stamps.append(np.concatenate([t for _, t in calls]))
+        captured.append({k: np.concatenate([r[k] for r, *_ in calls]) for k in calls[0][0]})
+        stamps.append(np.concatenate([t for _, t, _ in calls]))
+        keys = np.concatenate([k for *_, k in calls])
+        # Frame keys name renders: equal keys hold the same image (the writer trusts them, unhashed).
+        depth = captured[-1]["depth"]
+        flat_k, flat_d = keys.ravel(), depth.reshape(-1, *depth.shape[2:])
+        _, first_of = np.unique(flat_k, return_index=True)
+        rep = first_of[np.searchsorted(np.unique(flat_k), flat_k)]
+        np.testing.assert_array_equal(flat_d, flat_d[rep])
+        assert len(first_of) < len(flat_k)  # consecutive samples share frames
     summary = generate.main(cfg)
     assert summary["samples"] == sum(len(c["level"]) for c in captured)
     shards = mcap_shards.list_complete_shards(out, 0)
@@ -82,12 +90,14 @@ def test_generate_then_read_identical_and_resume(tmp_path):
     same_ep = s["episode_id"] == s["episode_id"][0]
     first, second = np.nonzero(same_ep)[0][:2]
     np.testing.assert_array_equal(s["depth"][first, 1], s["depth"][second, 0])
-    # Rerun: nothing to do; remove the last shard: only it is regenerated, identically.
+    # Rerun: nothing to do; remove the first shard (as if a later segment's writer had finished before
+    # an earlier one was killed): only it is regenerated, identically, and with one writer at a time.
     assert generate.main(cfg)["samples"] == 0
-    os.remove(shards[-1])
-    again = generate.main(cfg)
-    assert again["samples"] == len(captured[1]["level"])
-    np.testing.assert_array_equal(mcap_shards.read_shard(shards[-1])["label_free"], captured[1]["label_free"])
+    os.remove(shards[0])
+    again = generate.main(dataclasses.replace(cfg, write_threads=1))
+    assert again["samples"] == len(captured[0]["level"])
+    assert mcap_shards.list_complete_shards(out, 0) == shards
+    np.testing.assert_array_equal(mcap_shards.read_shard(shards[0])["label_free"], captured[0]["label_free"])
 
 
 def test_rerun_with_another_config_is_refused(tmp_path):

@@ -69,6 +69,25 @@ def test_write_then_read_identical_across_shard_boundaries(tmp_path):
     assert (meta["seed"], meta["level"], meta["process_index"], meta["shard_index"]) == ("7", "0", "2", "0")
 
 
+def test_frame_keys_replace_hashing_and_fixed_indices_write_side_by_side(tmp_path):
+    rng = np.random.default_rng(1)
+    b = episode_batch(rng, 4)
+    keys = np.arange(4)[:, None] + 2 * np.arange(9)  # frame k of sample i is render i + 2k (episode_batch)
+    # Two writers of one process at once, each its own fixed shard index; neither removes the other's
+    # temp file, and both shards are complete and identical to the hashed write.
+    w1 = ms.ShardWriter(str(tmp_path / "k"), 100, META, shard_index=1)
+    w0 = ms.ShardWriter(str(tmp_path / "k"), 100, META, shard_index=0)
+    w1.add(b, frame_keys=keys)
+    w0.add(b)
+    paths = [w0.close()[0], w1.close()[0]]
+    assert [os.path.basename(p) for p in paths] == [ms.shard_name(0, 0), ms.shard_name(0, 1)]
+    for p in paths:
+        assert_rows_identical(ms.read_shard(p), b)
+        assert ms.read_shard_metadata(p)["num_frames"] == str(4 + 16)  # shared frames stored once
+    with pytest.raises(ValueError, match="frame_keys"):
+        ms.ShardWriter(str(tmp_path / "bad"), 100, META).add(b, frame_keys=keys[:, :8])
+
+
 def _decode_all(path):
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])

@@ -135,7 +135,7 @@ def main(cfg: DaggerConfig) -> dict:
                                          frame_dt_ns=cfg.frame_stride * step_ns)  # fmt: skip
         background = generate.Background(writer.add)
         try:
-            done = 0
+            done = n_frames = 0
             # The next chunk is dispatched before this one's records are fetched and written.
             nxt = fns[chunks[0]](consts, memory, state, jax.random.fold_in(k_run, 0), cfg.beta)
             for c, n in enumerate(chunks):
@@ -148,7 +148,10 @@ def main(cfg: DaggerConfig) -> dict:
                 keep = np.asarray(rec["keep"])
                 rows = rows_of(rec, keep, cfg, pid, segment)
                 m = np.nonzero(keep)[0]
-                background(rows, (done + m) * cfg.sample_every * step_ns)  # sorted: m is non-decreasing
+                # Every branch renders its own frames: no two samples share one, so each gets a new key.
+                keys = n_frames + np.arange(len(m) * 9).reshape(-1, 9)
+                n_frames += len(m) * 9
+                background(rows, (done + m) * cfg.sample_every * step_ns, keys)  # m is non-decreasing
                 total["samples"] += int(keep.sum())
                 total["dropped"] += int((~keep).sum())
                 total["replans"] += n * cfg.sample_every * cfg.worlds

@@ -102,6 +102,20 @@ def list_complete_shards(out_dir: str, process_index: int | None = None) -> list
     return [p for *_, p in sorted(found)]
 
 
+def remove_temps(out_dir: str, process_index: int) -> None:
+    """Delete this process's temp shards in out_dir: a killed writer's partial shards."""
+    for stale in glob.glob(os.path.join(glob.escape(out_dir), f".shard-p{process_index:05d}-*")):
+        os.remove(stale)
+
+
+def shard_index_of(path: str) -> int:
+    """The shard index in a shard's file name."""
+    m = _SHARD_RE.match(os.path.basename(path))
+    if m is None:
+        raise ShardError(f"{path}: not a shard name (shard-pPPPPP-IIIIII.mcap)")
+    return int(m[2])
+
+
 def last_complete_shard(out_dir: str, process_index: int = 0) -> tuple[int, str] | None:
     """(shard index, path) of the last complete shard of `process_index`, or None: where a rerun
     resumes (its metadata, `read_shard_metadata`, holds the seed and sample count)."""
@@ -215,6 +229,10 @@ class ShardWriter:
     JSON-encoded. A new writer resumes after the last complete shard of `process_index` and deletes
     that process's stale temp files (a crashed run's partial shard). Use as a context manager: an
     exception discards the open partial shard, a normal exit closes it as a (smaller) last shard.
+
+    ``shard_index`` fixes the index of the first shard instead (several writers of one process side
+    by side, each its own shard: envs.generate writes segment j as shard j); such a writer removes only
+    its own shard's stale temp file, never a neighbour's that is being written.
     """
 
     def __init__(
@@ -227,6 +245,7 @@ class ShardWriter:
         chunk_size: int = 4 << 20,
         frame_dt_ns: int = FRAME_DT_NS,
         sample_dt_ns: int = 100_000_000,
+        shard_index: int | None = None,
     ):
         missing = {"config", "seed", "level"} - set(metadata)
         if missing or shard_size < 1:
@@ -240,10 +259,15 @@ class ShardWriter:
         self._meta["config"] = config if isinstance(config, str) else self._meta["config"]
         self._meta.update(format_version=FORMAT_VERSION, process_index=str(process_index))
         self._meta["depth_encoding"] = "32FC1"
-        for stale in glob.glob(os.path.join(glob.escape(out_dir), f".shard-p{process_index:05d}-*")):
-            os.remove(stale)
-        last = last_complete_shard(out_dir, process_index)
-        self.next_shard_index = 0 if last is None else last[0] + 1
+        if shard_index is None:
+            remove_temps(out_dir, process_index)
+            last = last_complete_shard(out_dir, process_index)
+            self.next_shard_index = 0 if last is None else last[0] + 1
+        else:
+            stale = os.path.join(out_dir, f".{shard_name(process_index, shard_index)}.tmp")
+            if os.path.exists(stale):
+                os.remove(stale)
+            self.next_shard_index = shard_index
         self.written: list[str] = []
         self._shard: _OpenShard | None = None
         self._clock_ns = 0  # the default stamps' clock (add() without stamp_ns)
@@ -274,10 +298,14 @@ class ShardWriter:
             raise ValueError(f"stamp_ns must be >= 0 (MCAP log times are unsigned), got {arr.min()}")
         return np.broadcast_to(arr.astype(np.int64), (size,))
 
-    def add(self, batch: dict, stamp_ns=None):
+    def add(self, batch: dict, stamp_ns=None, frame_keys=None):
         """Append B samples (dict of arrays, leading dim B, DESIGN keys). stamp_ns: the samples'
         simulation times in integer nanoseconds (scalar or (B,)); frame k of sample i is stamped
-        stamp_ns[i] + k * frame_dt_ns. Used only as ROS times: the rows read back do not depend on it."""
+        stamp_ns[i] + k * frame_dt_ns. Used only as ROS times: the rows read back do not depend on it.
+
+        frame_keys: optional (B, 9) integers naming each depth frame (equal keys: the same image, as a
+        generator that knows which render a frame is can say); they replace the content hashes that
+        otherwise find the frames samples share, and save hashing every frame."""
         arrays, size = validate_batch(batch)
         if np.any(arrays["level"] != self.level):
             raise ValueError(f"batch levels {np.unique(arrays['level'])} != shard level {self.level}")
@@ -291,10 +319,16 @@ class ShardWriter:
             "ctrl": curve.full_points(p0, v0, a0, arrays["label_free"]),
             "v_body": np.einsum("bji,bj->bi", geo.quat_to_rot(q), v0),
         }
-        # Content digests find frames shared between samples; hashlib drops the GIL on big buffers,
-        # so the pool hashes on several cores.
-        parts = np.array_split(arrays["depth"].reshape(-1, 96, 160), self._workers)
-        digests = [d for part in self._pool.map(_digests, parts) for d in part]
+        if frame_keys is not None:
+            keys = np.asarray(frame_keys)
+            if keys.shape != (size, 9) or keys.dtype.kind not in "iu":
+                raise ValueError(f"frame_keys must be ({size}, 9) integers, got {keys.shape} {keys.dtype}")
+            digests = [k.to_bytes(8, "little", signed=True) for k in keys.astype(np.int64).ravel().tolist()]
+        else:
+            # Content digests find frames shared between samples; hashlib drops the GIL on big buffers,
+            # so the pool hashes on several cores.
+            parts = np.array_split(arrays["depth"].reshape(-1, 96, 160), self._workers)
+            digests = [d for part in self._pool.map(_digests, parts) for d in part]
         start = 0
         while start < size:  # one run of samples per shard they land in
             if self._shard is None:
