@@ -22,9 +22,11 @@ def _stages(cfg):
 def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     cfg = dataclasses.replace(QUICK, root=str(tmp_path))
     st = _stages(cfg)
-    assert list(st) == ["generate", "vae", "distill", "phase1", "phase2", "dagger1", "phase2_agg1",
+    assert list(st) == ["generate", "vae", "distill", "phase1", "phase2", "dagger1", "phase2_agg1", "choose",
                         "phase2_bc", "evaluate"]  # fmt: skip
-    gen, vae, enc, p1, p2, agg, p2_agg, bc, ev = (st[n].cfg for n in st)
+    gen, vae, enc, p1, p2, agg, p2_agg, choose, bc, ev = (st[n].cfg for n in st)
+    # The choice flies the runs on validation scenes only, never the test grid's.
+    assert choose.scene_set == "val" and ev.scene_set == "test" and choose.planners == ("flowpilot",)
     data = vae.data
     assert data.sim == (gen.out_dir,) and gen.out_dir == str(tmp_path / "data")
     assert all(c.data == data for c in (enc, p1, p2, bc))
@@ -44,7 +46,7 @@ def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     assert not any(s.timeout_s for s in st.values())  # no wall limits on a CPU of unknown speed
 
     more = _stages(dataclasses.replace(cfg, with_action_only=True, bench=True))
-    assert list(more)[8:] == ["action_only", "evaluate", "envs.bench", "train.bench", "export.bench"]
+    assert list(more)[9:] == ["action_only", "evaluate", "envs.bench", "train.bench", "export.bench"]
     ao, ev = more["action_only"].cfg, more["evaluate"].cfg
     assert not ao.model.video and not ao.init_from and not more["action_only"].required
     assert ev.action_only_run == ao.run_dir and "action_only" in ev.planners
@@ -73,7 +75,7 @@ def test_gpu_preset_keeps_the_time_boxes():
     boxes = {n: s.timeout_s for n, s in st.items()}
     assert boxes == {"generate": 420, "vae": 600, "distill": 300, "phase1": 900, "phase2": 900,
                      "dagger1": 300, "phase2_agg1": 600, "dagger2": 300, "phase2_agg2": 600,
-                     "phase2_bc": 1800, "action_only": 600, "evaluate": 600}  # fmt: skip
+                     "choose": 600, "phase2_bc": 1800, "action_only": 600, "evaluate": 600}  # fmt: skip
     minutes = {n: st[n].cfg.loop.max_minutes for n in ("vae", "phase1", "phase2")}
     assert minutes == {"vae": 3.5, "phase1": 2.5, "phase2": 5.0}
     p2 = st["phase2"].cfg

@@ -401,6 +401,24 @@ def figures_available(cfg: EvalConfig, progress: Progress) -> EvalConfig:
     return cfg
 
 
+def success_of_runs(runs: list[str], cfg: EvalConfig) -> dict[str, float]:
+    """Pooled success of each train.phase2 run, flown as `flowpilot` on cfg's grid (choose
+    ``scene_set="val"`` for choosing among them): one compiled closed loop serves every run of the
+    same model, the weights being its arguments."""
+    from train.policy import Policy
+
+    progress = Progress()
+    fly = Flyer(cfg, progress)
+    state, speeds = grid_states(cfg)
+    out = {}
+    for run in runs:
+        pol = Policy(run, distill_run=cfg.distill_run)
+        final, _ = fly("flowpilot", pol.planner(), state, False)
+        out[run] = float(np.mean(closed_loop.episode_metrics(final, speeds)["success"]))
+        progress.line(f"{run}: success {out[run]:.3f} over {len(speeds)} {cfg.scene_set} episodes")
+    return out
+
+
 def main(cfg: EvalConfig) -> dict:
     from train import eval_report
 

@@ -207,6 +207,7 @@ class PipelineConfig:
     dagger_timeout_s: float = 300.0
     dagger_train: TrainBox = TrainBox(steps=4000, batch_size=128, minutes=1.5, timeout_s=600)  # per round
     bc_ablation: bool = True  # also continue Phase 2 on the base data alone for the rounds' GPU minutes
+    choose_trials: int = 10  # trials per cell on val scenes to pick among Phase 2 and the rounds; 0: last
     action_only: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=1.5, timeout_s=600)
     with_action_only: bool = False  # also train the action-only variant (no video stream, no Phase 1)
     warmup_steps: int | None = 300  # every training stage's LR warmup; None: each stage preset's own
@@ -247,6 +248,7 @@ PRESETS = {
         dagger_worlds=4,
         dagger_samples=8,
         dagger_timeout_s=0.0,
+        choose_trials=1,
         warmup_steps=None,  # the quick presets' own, so train.phase2's quick runs resume as these
         compute_dtype="float32",
         log_every=10,
@@ -371,6 +373,14 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         Stage("phase2", f"Phase 2 in {p2.run_dir}", _trainer("phase2"), p2, cfg.phase2.timeout_s),
         *rounds,
     ]
+    candidates = [path("phase2")] + [st.cfg.run_dir for st in rounds if st.name.startswith("phase2_agg")]
+    if cfg.choose_trials > 0 and len(candidates) > 1:
+        val = dataclasses.replace(
+            ev, scene_set="val", trials=cfg.choose_trials, generalisation=(), indoor=False, figures=False,
+            flights_mcap=0, planners=("flowpilot",),
+        )  # fmt: skip
+        what = f"the checkpoint to evaluate: {len(candidates)} runs on validation scenes"
+        stages.append(Stage("choose", what, _chooser(candidates), val, cfg.evaluate_timeout_s))
     if with_bc:
         what = f"the behaviour-cloning ablation in {bc.run_dir}"
         limit = (cfg.dagger_train.timeout_s + cfg.dagger_timeout_s) * cfg.dagger_rounds  # the rounds' own
@@ -386,6 +396,22 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     if cfg.bench:
         stages += _bench_stages(cfg)
     return stages
+
+
+def _chooser(candidates: list[str]) -> Callable:
+    """The `choose` stage: validation success of each candidate run (train.evaluate.success_of_runs);
+    returns {"chosen": the best run (the later one on a tie), "val_success": {run: rate}}."""
+
+    def run(val_cfg) -> dict:
+        from train import evaluate
+
+        rates = evaluate.success_of_runs(candidates, val_cfg)
+        best = max(range(len(candidates)), key=lambda i: (rates[candidates[i]], i))
+        out = {"chosen": candidates[best], "val_success": rates}
+        common.write_json_atomic(os.path.join(os.path.dirname(candidates[0]), "choose.json"), out)
+        return out
+
+    return run
 
 
 def _trainer(desc: str) -> Callable:
@@ -486,6 +512,7 @@ def main(cfg: PipelineConfig) -> dict:
     stages = plan(cfg)
     validate(None, stages)
     done: dict = {}
+    chosen: dict = {}
     for st in stages:
         if st.name == "evaluate" and "action_only" in done and done["action_only"]["status"] != "ok":
             ev = st.cfg
@@ -493,11 +520,15 @@ def main(cfg: PipelineConfig) -> dict:
             st = st._replace(cfg=dataclasses.replace(ev, planners=planners, action_only_run=""))
         if st.name == "phase2_bc":
             st = st._replace(cfg=equal_minutes(st.cfg, stages, done))
+        if st.name == "evaluate" and chosen:
+            st = st._replace(cfg=dataclasses.replace(st.cfg, flowpilot_run=chosen["chosen"]))
         print(f"=== {st.name} start {time.strftime('%H:%M:%S')}: {st.message}", file=sys.stderr)
         t0 = time.perf_counter()
         try:
             with _time_box(st.name, st.timeout_s):
-                st.run(st.cfg)
+                result = st.run(st.cfg)
+            if st.name == "choose":
+                chosen = result
             status = "ok"
         except Exception as err:
             if st.required:
@@ -516,7 +547,8 @@ def main(cfg: PipelineConfig) -> dict:
             flight = eval_report.flight_json(json.load(f), stages, done)
         common.write_json_atomic(os.path.join(cfg.root, "flight.json"), flight)
     print("pipeline:", ", ".join(f"{k} {v['status']} ({v['wall_s']} s)" for k, v in done.items()))
-    p2 = next(st.cfg for st in stages if getattr(st.cfg, "run_dir", None) == ev.flowpilot_run)
+    evaluated = chosen["chosen"] if chosen else ev.flowpilot_run
+    p2 = next(st.cfg for st in stages if getattr(st.cfg, "run_dir", None) == evaluated)
     print("next (export the planner evaluated above):")
     for line in next_steps(p2, quick=cfg.presets == "quick", distill_run=distill_dir(cfg.root))[1:]:
         print(f"  {line}")
