@@ -243,3 +243,30 @@ def test_dagger_round_writes_shards_training_reads_and_resumes(runs, tmp_path):
     assert again["samples"] == 0 and mcap_shards.list_complete_shards(cfg.out_dir) == [shard]
     with pytest.raises(generate.OutDirMismatch, match="beta"):
         dagger.main(dataclasses.replace(cfg, beta=0.25))
+
+
+@pytest.mark.slow
+def test_success_of_runs_flies_each_run_through_one_compiled_loop(runs, monkeypatch):
+    from train import evaluate
+
+    root = runs[0]
+    flyers = []
+
+    class Spy(evaluate.Flyer):
+        def __init__(self, c, p=None):
+            super().__init__(c, p)
+            flyers.append(self)
+
+    monkeypatch.setattr(evaluate, "Flyer", Spy)
+    cfg = evaluate.EvalConfig(scene_set="val", speeds=(5.0,), sparsities=(15.0,), generalisation=(), trials=2,
+                              max_time_s=0.5, indoor=False)  # fmt: skip
+    p2 = str(root / "p2")
+    twin = root / "p2_twin"  # a second run of the same model: the same weights under another name
+    if not twin.exists():
+        import shutil
+
+        shutil.copytree(root / "p2", twin, ignore=shutil.ignore_patterns(".lock"))
+    rates = evaluate.success_of_runs([p2, str(twin)], cfg)
+    assert set(rates) == {p2, str(twin)} and rates[p2] == rates[str(twin)]  # same weights, same scenes
+    (fly,) = flyers
+    assert len(fly._fns) == 1  # one compile served both runs
