@@ -49,6 +49,8 @@ def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     assert list(more)[9:] == ["action_only", "evaluate", "envs.bench", "train.bench", "export.bench"]
     ao, ev = more["action_only"].cfg, more["evaluate"].cfg
     assert not ao.model.video and not ao.init_from and not more["action_only"].required
+    # Equal budget: the full model's data (base and the round) and its training steps (60 + 150 + 40).
+    assert ao.data == more["phase2_agg1"].cfg.data and ao.loop.steps == 60 + 150 + 40
     assert ev.action_only_run == ao.run_dir and "action_only" in ev.planners
 
 
@@ -75,7 +77,9 @@ def test_gpu_preset_keeps_the_time_boxes():
     boxes = {n: s.timeout_s for n, s in st.items()}
     assert boxes == {"generate": 420, "vae": 600, "distill": 300, "phase1": 900, "phase2": 900,
                      "dagger1": 300, "phase2_agg1": 600, "dagger2": 300, "phase2_agg2": 600,
-                     "choose": 600, "phase2_bc": 1800, "action_only": 600, "evaluate": 600}  # fmt: skip
+                     "choose": 600, "phase2_bc": 1800, "action_only": 900 + 900 + 600 + 600,
+                     "evaluate": 600}  # fmt: skip
+    assert st["action_only"].cfg.loop.max_minutes == 2.5 + 5.0 + 1.5 + 1.5  # the full model's minutes
     minutes = {n: st[n].cfg.loop.max_minutes for n in ("vae", "phase1", "phase2")}
     assert minutes == {"vae": 3.5, "phase1": 2.5, "phase2": 5.0}
     p2 = st["phase2"].cfg

@@ -208,7 +208,6 @@ class PipelineConfig:
     dagger_train: TrainBox = TrainBox(steps=4000, batch_size=128, minutes=1.5, timeout_s=600)  # per round
     bc_ablation: bool = True  # also continue Phase 2 on the base data alone for the rounds' GPU minutes
     choose_trials: int = 10  # trials per cell on val scenes to pick among Phase 2 and the rounds; 0: last
-    action_only: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=1.5, timeout_s=600)
     with_action_only: bool = False  # also train the action-only variant (no video stream, no Phase 1)
     warmup_steps: int | None = 300  # every training stage's LR warmup; None: each stage preset's own
     compute_dtype: str = "bfloat16"
@@ -228,7 +227,6 @@ _QUICK_BOXES = dict(
     distill=TrainBox(steps=60, batch_size=8),
     phase1=TrainBox(steps=60, batch_size=8),
     phase2=TrainBox(steps=150, batch_size=8),
-    action_only=TrainBox(steps=150, batch_size=8),
     dagger_train=TrainBox(steps=40, batch_size=8),
 )
 
@@ -319,8 +317,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     p2 = _train_cfg(
         p2_base, cfg, path("phase2"), cfg.phase2, data, vae_run=path("vae"), init_from=path("phase1")
     )
-    ao = _train_cfg(p2_base, cfg, path("action_only"), cfg.action_only, data, vae_run=path("vae"),
-                    model=dataclasses.replace(model, video=False))  # fmt: skip
+    ao_box = action_only_box(cfg)
     rounds, policy_run, agg_data = [], path("phase2"), data
     for r in range(1, cfg.dagger_rounds + 1):
         collect = dataclasses.replace(
@@ -385,17 +382,30 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         what = f"the behaviour-cloning ablation in {bc.run_dir}"
         limit = (cfg.dagger_train.timeout_s + cfg.dagger_timeout_s) * cfg.dagger_rounds  # the rounds' own
         stages.append(Stage("phase2_bc", what, _trainer("phase2"), bc, limit))
-    if cfg.with_action_only:  # the paper's action-only model: no video stream, so no Phase 1
+    # The paper's action-only model (no video stream, so no Phase 1) on the full model's data (base and
+    # every round) for the full model's training steps and minutes: Phase 1, Phase 2 and the rounds'.
+    ao = _train_cfg(p2_base, cfg, path("action_only"), ao_box, agg_data, vae_run=path("vae"),
+                    model=dataclasses.replace(model, video=False))  # fmt: skip
+    if cfg.with_action_only:
         what = f"the action-only model in {ao.run_dir}"
-        stages.append(
-            Stage("action_only", what, _trainer("action_only"), ao, cfg.action_only.timeout_s, False)
-        )
+        stages.append(Stage("action_only", what, _trainer("action_only"), ao, ao_box.timeout_s, False))
     stages.append(
         Stage("evaluate", f"the closed-loop grid in {ev.out_dir}", evaluate.main, ev, cfg.evaluate_timeout_s)
     )
     if cfg.bench:
         stages += _bench_stages(cfg)
     return stages
+
+
+def action_only_box(cfg: PipelineConfig) -> TrainBox:
+    """The action-only model's budget: the full model's training (Phase 1, Phase 2, every round's)."""
+    boxes = [cfg.phase1, cfg.phase2] + [cfg.dagger_train] * cfg.dagger_rounds
+    return TrainBox(
+        steps=sum(b.steps for b in boxes),
+        batch_size=cfg.phase2.batch_size,
+        minutes=sum(b.minutes for b in boxes) if all(b.minutes for b in boxes) else 0.0,
+        timeout_s=sum(b.timeout_s for b in boxes) if all(b.timeout_s for b in boxes) else 0.0,
+    )
 
 
 def _chooser(candidates: list[str]) -> Callable:
