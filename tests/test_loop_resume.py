@@ -92,6 +92,6 @@ def test_evaluate_and_export_refuse_a_corrupt_checkpoint_by_path(tmp_path):
         config=DistillTrainConfig(encoder=distill.PRESETS["tiny"]),
     )
     (step / "arrays.npz").write_bytes((step / "arrays.npz").read_bytes()[:100])
-    argv = ["--ckpt", str(tmp_path / "phase2"), "--distill", str(tmp_path / "distill"), "--out", "x.pt"]
+    cfg = et.TorchExportConfig(ckpt=str(tmp_path / "phase2"), distill=str(tmp_path / "distill"), out="x.pt")
     with pytest.raises(SystemExit, match=f"refused: checkpoint {step} is corrupt"):
-        et.main(argv)
+        et.main(cfg)

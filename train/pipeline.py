@@ -20,6 +20,7 @@ import dataclasses
 import json
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -40,7 +41,7 @@ class Stage(NamedTuple):
     name: str
     message: str  # printed when it starts
     run: Callable  # the entry point's main
-    cfg: Any  # its config
+    cfg: Any  # its config (argv for a stage run as its own command)
     timeout_s: float = 0.0  # hard wall limit; 0: none
     required: bool = True  # False: a failure is reported and the pipeline goes on without it
 
@@ -447,18 +448,21 @@ def _bench_stages(cfg: PipelineConfig) -> list[Stage]:
     )
 
     from envs import bench as envs_bench
-    from export import bench as export_bench
 
     env_cfg = envs_bench.BenchConfig(quick=quick)
-    exp_cfg = dataclasses.replace(
-        export_bench.PRESETS["tiny" if quick else "base"], runs=20 if quick else 1000,
-        device="cpu" if quick else "cuda", json=os.path.join(out, "export_bench.json"),
-    )  # fmt: skip
+    # export sits above training (JAX-free, torch): its benchmark runs as its own command.
+    exp_argv = [sys.executable, "-m", "export.bench", f"--preset={'tiny' if quick else 'base'}",
+                f"--runs={20 if quick else 1000}", f"--device={'cpu' if quick else 'cuda'}",
+                f"--json={os.path.join(out, 'export_bench.json')}"]  # fmt: skip
+
+    def command(argv: list[str]) -> None:
+        subprocess.run(argv, check=True)
+
     t = cfg.bench_timeout_s
     return [
         Stage("envs.bench", "envs.bench", envs_bench.main, env_cfg, t, required=False),
         Stage("train.bench", f"train.bench -> {tb.out}", bench.main, tb, t, required=False),
-        Stage("export.bench", "export.bench", export_bench.main, exp_cfg, t, required=False),
+        Stage("export.bench", "export.bench", command, exp_argv, t, required=False),
     ]
 
 
