@@ -313,15 +313,9 @@ def check_out_dir(cfg):
 
 def main(cfg: GenerateConfig) -> dict:
     from fpjax.base import cli
-    from fpjax.mesh import data_mesh, maybe_initialize_distributed
+    from fpjax.mesh import local_world_mesh
 
-    maybe_initialize_distributed()
-    # Each process flies and writes its own worlds: the mesh spans this process's devices only.
-    mesh = data_mesh(jax.local_devices())
-    if cfg.worlds % jax.local_device_count():
-        raise ValueError(
-            f"GenerateConfig.worlds={cfg.worlds} is not divisible by {jax.local_device_count()} devices"
-        )
+    mesh = local_world_mesh(cfg.worlds, "GenerateConfig.worlds")
     pid = jax.process_index()
     if cfg.write:
         check_out_dir(cfg)

@@ -189,9 +189,7 @@ PRESETS = {"default": OnnxExportConfig()}
 
 
 def main(cfg: OnnxExportConfig) -> dict:
-    missing = [f"--{k}" for k in ("model", "out") if not getattr(cfg, k)]
-    if missing:
-        raise cli.ConfigError(f"{', '.join(missing)} required (see --help)")
+    cli.require(cfg, "model", "out")
     bundle = torch.load(cfg.model, map_location="cpu", weights_only=True)
     kw = dict(mode=cfg.mode or None, return_future=cfg.future)
     planner = export_torch.build(bundle, **kw)

@@ -135,9 +135,7 @@ PRESETS = {"default": TensorRTConfig()}
 
 
 def main(cfg: TensorRTConfig) -> None:
-    missing = [f"--{k}" for k in ("onnx", "engine") if not getattr(cfg, k)]
-    if missing:
-        raise cli.ConfigError(f"{', '.join(missing)} required (see --help)")
+    cli.require(cfg, "onnx", "engine")
     try:
         import tensorrt  # noqa: F401
     except ImportError:

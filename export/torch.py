@@ -202,9 +202,7 @@ PRESETS = {"any": TorchExportConfig()} | {k: TorchExportConfig(preset=k) for k i
 
 
 def main(cfg: TorchExportConfig) -> str:
-    missing = [f"--{k}" for k in ("ckpt", "distill", "out") if not getattr(cfg, k)]
-    if missing:
-        raise cli.ConfigError(f"{', '.join(missing)} required (see --help)")
+    cli.require(cfg, "ckpt", "distill", "out")
     try:
         bundle = convert(
             cfg.ckpt,

@@ -38,3 +38,13 @@ def data_mesh(devices=None):
     through vmapped env and model code without sharding annotations inside."""
     devices = jax.devices() if devices is None else list(devices)
     return jax.make_mesh((len(devices),), (DATA_AXIS,), (AxisType.Auto,), devices=devices)
+
+
+def local_world_mesh(worlds: int, what: str):
+    """The mesh of this process's devices for `worlds` parallel simulations (each process flies and
+    writes its own worlds), after joining a multi-host run; refuses a count they do not divide,
+    naming `what` (the config field)."""
+    maybe_initialize_distributed()
+    if worlds % jax.local_device_count():
+        raise ValueError(f"{what}={worlds} is not divisible by {jax.local_device_count()} local devices")
+    return data_mesh(jax.local_devices())

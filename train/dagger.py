@@ -87,29 +87,16 @@ def rows_of(rec: dict, keep_MxB: np.ndarray, cfg: DaggerConfig, process: int, se
     """The kept samples of one chunk's records as DESIGN.md rows, sample-major then world."""
     m, b = np.nonzero(keep_MxB)
     world = ids(cfg.round, process, segment, rec["episode"][m, b], b, cfg.worlds)
-    return {
-        "depth": rec["depth"][m, b].astype(np.float32),
-        "state_goal": rec["state_goal"][m, b].astype(np.float32),
-        "speed_cmd": rec["speed_cmd"][m, b].astype(np.float32),
-        "prev_ctrl": rec["prev_ctrl"][m, b].astype(np.float32),
-        "prev_valid": rec["prev_valid"][m, b].astype(bool),
-        "label_free": rec["label_free"][m, b].astype(np.float32),
-        "episode_id": world,
-        "world_id": world,
-        "level": np.zeros(len(m), np.int8),
-    }
+    keys = ("depth", "state_goal", "speed_cmd", "prev_ctrl", "prev_valid", "label_free")
+    fields = {k: rec[k][m, b] for k in keys}  # the shard writer casts to the DESIGN dtypes
+    return {**fields, "episode_id": world, "world_id": world, "level": np.zeros(len(m), np.int8)}
 
 
 def main(cfg: DaggerConfig) -> dict:
-    from fpjax.mesh import data_mesh, maybe_initialize_distributed
+    from fpjax.mesh import local_world_mesh
     from train.policy import Policy
 
-    maybe_initialize_distributed()
-    mesh = data_mesh(jax.local_devices())
-    if cfg.worlds % jax.local_device_count():
-        raise ValueError(
-            f"DaggerConfig.worlds={cfg.worlds} is not divisible by {jax.local_device_count()} devices"
-        )
+    mesh = local_world_mesh(cfg.worlds, "DaggerConfig.worlds")
     pid = jax.process_index()
     generate.check_out_dir(cfg)
     first = len(mcap_shards.list_complete_shards(cfg.out_dir, pid))

@@ -356,6 +356,13 @@ def _failure(err: Exception) -> tuple[int, str, bool] | None:
     return None
 
 
+def require(cfg, *fields: str) -> None:
+    """Refuse a config whose required (empty by default) fields are empty, naming their flags."""
+    missing = [f"--{k}" for k in fields if not getattr(cfg, k)]
+    if missing:
+        raise ConfigError(f"{', '.join(missing)} required (see --help)")
+
+
 def run_main(main: Callable, cls=None, presets: Mapping | None = None, prog: str = "", argv=None):
     """An entry point's `__main__`: parse `argv` into `cls` (a preset plus overrides) and run
     `main(cfg)`; with no `cls`, `main(argv)` parses itself (argparse). An expected failure prints
