@@ -186,7 +186,7 @@ class _Progress:
     def update(self, step: int, metrics: dict, samples_per_step: int) -> None:
         frac = step / max(self.total, 1)
         bar = "#" * int(24 * frac) + "." * (24 - int(24 * frac))
-        shown = " ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, float))
+        shown = " ".join(f"{k}={v:.4g}" for k, v in metrics.items() if isinstance(v, float) and k != "wall_s")
         t_first, s_first = self.first or (self.t0, self.start)
         if step > s_first:
             rate = (step - s_first) / max(self.clock() - t_first, 1e-9)
