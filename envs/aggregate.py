@@ -30,18 +30,26 @@ FUTURE = 8  # future frames per sample (DESIGN.md), 0.2 s apart
 
 
 def _mixed_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta):
-    """One replan of the mixture -> (memory, state, ctrl_expert, expert info, executed-by-expert)."""
+    """One replan of the mixture -> (memory, state, executed-by-expert); `ctrl_exp`, when given, is
+    the expert's plan at this state already."""
 
-    def step(memory, state, key, ctrl_exp=None, info=None):
+    def step(memory, state, key, ctrl_exp=None):
         k_exp, k_pol, k_mix = jax.random.split(key, 3)
         if ctrl_exp is None:
-            ctrl_exp, info = closed_loop.expert_plan_batch(state, k_exp, ecfg)
+            ctrl_exp, _ = closed_loop.expert_plan_batch(state, k_exp, ecfg)
         memory, ctrl_pol = policy.plan(memory, state, k_pol)
         use_exp = jax.random.uniform(k_mix, state.speed_cmd.shape) < beta
         ctrl = jnp.where(use_exp[:, None, None], ctrl_exp, ctrl_pol)
-        return memory, jax.vmap(envlib.step)(state, ctrl), ctrl_exp, info, use_exp
+        return memory, jax.vmap(envlib.step)(state, ctrl), use_exp
 
     return step
+
+
+def _tally(state, use_exp) -> dict:
+    """What one replan of the mixture adds to a record's counts, per world."""
+    done = state.status.done  # an episode ended at this replan
+    return {"episodes_ended": done, "successes": done & state.status.success,
+            "collisions": done & state.status.collision, "expert_replans": use_exp}  # fmt: skip
 
 
 def sample_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta, sample_every: int,
@@ -66,21 +74,12 @@ def sample_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta,
             "episode": state.episode,
             "keep": info["feasible"],
         }
-        memory, state, _, _, use = mixed(memory, state, k_first, ctrl_exp, info)
-        ends = [state.status.done]
-        by_expert = [use]
-        outcome = {"success": state.status.success, "collision": state.status.collision}
-        outcomes = [outcome]
+        memory, state, use = mixed(memory, state, k_first, ctrl_exp)
+        tallies = [_tally(state, use)]
         for k in jax.random.split(k_rest, sample_every - 1):
-            memory, state, _, _, use = mixed(memory, state, k)
-            ends.append(state.status.done)
-            by_expert.append(use)
-            outcomes.append({"success": state.status.success, "collision": state.status.collision})
-        done = jnp.stack(ends)  # (sample_every, B): an episode ended at that replan
-        rec["episodes_ended"] = jnp.sum(done, axis=0)
-        rec["successes"] = jnp.sum(done & jnp.stack([o["success"] for o in outcomes]), axis=0)
-        rec["collisions"] = jnp.sum(done & jnp.stack([o["collision"] for o in outcomes]), axis=0)
-        rec["expert_replans"] = jnp.sum(jnp.stack(by_expert), axis=0)
+            memory, state, use = mixed(memory, state, k)
+            tallies.append(_tally(state, use))
+        rec.update(jax.tree.map(lambda *t: jnp.sum(jnp.stack(t), axis=0), *tallies))
         return (memory, state), rec
 
     return body

@@ -9,7 +9,7 @@ trains on the base data and every round's together (`--data.sim=BASE,ROUND1,...`
 Worlds come from the training scene set's stream `round` (envs.scenes; envs.generate's expert flights
 are stream 0), so a round never repeats the base data's worlds or another round's, and the episode
 and world ids carry the round, so the validation split (train.data) holds out whole worlds here too.
-Work is cut into segments, one shard each, written atomically; a rerun resumes at the next segment
+Work is cut into segments, segment j written atomically as shard j; a rerun does the missing segments
 and refuses an out_dir written with another config, as envs.generate does.
 
 Shapes: B worlds, M sampled states in a chunk.
@@ -99,7 +99,7 @@ def main(cfg: DaggerConfig) -> dict:
     mesh = local_world_mesh(cfg.worlds, "DaggerConfig.worlds")
     pid = jax.process_index()
     generate.check_out_dir(cfg)
-    first = len(mcap_shards.list_complete_shards(cfg.out_dir, pid))
+    written = set(generate.segments_written(cfg.out_dir, pid))
     policy = Policy(cfg.policy_run, distill_run=cfg.distill_run)
     planner = policy.planner()
     consts = jax.device_put(planner.consts)
@@ -112,14 +112,16 @@ def main(cfg: DaggerConfig) -> dict:
     total = dict.fromkeys(("samples", "dropped", "replans", "expert_replans", "episodes", "success",
                            "collision"), 0)  # fmt: skip
     t0 = time.perf_counter()
-    for segment in range(first, cfg.segments):
+    for segment in (j for j in range(cfg.segments) if j not in written):
         key = scenes.stream_key(cfg.seed, "train", cfg.round, pid, segment)
         k_reset, k_run = jax.random.split(key)
         state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
         state = jax.device_put(state, NamedSharding(mesh, P("data")))
         memory = planner.init(state)
-        writer = mcap_shards.ShardWriter(cfg.out_dir, 1 << 40, {**meta, "segment": segment}, pid,
-                                         frame_dt_ns=cfg.frame_stride * step_ns)  # fmt: skip
+        seg_meta = {**meta, "segment": segment}
+        frame_ns = cfg.frame_stride * step_ns
+        writer = mcap_shards.ShardWriter(cfg.out_dir, 1 << 40, seg_meta, pid, frame_dt_ns=frame_ns,
+                                         shard_index=segment)  # fmt: skip
         background = generate.Background(writer.add)
         try:
             done = n_frames = 0
