@@ -84,6 +84,38 @@ def test_the_schedule_is_as_long_as_the_run(tmp_path):
     assert not (tmp_path / "b").exists()
 
 
+def test_fitted_schedule_ends_where_the_cap_stops_the_run():
+    # 10 steps in the 10 s after compilation (1 step/s), 30 s left: the cap stops the run at step 41.
+    assert loop.fitted_schedule((0.0, 1), 11, deadline=40.0, steps=1000, now=10.0) == 41
+    assert loop.fitted_schedule((0.0, 1), 11, deadline=40.0, steps=30, now=10.0) == 30  # steps bound it
+    assert loop.fitted_schedule((0.0, 1), 11, deadline=5.0, steps=1000, now=10.0) == 12  # past the cap
+    assert loop.fitted_schedule(None, 11, deadline=40.0, steps=1000, now=10.0) == 1000  # no rate yet
+    assert loop.fitted_schedule((0.0, 11), 11, deadline=40.0, steps=1000, now=10.0) == 1000
+
+
+@pytest.mark.parametrize("fit", [True, False])
+def test_a_time_capped_run_ends_its_schedule_at_the_cap(tmp_path, fit):
+    # Steps take about 20 ms (the batch sleeps), so a 0.6 s cap stops a 100000-step run near step 30:
+    # with the fitted schedule its learning rate is near the floor there, without it still at the peak.
+    import time
+
+    def slow_batch_at(step):
+        time.sleep(0.02)
+        return _batch_at(step)
+
+    cfg = loop.LoopConfig(steps=100_000, batch_size=8, log_every=2, ckpt_every=10**6, max_minutes=0.01,
+                          fit_schedule=fit)  # fmt: skip
+    state = loop.run(str(tmp_path / "a"), cfg, OPT, _loss, _init, slow_batch_at, {"test": True})
+    rows = [json.loads(x) for x in open(tmp_path / "a" / "metrics.jsonl")]
+    assert 6 <= int(state.step) < 1000
+    last_lr = rows[-1]["lr"]
+    if fit:
+        assert last_lr < 0.35 * OPT.lr, rows[-1]
+        assert rows[-1]["schedule_steps"] < 1000
+    else:
+        assert last_lr > 0.99 * OPT.lr and rows[-1]["schedule_steps"] == 100_000
+
+
 def test_existing_run_dir_is_refused_without_resume(tmp_path):
     _run(tmp_path / "a", 2)
     with pytest.raises(FileExistsError, match="resume"):

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from fpjax.base import cli
-from train import phase2, pipeline
+from train import budget, phase2, pipeline
 
 QUICK = pipeline.PRESETS["quick"]
 
@@ -92,7 +92,7 @@ def test_the_ablation_gets_the_rounds_measured_minutes(tmp_path):
     done = {"phase2": {"wall_s": 999.0}, "dagger1": {"wall_s": 60.0}, "phase2_agg1": {"wall_s": 90.0},
             "dagger2": {"wall_s": 70.0}, "phase2_agg2": {"wall_s": 80.0}}  # fmt: skip
     bc = next(s.cfg for s in st if s.name == "phase2_bc")
-    got = pipeline.equal_minutes(bc, st, done)
+    got = budget.equal_minutes(bc, st, done)
     assert got.loop.max_minutes == pytest.approx(300.0 / 60)  # collection and training of both rounds
     # No timing in the logs: steps at the rounds' steps per wall second (2 x 4000 in 170 s) over 300 s.
     assert got.loop.steps == round(8000 * 300 / 170) and got.data == bc.data and got.init_from == bc.init_from
@@ -103,8 +103,65 @@ def test_the_ablation_gets_the_rounds_measured_minutes(tmp_path):
         run.mkdir()
         rows = [{"step": 100 * k, "wall_s": 10.0 + k, "finite": True} for k in range(1, 41)]
         (run / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in rows))
-    got = pipeline.equal_minutes(bc, st, done)
+    got = budget.equal_minutes(bc, st, done)
     assert got.loop.steps == round(100 * (300 - 45)) and got.loop.max_minutes == pytest.approx(5.0)
+
+
+def test_the_budget_divides_what_is_left_among_the_training_stages_ahead(tmp_path):
+    clock = [0.0]
+    boxes = {"a": budget.TrainBox(steps=100, batch_size=8, minutes=1.0, timeout_s=60),
+             "b": budget.TrainBox(steps=300, batch_size=8, minutes=3.0)}  # fmt: skip
+    order = ["gen", "a", "collect", "b", "eval"]
+    path = str(tmp_path / "budget.json")
+    spend = budget.Budget(10.0, boxes, {"collect": 60.0, "eval": 120.0}, path, clock=lambda: clock[0])
+    clock[0] = 60.0  # generation took a minute: 600 - 60 - 180 reserved = 360 s for a (1/4) and b (3/4)
+    a = spend.allot("a", order, {"gen": {}})
+    assert a["minutes"] == pytest.approx(1.5) and a["timeout_s"] == pytest.approx(90 + budget.STAGE_MARGIN_S)
+    assert a["steps"] == 100 * 1.5 * budget.HEADROOM  # an upper bound: the cap ends the stage
+    clock[0] = 60.0 + 60.0 + 30.0  # a ended 30 s early, the collection took its minute: b gets the rest
+    b = spend.allot("b", order, {"gen": {}, "a": {}, "collect": {}})
+    assert b["minutes"] == pytest.approx((600 - 150 - 120) / 60) and b["timeout_s"] == 0.0
+    # A rerun resumes with the allotments made, whatever its own clock says.
+    again = budget.Budget(10.0, boxes, {"collect": 60.0, "eval": 120.0}, path, clock=lambda: 0.0)
+    assert again.allot("a", order, {}) == a and json.load(open(path)) == {"a": a, "b": b}
+    # A budget that the reserved stages alone exceed, or a stage without a share, is refused.
+    with pytest.raises(ValueError, match=r"--minutes=3 leaves nothing to train"):
+        budget.Budget(3.0, boxes, {"collect": 60.0, "eval": 120.0}, path)
+    with pytest.raises(ValueError, match="b has minutes=0"):
+        budget.Budget(10.0, {**boxes, "b": budget.TrainBox(steps=1, batch_size=8)}, {}, path)
+
+
+def test_the_gpu_preset_spends_its_minutes_on_the_training_stages(tmp_path):
+    cfg = dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path))
+    assert cfg.minutes == 24.0 and QUICK.minutes == 0.0  # a CPU's quick run keeps its step counts
+    stages = pipeline.plan(cfg)
+    spend = pipeline.recipe_budget(cfg, stages)
+    assert set(spend.boxes) == {"vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_agg2"}
+    assert spend.reserve_s == {"dagger1": 60.0, "dagger2": 60.0, "evaluate": 240.0}
+    st = {s.name: s for s in stages}
+    vae = pipeline.at_start(st["vae"], stages, {"generate": {"wall_s": 0.0}}, {}, spend)
+    # 24 min less 6 reserved, shared by weight: the VAE's 3.5 of 3.5 + 1.5 + 2.5 + 5 + 1.5 + 1.5 minutes.
+    assert vae.cfg.loop.max_minutes == pytest.approx(18 * 3.5 / 15.5, abs=0.01)
+    assert vae.cfg.loop.steps > st["vae"].cfg.loop.steps and vae.cfg.optim == st["vae"].cfg.optim
+    assert vae.timeout_s == pytest.approx(60 * vae.cfg.loop.max_minutes + budget.STAGE_MARGIN_S, abs=0.1)
+    gen = pipeline.at_start(st["generate"], stages, {}, {}, spend)
+    assert gen == st["generate"]  # fixed stages keep their configs
+    with pytest.raises(cli.ConfigError, match="--minutes=5 leaves nothing"):
+        pipeline.recipe_budget(dataclasses.replace(cfg, minutes=5.0), stages)
+
+
+def test_action_only_gets_the_full_models_steps_and_minutes(tmp_path, monkeypatch):
+    cfg = dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path), with_action_only=True)
+    stages = pipeline.plan(cfg)
+    reached = {"phase1": 700, "phase2": 2000, "phase2_agg1": 500, "phase2_agg2": 400, "phase2_bc": 999}
+    by_dir = {os.path.join(str(tmp_path), n): k for n, k in reached.items()}
+    monkeypatch.setattr(budget.checkpoint, "latest_step", lambda run_dir: by_dir[str(run_dir)])
+    done = {n: {"status": "ok", "wall_s": 60.0} for n in ["generate", "vae", "distill", *reached]}
+    st = {s.name: s for s in stages}
+    ao = pipeline.at_start(st["action_only"], stages, done, {}, None)
+    assert ao.cfg.loop.steps == 700 + 2000 + 500 + 400  # not the ablation's, not the VAE's
+    assert ao.cfg.loop.max_minutes == pytest.approx(4.0) and not ao.cfg.model.video
+    assert ao.timeout_s == st["action_only"].timeout_s  # its own limit already exceeds 4 min
 
 
 def test_every_stage_is_checked_before_the_first_runs(tmp_path, monkeypatch):

@@ -11,6 +11,11 @@ Non-finite guard: a step whose loss or gradient norm is not finite leaves parame
 state untouched, increments `skipped`, and `run` stops with a clear error once `max_nonfinite` in a row
 are seen at a log step (the streak is read only there, so the host never waits on the device between).
 
+Time caps: with `max_minutes`, the learning-rate schedule's length (`schedule_steps`, the traced third
+argument of the step) is refitted at every log step to the step the cap will end on, at the rate
+measured since compilation, so a run stopped by its cap has decayed its learning rate to the floor
+instead of stopping at the peak of a schedule sized for `steps`. A resume fits its own cap afresh.
+
 `loss_fn(params, batch, key) -> (loss, aux_metrics)` is pure; params arrive in the compute dtype.
 """
 
@@ -51,6 +56,7 @@ class LoopConfig:
     resume: bool = False  # an existing run directory is refused unless resume or overwrite
     overwrite: bool = False  # delete an existing run directory and start afresh
     max_minutes: float = 0.0  # > 0: checkpoint and stop at the first log step past this wall time
+    fit_schedule: bool = True  # with max_minutes: the LR schedule ends where the cap will stop the run
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size <= 0:
@@ -113,14 +119,16 @@ def make_train_step(
     *,
     total_steps: int,
 ):
-    """-> jitted `train_step(state, batch) -> (state, metrics)` sharded over `mesh` (default: all devices);
-    `total_steps` (the run's loop.steps) is the learning-rate schedule's length."""
+    """-> jitted `train_step(state, batch, schedule_steps=None) -> (state, metrics)` sharded over `mesh`
+    (default: all devices); the learning-rate schedule's length is `schedule_steps` (a traced int32
+    scalar: changing it does not recompile) or, when None, `total_steps` (the run's loop.steps)."""
     mesh = mesh or data_mesh()
     dtype = jnp.dtype(compute_dtype)
     replicated = NamedSharding(mesh, P())
     guarded = dataclasses.replace(optim_cfg, skip_nonfinite=True)  # the loop always guards
 
-    def step_fn(state: TrainState, batch):
+    def step_fn(state: TrainState, batch, schedule_steps=None):
+        length = total_steps if schedule_steps is None else schedule_steps
         key = jax.random.fold_in(jax.random.wrap_key_data(state.key), state.step)
 
         def objective(params):
@@ -132,7 +140,7 @@ def make_train_step(
         # One guard (loss and gradient norm finite), applied element-wise inside the update rather
         # than as a second selection over every state array.
         new_params, new_opt, opt_metrics = optim.update(
-            grads, state.opt, state.params, guarded, total_steps, ok=jnp.isfinite(loss)
+            grads, state.opt, state.params, guarded, length, ok=jnp.isfinite(loss)
         )
         finite = ~opt_metrics["skipped"]
         state = TrainState(
@@ -218,6 +226,22 @@ def _past(deadline: float) -> bool:
     return late
 
 
+def fitted_schedule(first: tuple[float, int] | None, done: int, deadline: float, steps: int, now=None) -> int:
+    """The step a time cap will stop the run at: `done` plus the steps per second measured since
+    `first` (clock, step after compilation) times the seconds left, within [done + 1, steps]. Across
+    processes process 0's figure is used by all (the schedule is an input of the one sharded step)."""
+    now = time.perf_counter() if now is None else now
+    end = steps  # no rate past compilation yet
+    if first is not None and done > first[1] and now > first[0]:
+        rate = (done - first[1]) / (now - first[0])
+        end = int(np.clip(round(done + rate * max(deadline - now, 0.0)), done + 1, steps))
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        end = int(multihost_utils.broadcast_one_to_all(np.asarray(end, np.int32)))
+    return end
+
+
 def _truncate_log(path: str, step: int) -> None:
     """Drop log lines past the checkpoint we resume from (a crashed run logged steps it then lost)."""
     if not os.path.exists(path):
@@ -259,7 +283,7 @@ RESUME_MAY_CHANGE = frozenset(
         "run_dir",  # the checkpoints are the run, not the path they were found under
         "loop.steps",  # extending (or shortening) a run moves the schedule's end with it
         "optim.total_steps",  # gone (it is loop.steps now); old runs' config.json still carry it
-        "loop.max_minutes", "loop.resume", "loop.overwrite",  # how this invocation runs
+        "loop.max_minutes", "loop.fit_schedule", "loop.resume", "loop.overwrite",  # how this invocation runs
         "loop.log_every", "loop.ckpt_every", "loop.keep_ckpts", "loop.max_nonfinite",  # bookkeeping
         "eval_batches", "sample_steps", "sample_shift",  # evaluation after training, not the training itself
         "data.cache_dir", "cache_latents",  # where latents are cached, and whether: the same numbers
@@ -334,10 +358,11 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
     _truncate_log(log_path, start)
     t_start = time.perf_counter()
     deadline = t_start + 60 * loop_cfg.max_minutes if loop_cfg.max_minutes > 0 else None
+    schedule = np.int32(loop_cfg.steps)  # the LR schedule's length, refitted to the cap at log steps
     pending, skipped_seen = [], int(state.skipped)  # metrics since the last log line, still on the device
     with open(log_path, "a") as log:
         for step in range(start, loop_cfg.steps):
-            state, metrics = step_fn(state, shard_batch(batch_at(step), mesh))
+            state, metrics = step_fn(state, shard_batch(batch_at(step), mesh), schedule)
             if step == start:
                 progress.compiled(state.step)  # one wait, so the rate leaves compilation out
             done = step + 1
@@ -356,6 +381,7 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
                 host["step"] = done
                 host["skipped_total"] = skipped_now
                 host["wall_s"] = round(time.perf_counter() - t_start, 3)  # since this invocation's start
+                host["schedule_steps"] = int(schedule)
                 log.write(json.dumps(host) + "\n")
                 log.flush()
                 progress.update(done, host, loop_cfg.batch_size)
@@ -370,6 +396,8 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
                 checkpoint.save(
                     run_dir, done, jax.device_get(state), config=config_json, keep=loop_cfg.keep_ckpts
                 )
+            if at_log and deadline is not None and loop_cfg.fit_schedule and not last:
+                schedule = np.int32(fitted_schedule(progress.first, done, deadline, loop_cfg.steps))
             if out_of_time:
                 print(
                     f"{_nl()}{desc}: max_minutes={loop_cfg.max_minutes} reached at step"

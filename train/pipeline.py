@@ -27,13 +27,12 @@ import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-import numpy as np
-
 from fpjax import model as M
 from fpjax import optim
 from fpjax.base import cli
 from fpjax.mesh import maybe_initialize_distributed
-from train import common, loop
+from train import budget, common, loop
+from train.budget import TrainBox
 from train.wam import WAMTrainConfig
 
 
@@ -175,24 +174,17 @@ def report(prog: str, summary: dict, path: str) -> None:
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainBox:
-    """One training stage's length, batch and time boxes."""
-
-    steps: int  # loop.steps: also the length of the LR schedule
-    batch_size: int
-    minutes: float = 0.0  # loop.max_minutes: checkpoint and stop at the first log step past it; 0: none
-    timeout_s: float = 0.0  # hard wall limit of the stage (the cap above is the graceful one); 0: none
-
-
-@dataclasses.dataclass(frozen=True)
 class PipelineConfig:
     root: str = "runs/gpu"  # every run, the data and the evaluation go under here
+    minutes: float = 0.0  # the recipe's wall budget, split among the training stages (train.budget); 0: boxes
+    collect_minutes: float = 1.0  # with --minutes: one aggregation round's expected collection wall
+    eval_minutes: float = 4.0  # with --minutes: the checkpoint choice's and the test grid's expected wall
     presets: str = "base"  # which preset of each stage module the hyperparameters start from
     model: str = "base"  # fpjax.model preset
     vae_model: str = "base"  # fpjax.vae preset
     encoder: str = "base"  # fpjax.distill preset of the onboard V_c encoder
     worlds: int = 1024  # envs.generate: parallel worlds
-    segments: int = 1  # shards per process
+    segments: int = 2  # shards per process: 2 x 1024 worlds x 300 replans = 17 flight-hours
     segment_steps: int = 300  # replans per world per shard (0.1 s each)
     sample_every: int = 3  # keep every n-th replan as a training sample
     generate_timeout_s: float = 420.0
@@ -232,8 +224,8 @@ _QUICK_BOXES = dict(
 )
 
 PRESETS = {
-    "gpu": PipelineConfig(),
-    "base": PipelineConfig(),
+    "gpu": PipelineConfig(minutes=24.0),
+    "base": PipelineConfig(minutes=24.0),
     "quick": PipelineConfig(
         root="runs/quick",
         presets="quick",
@@ -241,6 +233,7 @@ PRESETS = {
         vae_model="tiny",
         encoder="tiny",
         worlds=8,
+        segments=1,
         segment_steps=150,
         sample_every=1,
         dagger_rounds=1,
@@ -466,41 +459,6 @@ def _bench_stages(cfg: PipelineConfig) -> list[Stage]:
     ]
 
 
-def steady_rate(run_dir: str) -> tuple[float, float] | None:
-    """(steps per second after compilation, seconds before the first logged step) of a train.loop run
-    from its metrics.jsonl (rows of one invocation, `wall_s` since its start); None if it cannot tell."""
-    try:
-        with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-            rows = [r for r in map(json.loads, f) if "wall_s" in r and r.get("finite", True)]
-    except OSError:
-        return None
-    if len(rows) < 2 or rows[-1]["wall_s"] <= rows[0]["wall_s"]:
-        return None
-    rate = (rows[-1]["step"] - rows[0]["step"]) / (rows[-1]["wall_s"] - rows[0]["wall_s"])
-    return rate, rows[0]["wall_s"]
-
-
-def equal_minutes(bc: WAMTrainConfig, stages: list, done: dict) -> WAMTrainConfig:
-    """The ablation's run given the GPU minutes the aggregation rounds took (collection and training,
-    as measured): that time cap, and a step count (the schedule's length) that fills it at the rounds'
-    steady training rate after the overhead (compilation, latent cache) one training stage had."""
-    rounds = [st for st in stages if st.name.startswith(("dagger", "phase2_agg")) and st.name in done]
-    wall = sum(done[st.name]["wall_s"] for st in rounds)
-    trains = [st for st in rounds if st.name.startswith("phase2_agg")]
-    rates = [steady_rate(st.cfg.run_dir) for st in trains]
-    if trains and all(rates):
-        rate = float(np.mean([r for r, _ in rates]))
-        overhead = float(np.mean([done[st.name]["wall_s"] - st.cfg.loop.steps / rate for st in trains]))
-        steps = rate * max(wall - max(overhead, 0.0), 0.0)
-    else:  # no timing in the logs: the rounds' steps per second of wall time
-        train_wall = sum(done[st.name]["wall_s"] for st in trains)
-        steps = sum(st.cfg.loop.steps for st in trains) * wall / max(train_wall, 1e-9)
-    steps = max(1, round(steps))
-    loop_cfg = dataclasses.replace(bc.loop, steps=steps, max_minutes=wall / 60)
-    opt = dataclasses.replace(bc.optim, warmup_steps=min(bc.optim.warmup_steps, steps))
-    return dataclasses.replace(bc, loop=loop_cfg, optim=opt)
-
-
 @contextlib.contextmanager
 def _time_box(name: str, seconds: float):
     """Raise StageTimeout in the stage once it has run `seconds` (main thread, POSIX only)."""
@@ -521,21 +479,54 @@ def _time_box(name: str, seconds: float):
         signal.signal(signal.SIGALRM, old)
 
 
+def recipe_budget(cfg: PipelineConfig, stages: list) -> budget.Budget | None:
+    """`--minutes` over the training stages (weights: their boxes' minutes), with the aggregation
+    rounds' collections and the evaluation reserved; None without a budget."""
+    if cfg.minutes <= 0:
+        return None
+    names = [st.name for st in stages]
+    boxes = {"vae": cfg.vae, "distill": cfg.distill, "phase1": cfg.phase1, "phase2": cfg.phase2}
+    boxes.update({n: cfg.dagger_train for n in names if n.startswith("phase2_agg")})
+    reserve = {n: 60 * cfg.collect_minutes for n in names if n.startswith("dagger")}
+    reserve["evaluate"] = 60 * cfg.eval_minutes  # the choice and the grid, both after the last training
+    try:
+        return budget.Budget(cfg.minutes, boxes, reserve, os.path.join(cfg.root, "budget.json"))
+    except ValueError as err:
+        raise cli.ConfigError(str(err)) from None
+
+
+def at_start(st: Stage, stages: list, done: dict, chosen: dict, spend: budget.Budget | None) -> Stage:
+    """A stage as it starts, given what ran before it: its share of the budget, the ablations' equal
+    time, the chosen checkpoint for the grid, and no action-only planner if that model failed."""
+    if spend is not None and st.name in spend.boxes:
+        share = spend.allot(st.name, [s.name for s in stages], done)
+        st = st._replace(cfg=budget.with_length(st.cfg, share["steps"], share["minutes"]),
+                         timeout_s=share["timeout_s"])  # fmt: skip
+    if st.name in ("phase2_bc", "action_only"):
+        equal = budget.equal_minutes if st.name == "phase2_bc" else budget.equal_training
+        cfg = equal(st.cfg, stages, done)
+        limit = st.timeout_s and max(st.timeout_s, 60 * cfg.loop.max_minutes + budget.STAGE_MARGIN_S)
+        st = st._replace(cfg=cfg, timeout_s=limit)
+    if st.name == "evaluate":
+        ev = st.cfg
+        if "action_only" in done and done["action_only"]["status"] != "ok":
+            planners = tuple(x for x in ev.planners if x != "action_only")
+            ev = dataclasses.replace(ev, planners=planners, action_only_run="")
+        if chosen:
+            ev = dataclasses.replace(ev, flowpilot_run=chosen["chosen"])
+        st = st._replace(cfg=ev)
+    return st
+
+
 def main(cfg: PipelineConfig) -> dict:
     maybe_initialize_distributed()
     stages = plan(cfg)
     validate(None, stages)
+    spend = recipe_budget(cfg, stages)
     done: dict = {}
     chosen: dict = {}
     for st in stages:
-        if st.name == "evaluate" and "action_only" in done and done["action_only"]["status"] != "ok":
-            ev = st.cfg
-            planners = tuple(x for x in ev.planners if x != "action_only")
-            st = st._replace(cfg=dataclasses.replace(ev, planners=planners, action_only_run=""))
-        if st.name == "phase2_bc":
-            st = st._replace(cfg=equal_minutes(st.cfg, stages, done))
-        if st.name == "evaluate" and chosen:
-            st = st._replace(cfg=dataclasses.replace(st.cfg, flowpilot_run=chosen["chosen"]))
+        st = at_start(st, stages, done, chosen, spend)
         print(f"=== {st.name} start {time.strftime('%H:%M:%S')}: {st.message}", file=sys.stderr)
         t0 = time.perf_counter()
         try:
