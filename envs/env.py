@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -49,6 +50,9 @@ class EnvConfig:
     bounds_margin: float = 5.0  # m beyond the world's extent (and above its obstacles) ends the episode
     max_time: float = 30.0  # s, then timeout
     auto_reset: bool = False
+    # s from the observation until its plan takes over (onboard compute): the old plan is tracked until
+    # the first control tick at or after it. Less than replan_dt.
+    latency_s: float = 0.0
 
     def __post_init__(self):
         for name in ("replan_dt", "horizon_s", "drone_radius", "goal_radius", "max_time"):
@@ -64,9 +68,19 @@ class EnvConfig:
                 f"({self.control.ctrl_dt}) and at most the horizon ({self.horizon_s})"
             )
 
+        if not 0 <= self.latency_s < self.replan_dt:
+            raise ValueError(
+                f"EnvConfig.latency_s={self.latency_s!r} must be in [0, replan_dt={self.replan_dt})"
+            )
+
     @property
     def ticks(self) -> int:
         return round(self.replan_dt / self.control.ctrl_dt)
+
+    @property
+    def latency_ticks(self) -> int:
+        """Control ticks still following the previous plan: latency_s rounded up to whole ticks."""
+        return min(math.ceil(self.latency_s / self.control.ctrl_dt - 1e-9), self.ticks - 1)
 
 
 class Obs(NamedTuple):
@@ -184,9 +198,21 @@ def _advance(state: State, ctrl_8x3) -> State:
     qs = quadrotor.read_state(state.data)
     yaw0 = sv.yaw_of_quat(qs.quat_x4)
     plan = sv.ego_to_world_points(jnp.asarray(ctrl_8x3, jnp.float32), qs.pos_x3, yaw0)
+    lag, dt = cfg.latency_ticks, cfg.control.ctrl_dt
+    tick_t = jnp.arange(cfg.ticks) * dt  # time since the observation, at each control tick
+    data, jerk_Tx3 = state.data, bz.jerk(plan, tick_t[lag:], cfg.horizon_s)
+    if lag:  # the previous plan (one replan_dt into it; hovering before the first) until then
+        old = jnp.where(state.plan_valid, state.plan_8x3, jnp.broadcast_to(qs.pos_x3, state.plan_8x3.shape))
+        data, old_trace = controller.track(
+            _model(cfg.quad), data, old, cfg.replan_dt, yaw0, lag, cfg.quad, cfg.control
+        )
+        old_jerk = jnp.where(state.plan_valid, bz.jerk(old, cfg.replan_dt + tick_t[:lag], cfg.horizon_s), 0.0)
+        jerk_Tx3 = jnp.concatenate([old_jerk, jerk_Tx3])
     data, trace = controller.track(
-        _model(cfg.quad), state.data, plan, 0.0, yaw0, cfg.ticks, cfg.quad, cfg.control
+        _model(cfg.quad), data, plan, lag * dt, yaw0, cfg.ticks - lag, cfg.quad, cfg.control
     )
+    if lag:
+        trace = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), old_trace, trace)
     pos_Tx3 = trace.pos_Tx3
     clear_T = jax.vmap(lambda p: forest.clearance(world, p))(pos_Tx3)
     hit_T = (clear_T < cfg.drone_radius) | (pos_Tx3[:, 2] < cfg.drone_radius)
@@ -203,8 +229,6 @@ def _advance(state: State, ctrl_8x3) -> State:
     out_of_bounds = state.status.out_of_bounds | (outside & ~collision & ~success)
     timeout = (t >= cfg.max_time - 1e-6) & ~collision & ~success & ~out_of_bounds
     steps_Tx3 = jnp.diff(jnp.concatenate([qs.pos_x3[None], pos_Tx3]), axis=0)
-    tick_t = jnp.arange(cfg.ticks) * cfg.control.ctrl_dt
-    jerk_Tx3 = bz.jerk(plan, tick_t, cfg.horizon_s)
     span = jnp.linalg.norm(world.goal_x3 - world.start_x3)
     metrics = Metrics(
         t,

@@ -70,6 +70,22 @@ def test_flight_json_keys_cells_by_sparsity_and_speed_with_pooled_intervals():
     assert out["recipe_minutes"] == pytest.approx(180.0 / 60)  # the ablation is not part of the recipe
 
 
+def test_onboard_latency_scales_every_planner_by_flowpilots_factor_and_sensing_json_compares():
+    cfg = evaluate.EvalConfig(onboard_ms=16.0)
+    got, scale = evaluate.onboard_latency_ms(cfg, {"flowpilot": 2.0, "yopo": 0.5, "expert": 9.0})
+    assert scale == 8.0 and got == {"flowpilot": 16.0, "yopo": 4.0}  # the privileged expert flies ideal only
+    assert evaluate.onboard_latency_ms(cfg, {"ego": 3.0}) == ({"ego": 3.0}, 1.0)
+    with pytest.raises(ValueError, match="EvalConfig.sensing"):
+        evaluate.EvalConfig(sensing=("perfect",))
+    r = _results()
+    worse = {"pooled": _pool(40, 20, 18, 2), "by_speed": {"5": _pool(20, 15, 5, 0), "8": _pool(20, 5, 13, 2)}}
+    r["realistic"] = {"grid": {"ego": {"15": worse}}, "latency_ms": {"ego": 4.0}, "latency_scale": 2.0}
+    out = json.loads(json.dumps(eval_report.sensing_json(r)))
+    assert out["ideal"]["planners"]["ego"]["pooled_success"] == 0.75
+    assert out["realistic"]["planners"]["ego"]["pooled_success"] == 0.5
+    assert out["degradation_points"] == {"ego": 25.0} and out["realistic"]["latency_ms"] == {"ego": 4.0}
+
+
 class _Tty(io.StringIO):
     def isatty(self):
         return True
@@ -144,9 +160,19 @@ def test_evaluate_reports_progress_skips_figures_and_writes_flights(tmp_path, mo
     monkeypatch.setattr(evaluate, "Flyer", Spy)
     cfg = evaluate.EvalConfig(
         planners=("yopo",), speeds=(5.0,), sparsities=(15.0,), trials=2, max_time_s=0.5, indoor=False,
-        latency_runs=1, flights_mcap=1, out_dir=str(tmp_path / "eval"),
+        latency_runs=1, flights_mcap=1, out_dir=str(tmp_path / "eval"), sensing=("ideal", "realistic"),
     )  # fmt: skip
     results = evaluate.main(cfg)
+    # The same grid on realistic sensing, its plan late by its measured latency (no FlowPilot: unscaled).
+    real = results["realistic"]
+    assert set(real["grid"]) == {"yopo"} and real["latency_scale"] == 1.0
+    assert real["latency_ms"]["yopo"] == results["latency_ms"]["yopo"]
+    tick = 0.01
+    assert real["applied_latency_s"]["yopo"] == pytest.approx(
+        min(np.ceil(real["latency_ms"]["yopo"] / 1e3 / tick - 1e-9), 9) * tick
+    )
+    both = json.load(open(tmp_path / "eval" / "sim_to_real.json"))
+    assert set(both["ideal"]["planners"]) == set(both["realistic"]["planners"]) == {"yopo"}
     out, err = capsys.readouterr()
     # Progress: which closed loop compiles and how long it took, as plain lines (stderr is no terminal).
     assert "evaluate: compiling yopo grid (5 steps, recorded) (traced in" in err

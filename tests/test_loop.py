@@ -283,3 +283,22 @@ def test_two_processes_under_jax_distributed_equal_one_and_stop_together(tmp_pat
     outs = _two_processes(tmp_path / "cut", [1e-9, 1e6])
     assert [o["step"] for o in outs] == [1, 1]
     assert checkpoint.latest_step(tmp_path / "cut") == 1
+
+
+def test_loss_tail_measures_the_trend_of_the_last_fifth(tmp_path):
+    from train import common
+
+    # Loss falls 1 % per logged step over steps 10..100: the fit over the last fifth (steps 80..100,
+    # 3 rows) is too short; over the last 30 % (70..100) it is -3/1.0 of the window's mean.
+    rows = [{"step": s, "loss": 2.0 - 0.01 * s, "finite": True} for s in range(10, 101, 10)]
+    rows.insert(3, {"step": 35, "loss": float("nan"), "finite": False})
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert common.loss_tail(str(tmp_path)) == {}
+    got = common.loss_tail(str(tmp_path), frac=0.3)
+    window = np.array([2.0 - 0.01 * s for s in (70, 80, 90, 100)])
+    assert got["loss_tail_change"] == pytest.approx(-0.3 / window.mean())
+    assert got["loss_tail_from_step"] == 70
+    flat = [{"step": s, "loss": 1.0 + 0.01 * (-1) ** (s // 10)} for s in range(10, 101, 10)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in flat))
+    assert abs(common.loss_tail(str(tmp_path), frac=0.3)["loss_tail_change"]) < 0.03
+    assert common.loss_tail(str(tmp_path / "missing")) == {}

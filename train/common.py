@@ -160,3 +160,27 @@ def latent_stats(params, cfg: vae.VAEConfig, batches) -> dict:
         "std": np.asarray(stats["scale"]).tolist(),
         "count": count,
     }
+
+
+def loss_tail(run_dir: str, key: str = "loss", frac: float = 0.2) -> dict:
+    """Whether a run's training loss had flattened: over the last `frac` of its logged steps
+    (metrics.jsonl, finite rows), the least-squares line's change across that window relative to the
+    window's mean loss (negative: still falling). {} with fewer than 4 rows in the window."""
+    try:
+        with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+            rows = [r for r in map(json.loads, f) if r.get("finite", True) and key in r]
+    except OSError:
+        return {}
+    if not rows:
+        return {}
+    last = rows[-1]["step"]
+    tail = [r for r in rows if r["step"] >= last * (1 - frac)]
+    if len(tail) < 4:
+        return {}
+    steps = np.array([r["step"] for r in tail], float)
+    loss = np.array([r[key] for r in tail], float)
+    slope = np.polyfit(steps, loss, 1)[0]
+    return {
+        f"{key}_tail_change": float(slope * (steps[-1] - steps[0]) / max(abs(loss.mean()), 1e-12)),
+        f"{key}_tail_from_step": int(steps[0]),
+    }

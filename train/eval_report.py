@@ -168,6 +168,24 @@ def flight_json(results: dict, stages=(), done=None) -> dict:
     return out
 
 
+def sensing_json(results: dict) -> dict:
+    """The grid under both sensing profiles (results/sim_to_real.json's `ideal` and `realistic`):
+    per planner pooled success with its 95 % interval and cells, and the points each onboard planner
+    loses on realistic sensing."""
+    real = results.get("realistic", {})
+    how = ("latency_ms", "applied_latency_s", "latency_scale", "sensing")
+    out = {
+        "ideal": {"planners": {n: _planner_entry(by) for n, by in results["grid"].items()}},
+        "realistic": {"planners": {n: _planner_entry(by) for n, by in real.get("grid", {}).items()},
+                      **{k: real.get(k) for k in how}},
+    }  # fmt: skip
+    ideal, realistic = out["ideal"]["planners"], out["realistic"]["planners"]
+    out["degradation_points"] = {
+        n: round(100 * (ideal[n]["pooled_success"] - r["pooled_success"]), 2) for n, r in realistic.items()
+    }
+    return out
+
+
 def _fmt(fmt: str, value) -> str:
     return fmt.format(*value) if isinstance(value, list) else fmt.format(value)
 

@@ -53,6 +53,8 @@ from train import common, flight_mcap
 from train.bench import call_seconds
 
 ALL_PLANNERS = ("flowpilot", "flowpilot_bc", "depth_frozen", "action_only", "expert", "yopo", "ego")
+SENSING = ("ideal", "realistic")
+PRIVILEGED = ("expert",)  # reads the world itself: flown on ideal sensing only
 # Forests unlike any training world (envs.generate flies sparsity 10, trunk radius 0.15-0.30 m): denser
 # than the grid's densest cell, trunks thinner than the thinnest, trunks thicker than the thickest.
 GENERALISATION = {
@@ -86,6 +88,10 @@ class EvalConfig:
     figures: bool = True  # needs matplotlib (the plots extra); turned off with a note without it
     flights_mcap: int = 0  # flights per planner written as ROS 2 MCAP under out_dir/flights; 0: none
     latency_runs: int = 50
+    # "ideal": perfect depth and odometry, no latency; "realistic" also flies every onboard planner on
+    # envs.sensing's D455-like depth and drifting odometry, its plan applied after its onboard latency.
+    sensing: tuple[str, ...] = ("ideal",)
+    onboard_ms: float = 16.3  # FlowPilot's onboard plan latency (the paper's Orin NX figure); see below
     out_dir: str = "runs/eval"
 
     def __post_init__(self):
@@ -97,6 +103,10 @@ class EvalConfig:
         if self.flights_mcap < 0:
             raise ValueError(f"EvalConfig.flights_mcap={self.flights_mcap} must be >= 0")
         scenes.check(self.scene_set, "EvalConfig.scene_set")
+        if not self.sensing or set(self.sensing) - set(SENSING):
+            raise ValueError(f"EvalConfig.sensing={self.sensing!r}: one or more of {SENSING}")
+        if not self.onboard_ms > 0:
+            raise ValueError(f"EvalConfig.onboard_ms={self.onboard_ms!r} must be > 0")
         unknown = [g for g in self.generalisation if g not in GENERALISATION]
         if unknown:
             known = tuple(GENERALISATION)
@@ -419,6 +429,46 @@ def success_of_runs(runs: list[str], cfg: EvalConfig) -> dict[str, float]:
     return out
 
 
+def onboard_latency_ms(cfg: EvalConfig, measured_ms: dict) -> tuple[dict, float]:
+    """Each planner's onboard latency: its plan latency measured here, scaled by FlowPilot's onboard
+    figure over FlowPilot's measured one (one factor for every planner, so their ratios are kept)
+    -> ({name: ms}, the factor; 1 without FlowPilot)."""
+    ref = measured_ms.get("flowpilot")
+    scale = cfg.onboard_ms / ref if ref else 1.0
+    return {n: ms * scale for n, ms in measured_ms.items() if n not in PRIVILEGED}, scale
+
+
+def fly_realistic(cfg: EvalConfig, fly: Flyer, planners: dict, state, speeds, measured_ms: dict, progress):
+    """The grid again for every onboard planner under envs.sensing.realistic and its onboard latency."""
+    from envs import sensing
+
+    latency, scale = onboard_latency_ms(cfg, measured_ms)
+    out = {"sensing": dataclasses.asdict(sensing.SensingConfig()), "latency_scale": scale,
+           "latency_ms": latency, "applied_latency_s": {}, "grid": {}}  # fmt: skip
+    n = cfg.trials * len(cfg.speeds)
+    for name, (planner, _) in planners.items():
+        if name in PRIVILEGED:
+            continue
+        lag_cfg = dataclasses.replace(
+            state.cfg, latency_s=min(latency[name] / 1e3, state.cfg.replan_dt - 1e-3)
+        )
+        lagged = dataclasses.replace(state, cfg=lag_cfg)
+        out["applied_latency_s"][name] = lag_cfg.latency_ticks * lag_cfg.control.ctrl_dt
+        progress.status(f"{name}: flying {len(speeds)} episodes on realistic sensing")
+        final, _ = fly(f"{name}@realistic", sensing.realistic(planner), lagged, False)
+        for j, f in enumerate(forests(cfg)):
+            sl = slice(j * n, (j + 1) * n)
+            ep = closed_loop.episode_metrics(_rows(final, sl), speeds[sl])
+            cells = {f"{v:g}": r for v, r in closed_loop.pool_by_speed(ep, cfg.speeds).items()}
+            out.setdefault(f.group, {}).setdefault(name, {})[f.label] = {"pooled": closed_loop.pool(ep),
+                                                                         "by_speed": cells}  # fmt: skip
+        pooled = np.mean(closed_loop.episode_metrics(final, speeds)["success"])
+        progress.line(
+            f"{name} realistic ({out['applied_latency_s'][name] * 1e3:.0f} ms late): success {pooled:.2f}"
+        )
+    return out
+
+
 def main(cfg: EvalConfig) -> dict:
     from train import eval_report
 
@@ -488,6 +538,11 @@ def main(cfg: EvalConfig) -> dict:
         progress.status(f"{name}: planning latency ({cfg.latency_runs} runs, compiling first)")
         results.setdefault("latency_ms", {})[name] = plan_latency_ms(planner, ecfg, cfg.latency_runs)
         progress.line(f"{name}: planning latency {results['latency_ms'][name]:.2f} ms")
+    if "realistic" in cfg.sensing:
+        results["realistic"] = fly_realistic(
+            cfg, fly, planners, state, speeds, results["latency_ms"], progress
+        )
+        common.write_json_atomic(results_path, results)
     if indoor is not None:
         for name, planner in indoor_planners.items():
             progress.status(f"{name}: flying {cfg.trials} indoor episodes")
@@ -500,6 +555,9 @@ def main(cfg: EvalConfig) -> dict:
                 results.setdefault("flights", []).extend(written)
     results["wall_s"] = time.perf_counter() - t_all
     common.write_json_atomic(results_path, results)
+    if "realistic" in results:
+        both = eval_report.sensing_json(results)
+        common.write_json_atomic(os.path.join(cfg.out_dir, "sim_to_real.json"), both)
     with open(os.path.join(cfg.out_dir, "table.md"), "w") as f:
         f.write(eval_report.markdown(results))
     if cfg.figures:

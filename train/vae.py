@@ -3,8 +3,10 @@
 At the end it measures, on validation batches (worlds training never drew, train.data), the
 reconstruction error in metres of the future frames, over all valid pixels and at object boundaries
 (fpjax.vae.edge_l1), against the copy-the-last-frame baseline (predict every future frame as the
-conditioning frame), and stores the per-channel latent statistics that standardise the model's latents
-(train.common.STATS_FILE). Metrics: run_dir/metrics.jsonl, summary: run_dir/summary.json.
+conditioning frame), and whether the training loss had flattened (`loss_tail_change`: the trend over
+the last 20 % of steps relative to the loss there). It stores the per-channel latent statistics that
+standardise the model's latents (train.common.STATS_FILE). Metrics: run_dir/metrics.jsonl, summary:
+run_dir/summary.json.
 """
 
 from __future__ import annotations
@@ -107,6 +109,7 @@ def main(cfg: VAETrainConfig) -> dict:
     common.write_json_atomic(os.path.join(cfg.run_dir, common.STATS_FILE), stats)
     val = [b["depth"] for b in ds.val_batches(cfg.eval_batches)]
     summary = {"steps": int(state.step), **ds.split_summary(), **(evaluate(params, vcfg, val) if val else {})}
+    summary.update(common.loss_tail(cfg.run_dir))  # flat over the last 20 % of steps: converged
     summary["skipped_steps"] = int(state.skipped)  # non-finite steps the loop skipped
     summary["skipped_files"] = ds.skipped_files  # what --data.skip_bad left out, with why
     common.write_json_atomic(os.path.join(cfg.run_dir, "summary.json"), summary)

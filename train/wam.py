@@ -182,6 +182,7 @@ def train(cfg: WAMTrainConfig, desc: str) -> dict:
     with open(log) as f:
         last = [json.loads(line) for line in f][-1]
     summary.update({k: last[k] for k in ("loss", "loss_action", "loss_video") if k in last})
+    summary.update(common.loss_tail(cfg.run_dir))
     val = ds.val_batches(cfg.eval_batches)
     if val:
         summary.update(val_loss(params, cfg, frozen, val, jax.random.key(cfg.loop.seed + 2)))
