@@ -165,16 +165,18 @@ def test_latency_follows_the_old_plan_until_the_new_one_takes_over():
     state = _unbatch(_state(), 0)
     ctrl = jnp.linspace(0, 1, 8)[:, None] * jnp.array([0.0, 3.0, 1.0])  # a turn: a different plan
     lagged = dataclasses.replace(state, cfg=dataclasses.replace(state.cfg, latency_s=0.03))
-    got = envlib.step(lagged, ctrl)
+    step = jax.jit(envlib.step)
+    track = jax.jit(controller.track, static_argnums=(5, 6, 7))
+    got = step(lagged, ctrl)
     # Reference: track the executing plan 3 ticks from one replan into it, then the new plan from 0.03 s.
     qs = sensing.quadrotor.read_state(state.data)
     yaw0 = sv.yaw_of_quat(qs.quat_x4)
     plan = sv.ego_to_world_points(ctrl, qs.pos_x3, yaw0)
     mx, c = envlib._model(state.cfg.quad), state.cfg
-    d, _ = controller.track(mx, state.data, state.plan_8x3, c.replan_dt, yaw0, 3, c.quad, c.control)
-    d, _ = controller.track(mx, d, plan, 0.03, yaw0, c.ticks - 3, c.quad, c.control)
+    d, _ = track(mx, state.data, state.plan_8x3, c.replan_dt, yaw0, 3, c.quad, c.control)
+    d, _ = track(mx, d, plan, 0.03, yaw0, c.ticks - 3, c.quad, c.control)
     np.testing.assert_allclose(np.asarray(got.data.qpos), np.asarray(d.qpos), atol=1e-6)
-    prompt = envlib.step(state, ctrl)
+    prompt = step(state, ctrl)
     assert float(jnp.linalg.norm(prompt.data.qpos[:3] - got.data.qpos[:3])) > 1e-3  # the lag shows
-    d0, _ = controller.track(mx, state.data, plan, 0.0, yaw0, c.ticks, c.quad, c.control)
+    d0, _ = track(mx, state.data, plan, 0.0, yaw0, c.ticks, c.quad, c.control)
     np.testing.assert_allclose(np.asarray(prompt.data.qpos), np.asarray(d0.qpos), atol=1e-6)

@@ -550,6 +550,8 @@ def main(cfg: PipelineConfig) -> dict:
 
         with open(results_path) as f:
             flight = eval_report.flight_json(json.load(f), stages, done)
+        if spend is not None:  # what --minutes gave each training stage
+            flight.update(budget_minutes=cfg.minutes, allotted=spend.allotted)
         common.write_json_atomic(os.path.join(cfg.root, "flight.json"), flight)
     print("pipeline:", ", ".join(f"{k} {v['status']} ({v['wall_s']} s)" for k, v in done.items()))
     evaluated = chosen["chosen"] if chosen else ev.flowpilot_run
