@@ -176,7 +176,8 @@ def test_evaluate_reports_progress_skips_figures_and_writes_flights(tmp_path, mo
     out, err = capsys.readouterr()
     # Progress: which closed loop compiles and how long it took, as plain lines (stderr is no terminal).
     assert "evaluate: compiling yopo grid (5 steps, recorded) (traced in" in err
-    assert "evaluate: compiled yopo grid (5 steps, recorded) in " in err and "(1/1)" in err
+    assert "evaluate: compiled yopo grid (5 steps, recorded) in " in err
+    assert "evaluate: compiled yopo@realistic grid (5 steps) in " in err and "(2/2)" in err  # one pool
     assert "\r" not in err
     assert "figures skipped: matplotlib is not installed" in err.splitlines()[0]
     assert not [f for f in os.listdir(tmp_path / "eval") if f.endswith(".png")]

@@ -438,24 +438,34 @@ def onboard_latency_ms(cfg: EvalConfig, measured_ms: dict) -> tuple[dict, float]
     return {n: ms * scale for n, ms in measured_ms.items() if n not in PRIVILEGED}, scale
 
 
-def fly_realistic(cfg: EvalConfig, fly: Flyer, planners: dict, state, speeds, measured_ms: dict, progress):
-    """The grid again for every onboard planner under envs.sensing.realistic and its onboard latency."""
+def realistic_jobs(cfg: EvalConfig, planners: dict, state, measured_ms: dict) -> tuple[list, dict]:
+    """Flyer jobs of every onboard planner under envs.sensing.realistic, its state late by its onboard
+    latency -> (jobs, the latencies' record)."""
     from envs import sensing
 
     latency, scale = onboard_latency_ms(cfg, measured_ms)
-    out = {"sensing": dataclasses.asdict(sensing.SensingConfig()), "latency_scale": scale,
-           "latency_ms": latency, "applied_latency_s": {}, "grid": {}}  # fmt: skip
-    n = cfg.trials * len(cfg.speeds)
+    info = {"sensing": dataclasses.asdict(sensing.SensingConfig()), "latency_scale": scale,
+            "latency_ms": latency, "applied_latency_s": {}}  # fmt: skip
+    jobs = []
     for name, (planner, _) in planners.items():
         if name in PRIVILEGED:
             continue
-        lag_cfg = dataclasses.replace(
-            state.cfg, latency_s=min(latency[name] / 1e3, state.cfg.replan_dt - 1e-3)
-        )
+        late_s = min(latency[name] / 1e3, state.cfg.replan_dt - 1e-3)  # within one replan interval
+        lag_cfg = dataclasses.replace(state.cfg, latency_s=late_s)
+        info["applied_latency_s"][name] = lag_cfg.latency_ticks * lag_cfg.control.ctrl_dt
         lagged = dataclasses.replace(state, cfg=lag_cfg)
-        out["applied_latency_s"][name] = lag_cfg.latency_ticks * lag_cfg.control.ctrl_dt
+        jobs.append((f"{name}@realistic", sensing.realistic(planner), lagged, False))
+    return jobs, info
+
+
+def fly_realistic(cfg: EvalConfig, fly: Flyer, jobs: list, info: dict, speeds, progress) -> dict:
+    """The grid again on realistic sensing (`realistic_jobs`) -> results' "realistic" section."""
+    out = {**info, "grid": {}}
+    n = cfg.trials * len(cfg.speeds)
+    for job, planner, lagged, _ in jobs:
+        name = job.split("@")[0]
         progress.status(f"{name}: flying {len(speeds)} episodes on realistic sensing")
-        final, _ = fly(f"{name}@realistic", sensing.realistic(planner), lagged, False)
+        final, _ = fly(job, planner, lagged, False)
         for j, f in enumerate(forests(cfg)):
             sl = slice(j * n, (j + 1) * n)
             ep = closed_loop.episode_metrics(_rows(final, sl), speeds[sl])
@@ -463,9 +473,8 @@ def fly_realistic(cfg: EvalConfig, fly: Flyer, planners: dict, state, speeds, me
             out.setdefault(f.group, {}).setdefault(name, {})[f.label] = {"pooled": closed_loop.pool(ep),
                                                                          "by_speed": cells}  # fmt: skip
         pooled = np.mean(closed_loop.episode_metrics(final, speeds)["success"])
-        progress.line(
-            f"{name} realistic ({out['applied_latency_s'][name] * 1e3:.0f} ms late): success {pooled:.2f}"
-        )
+        late_ms = info["applied_latency_s"][name] * 1e3
+        progress.line(f"{name} realistic ({late_ms:.0f} ms late): success {pooled:.2f}")
     return out
 
 
@@ -498,12 +507,21 @@ def main(cfg: EvalConfig) -> dict:
     indoor_planners = {name: planner for name, (planner, _) in planners.items()}
     if "expert" in planners and cfg.indoor_guided_expert:
         indoor_planners["expert"] = closed_loop.expert_planner(expertlib.ExpertConfig(guide=True))
+    # Latencies first: the realistic profile applies each planner's plan that late.
+    ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
+    for name, (planner, _) in planners.items():
+        progress.status(f"{name}: planning latency ({cfg.latency_runs} runs, compiling first)")
+        results.setdefault("latency_ms", {})[name] = plan_latency_ms(planner, ecfg, cfg.latency_runs)
+        progress.line(f"{name}: planning latency {results['latency_ms'][name]:.2f} ms")
     jobs = []
     for name, (planner, _) in planners.items():
         jobs.append((name, planner, state, flights or name == fig_planner))
         if indoor is not None:
             jobs.append((name, indoor_planners[name], indoor, flights))
-    fly.compile_all(jobs)
+    real_jobs, real_info = [], {}
+    if "realistic" in cfg.sensing:
+        real_jobs, real_info = realistic_jobs(cfg, planners, state, results["latency_ms"])
+    fly.compile_all(jobs + real_jobs)
     results["compile_wall_s"] = fly.compile_wall_s
     progress.line(f"{len(jobs)} closed loops compiled in {fly.compile_wall_s:.1f} s "
                   f"(summed {sum(fly.compile_s.values()):.1f} s)")  # fmt: skip
@@ -533,15 +551,8 @@ def main(cfg: EvalConfig) -> dict:
             results.setdefault("flights", []).extend(written)
         results["wall_s"] = time.perf_counter() - t_all
         common.write_json_atomic(results_path, results)  # partial results survive an interruption
-    ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
-    for name, (planner, _) in planners.items():
-        progress.status(f"{name}: planning latency ({cfg.latency_runs} runs, compiling first)")
-        results.setdefault("latency_ms", {})[name] = plan_latency_ms(planner, ecfg, cfg.latency_runs)
-        progress.line(f"{name}: planning latency {results['latency_ms'][name]:.2f} ms")
     if "realistic" in cfg.sensing:
-        results["realistic"] = fly_realistic(
-            cfg, fly, planners, state, speeds, results["latency_ms"], progress
-        )
+        results["realistic"] = fly_realistic(cfg, fly, real_jobs, real_info, speeds, progress)
         common.write_json_atomic(results_path, results)
     if indoor is not None:
         for name, planner in indoor_planners.items():

@@ -178,7 +178,7 @@ class PipelineConfig:
     root: str = "runs/gpu"  # every run, the data and the evaluation go under here
     minutes: float = 0.0  # the recipe's wall budget, split among the training stages (train.budget); 0: boxes
     collect_minutes: float = 1.0  # with --minutes: one aggregation round's expected collection wall
-    eval_minutes: float = 4.0  # with --minutes: the checkpoint choice's and the test grid's expected wall
+    eval_minutes: float = 5.0  # with --minutes: the checkpoint choice's and the test grid's expected wall
     presets: str = "base"  # which preset of each stage module the hyperparameters start from
     model: str = "base"  # fpjax.model preset
     vae_model: str = "base"  # fpjax.vae preset
