@@ -209,6 +209,7 @@ class PipelineConfig:
     trials: int = 50  # train.evaluate: trials per grid cell (and per generalisation forest and speed)
     eval_indoor: bool = True  # train.evaluate: also the zero-shot indoor layouts
     eval_generalisation: bool = True  # train.evaluate: also the forests unlike training's
+    sensing: tuple[str, ...] = ("ideal",)  # train.evaluate: add "realistic" for onboard-realistic sensing
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     evaluate_timeout_s: float = 600.0
     bench: bool = False  # also run envs.bench, train.bench and export.bench, results under root/bench
@@ -352,7 +353,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         bc_run=bc.run_dir if with_bc else "", distill_run=path("distill"), trials=cfg.trials,
         speeds=cfg.speeds, out_dir=path("eval"), planners=planners, indoor=cfg.eval_indoor,
         generalisation=tuple(evaluate.GENERALISATION) if cfg.eval_generalisation else (),
-        action_only_run=path("action_only") if cfg.with_action_only else "",
+        action_only_run=path("action_only") if cfg.with_action_only else "", sensing=cfg.sensing,
     )  # fmt: skip
     stages = [
         Stage("generate", f"expert data in {gen.out_dir}", generate.main, gen, cfg.generate_timeout_s),
@@ -368,7 +369,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     if cfg.choose_trials > 0 and len(candidates) > 1:
         val = dataclasses.replace(
             ev, scene_set="val", trials=cfg.choose_trials, generalisation=(), indoor=False, figures=False,
-            flights_mcap=0, planners=("flowpilot",),
+            flights_mcap=0, planners=("flowpilot",), sensing=("ideal",),
         )  # fmt: skip
         what = f"the checkpoint to evaluate: {len(candidates)} runs on validation scenes"
         stages.append(Stage("choose", what, _chooser(candidates), val, cfg.evaluate_timeout_s))
