@@ -75,6 +75,11 @@ def test_onboard_latency_scales_every_planner_by_flowpilots_factor_and_sensing_j
     got, scale = evaluate.onboard_latency_ms(cfg, {"flowpilot": 2.0, "yopo": 0.5, "expert": 9.0})
     assert scale == 8.0 and got == {"flowpilot": 16.0, "yopo": 4.0}  # the privileged expert flies ideal only
     assert evaluate.onboard_latency_ms(cfg, {"ego": 3.0}) == ({"ego": 3.0}, 1.0)
+    given = dataclasses.replace(cfg, latency_scale=5.0)
+    assert evaluate.onboard_latency_ms(given, {"flowpilot": 2.0, "ego": 3.0}) == (
+        {"flowpilot": 10.0, "ego": 15.0},
+        5.0,
+    )
     with pytest.raises(ValueError, match="EvalConfig.sensing"):
         evaluate.EvalConfig(sensing=("perfect",))
     r = _results()

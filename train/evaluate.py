@@ -92,6 +92,7 @@ class EvalConfig:
     # envs.sensing's D455-like depth and drifting odometry, its plan applied after its onboard latency.
     sensing: tuple[str, ...] = ("ideal",)
     onboard_ms: float = 16.3  # FlowPilot's onboard plan latency (the paper's Orin NX figure); see below
+    latency_scale: float = 0.0  # onboard over measured latency; 0: onboard_ms over FlowPilot's measured
     out_dir: str = "runs/eval"
 
     def __post_init__(self):
@@ -431,10 +432,10 @@ def success_of_runs(runs: list[str], cfg: EvalConfig) -> dict[str, float]:
 
 def onboard_latency_ms(cfg: EvalConfig, measured_ms: dict) -> tuple[dict, float]:
     """Each planner's onboard latency: its plan latency measured here, scaled by FlowPilot's onboard
-    figure over FlowPilot's measured one (one factor for every planner, so their ratios are kept)
-    -> ({name: ms}, the factor; 1 without FlowPilot)."""
+    figure over FlowPilot's measured one (one factor for every planner, so their ratios are kept), or
+    `latency_scale` where given -> ({name: ms}, the factor; 1 without either)."""
     ref = measured_ms.get("flowpilot")
-    scale = cfg.onboard_ms / ref if ref else 1.0
+    scale = cfg.latency_scale or (cfg.onboard_ms / ref if ref else 1.0)
     return {n: ms * scale for n, ms in measured_ms.items() if n not in PRIVILEGED}, scale
 
 
