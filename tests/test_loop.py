@@ -280,6 +280,8 @@ def test_two_processes_under_jax_distributed_equal_one_and_stop_together(tmp_pat
         assert out["n"] == 2 and out["step"] == 4
         for a, b in zip(out["params"], jax.tree.leaves(single.params), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    rows = [json.loads(x) for x in open(tmp_path / "multi" / "metrics.jsonl")]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]  # process 0's log alone, not one per process
     outs = _two_processes(tmp_path / "cut", [1e-9, 1e6])
     assert [o["step"] for o in outs] == [1, 1]
     assert checkpoint.latest_step(tmp_path / "cut") == 1

@@ -355,12 +355,14 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
     start = int(state.step)
     progress = _Progress(loop_cfg.steps, start, desc)
     log_path = os.path.join(run_dir, "metrics.jsonl")
-    _truncate_log(log_path, start)
+    writer = jax.process_index() == 0  # one metrics log per run, as one checkpoint writer
+    if writer:
+        _truncate_log(log_path, start)
     t_start = time.perf_counter()
     deadline = t_start + 60 * loop_cfg.max_minutes if loop_cfg.max_minutes > 0 else None
     schedule = np.int32(loop_cfg.steps)  # the LR schedule's length, refitted to the cap at log steps
     pending, skipped_seen = [], int(state.skipped)  # metrics since the last log line, still on the device
-    with open(log_path, "a") as log:
+    with open(log_path, "a") if writer else open(os.devnull, "w") as log:
         for step in range(start, loop_cfg.steps):
             state, metrics = step_fn(state, shard_batch(batch_at(step), mesh), schedule)
             if step == start:
