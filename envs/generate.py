@@ -18,13 +18,20 @@ the data (anything outside RESUMABLE_FIELDS) is refused rather than appended.
 Worlds are sharded over all local devices with the training mesh (fpjax.mesh.data_mesh); across hosts
 each process writes its own shards (process index in the seed and the file names).
 
-Shapes: B worlds, S steps in a chunk, H x W depth.
+Level 1 (`--level=1 --stereo=true`): the depth image of every frame is the D455 stereo model's
+(envs.stereo: left and right infrared images rendered in the jitted rollout, matched on the host by
+OpenCV's semi-global matcher, resized as real bags are), and the true depth of the same pixels goes
+alongside on /flowpilot/depth_true (through float16 on the way: 5e-4 relative). Only the frames a
+sample can use are matched (steps that are multiples of gcd(sample_every, frame stride)).
+
+Shapes: B worlds, S steps in a chunk, H x W depth, Hn x Wn the stereo camera's native image.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -33,9 +40,10 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from envs import closed_loop, scenes
+from envs import camera, closed_loop, quadrotor, scenes
 from envs import env as envlib
 from envs import expert as expertlib
+from envs import stereo as d455lib
 from fpjax import bernstein as bz
 from fpjax.base import mcap_shards
 
@@ -53,7 +61,9 @@ class GenerateConfig:
     sample_every: int = 1
     seed: int = 0
     scene_set: str = "train"  # envs.scenes: training data fly only the "train" set's worlds
-    level: int = 0  # pyramid level of the output: 0 sim
+    level: int = 0  # pyramid level of the output: 0 sim, 1 stereo (with --stereo=true)
+    stereo: bool = False  # level-1 data: envs.stereo's D455 depth as the image, the truth alongside
+    d455: d455lib.StereoConfig = d455lib.StereoConfig()  # the stereo model, with --stereo=true
     write: bool = True  # False: roll out and count only (benchmark)
     write_threads: int = 4  # segments' shards written side by side while the next segments fly
     env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
@@ -68,6 +78,11 @@ class GenerateConfig:
         scenes.check(self.scene_set, "GenerateConfig.scene_set")
         if self.level not in (0, 1, 2):
             raise ValueError(f"GenerateConfig.level={self.level!r} must be 0, 1 or 2")
+        if self.stereo != (self.level == 1):
+            raise ValueError(
+                f"GenerateConfig.level={self.level}, stereo={self.stereo}: level-1 data are the stereo "
+                "model's (--level=1 --stereo=true), and only they are"
+            )
 
     @property
     def frame_stride(self) -> int:
@@ -103,8 +118,21 @@ PRESETS = {
 }
 
 
-def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig):
-    """Plan with the expert for every world and advance; -> (new_state, record of the pre-step obs)."""
+def _ir_record(state: envlib.State, key, d455: d455lib.StereoConfig) -> dict:
+    """The stereo camera's left and right IR images (uint8) and true native depth (float16) at the
+    pose of each world's depth camera."""
+    qs = jax.vmap(quadrotor.read_state)(state.data)
+    pos, rot = jax.vmap(lambda p, q: camera.camera_pose(p, q, state.cfg.camera))(qs.pos_x3, qs.quat_x4)
+    left, right, z = d455lib.ir_pair_batch(state.world, pos, rot, d455, key)
+    u8 = lambda x: jax.numpy.clip(jax.numpy.rint(x * 255), 0, 255).astype(np.uint8)  # noqa: E731 (= to_u8)
+    return {"ir_left": u8(left), "ir_right": u8(right), "true_z": z.astype(np.float16)}
+
+
+def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig, d455=None):
+    """Plan with the expert for every world and advance; -> (new_state, record of the pre-step obs);
+    with `d455` (a StereoConfig) the record holds the stereo camera's images too."""
+    if d455 is not None:
+        key, k_ir = jax.random.split(key)
     ctrl_ego, info = closed_loop.expert_plan_batch(state, key, ecfg)
     obs = state.obs
     rec = {
@@ -117,16 +145,35 @@ def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig):
         "episode": state.episode,
         "expert_feasible": info["feasible"],
     }
+    if d455 is not None:
+        rec.update(_ir_record(state, k_ir, d455))
     new = jax.vmap(envlib.step)(state, ctrl_ego)
     rec.update(done=new.status.done, success=new.status.success, collision=new.status.collision)
     return new, rec
 
 
-def make_chunk_fn(ecfg: expertlib.ExpertConfig, n_steps: int):
+def make_chunk_fn(ecfg: expertlib.ExpertConfig, n_steps: int, d455=None):
     def chunk(state, key):
-        return jax.lax.scan(lambda s, k: expert_step(s, k, ecfg), state, jax.random.split(key, n_steps))
+        step = lambda s, k: expert_step(s, k, ecfg, d455)  # noqa: E731
+        return jax.lax.scan(step, state, jax.random.split(key, n_steps))
 
     return jax.jit(chunk)
+
+
+def stereo_frames(rec: dict, first_step: int, cfg: GenerateConfig) -> dict:
+    """A chunk's record with its IR images turned into depth: "depth" becomes the stereo depth and
+    "depth_true" the truth at the steps samples can use (others: zeros)."""
+    g = math.gcd(cfg.sample_every, cfg.frame_stride)
+    rows = np.flatnonzero((first_step + np.arange(rec["ir_left"].shape[0])) % g == 0)
+    left, right, z = (rec.pop(k)[rows] for k in ("ir_left", "ir_right", "true_z"))
+    S, B = rec["depth"].shape[:2]
+    flat = lambda a: a.reshape(-1, *a.shape[2:])  # noqa: E731
+    depth, true = np.zeros_like(rec["depth"]), np.zeros_like(rec["depth"])
+    depth[rows] = d455lib.stereo_from_ir_batch(flat(left), flat(right), cfg.d455).reshape(
+        len(rows), B, 96, 160
+    )
+    true[rows] = d455lib.truth_from_z(flat(z).astype(np.float32), cfg.d455).reshape(len(rows), B, 96, 160)
+    return {**rec, "depth": depth, "depth_true": true}
 
 
 def select_samples(episode_SxB: np.ndarray, first_step: int, cfg: GenerateConfig) -> np.ndarray:
@@ -166,9 +213,10 @@ def _shard_worlds(tree, mesh):
 
 
 def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress):
-    """Fly one segment; `on_samples(rows, stamp_ns, frame_keys)` receives sample batches, each sample's
-    simulation time in ns and its frames' keys (the frame's step in the segment and its world slot:
-    equal keys, the same render; None: only count them). Returns episode counts."""
+    """Fly one segment; `on_samples(rows, stamp_ns, frame_keys, true_depth)` receives sample batches,
+    each sample's simulation time in ns, its frames' keys (the frame's step in the segment and its
+    world slot: equal keys, the same render) and (level 1) their true depth, else None; None: only
+    count them. Returns episode counts."""
     key = scenes.stream_key(cfg.seed, cfg.scene_set, GENERATOR_STREAM, jax.process_index(), segment)
     k_reset, k_run = jax.random.split(key)
     state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
@@ -189,6 +237,8 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
     for c, n in enumerate(sizes):
         nxt = launch(state, done_steps + n, sizes[c + 1]) if c + 1 < len(sizes) else None
         rec = jax.device_get(rec_dev)
+        if cfg.stereo:
+            rec = stereo_frames(rec, done_steps, cfg)
         counts["episodes"] += int(rec["done"].sum())
         counts["success"] += int(rec["success"].sum())
         counts["collision"] += int((rec["collision"] & rec["done"]).sum())
@@ -201,7 +251,11 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
                 stamp_ns = (buf_start + pairs[:, 0]) * cfg.step_ns  # pairs are sorted by step
                 steps = buf_start + pairs[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
                 keys = steps * cfg.worlds + pairs[:, 1:]
-                on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds), stamp_ns, keys)
+                true = None
+                if cfg.stereo:
+                    frames = pairs[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
+                    true = buf["depth_true"][frames, pairs[:, 1:]]
+                on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds), stamp_ns, keys, true)
         # Steps whose future window is not complete yet carry over to the next chunk.
         cut = max(buf["episode"].shape[0] - cfg.window, 0)
         buf = {k: v[cut:] for k, v in buf.items()}
@@ -327,7 +381,7 @@ def main(cfg: GenerateConfig) -> dict:
 
     def chunk_fn(n):
         if n not in fns:
-            fns[n] = make_chunk_fn(cfg.expert, n)
+            fns[n] = make_chunk_fn(cfg.expert, n, cfg.d455 if cfg.stereo else None)
         return fns[n]
 
     total = {"episodes": 0, "success": 0, "collision": 0, "steps": 0, "samples": 0}
@@ -358,7 +412,13 @@ def main(cfg: GenerateConfig) -> dict:
             if cfg.write:
                 seg_meta = {**meta, "segment": segment}
                 writer = mcap_shards.ShardWriter(
-                    cfg.out_dir, 1 << 40, seg_meta, pid, frame_dt_ns=cfg.frame_dt_ns, shard_index=segment
+                    cfg.out_dir,
+                    1 << 40,
+                    seg_meta,
+                    pid,
+                    frame_dt_ns=cfg.frame_dt_ns,
+                    shard_index=segment,
+                    with_true_depth=cfg.stereo,
                 )
                 background = Background(writer.add)
 

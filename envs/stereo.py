@@ -256,6 +256,9 @@ def ir_pair_batch(worlds, cam_pos_Bx3, cam_R_Bx3x3, cfg: StereoConfig, key):
 
 # --- Matching and depth (numpy, OpenCV) ------------------------------------------------------------
 def to_u8(ir_HxW) -> np.ndarray:
+    """IR intensity in [0, 1] -> uint8 (already uint8: unchanged)."""
+    if np.asarray(ir_HxW).dtype == np.uint8:
+        return np.asarray(ir_HxW)
     return np.clip(np.rint(np.asarray(ir_HxW, np.float32) * 255), 0, 255).astype(np.uint8)
 
 

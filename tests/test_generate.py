@@ -51,8 +51,9 @@ def test_generate_then_read_identical_and_resume(tmp_path):
     for seg in range(2):
         calls = fly(seg)
         captured.append({k: np.concatenate([r[k] for r, *_ in calls]) for k in calls[0][0]})
-        stamps.append(np.concatenate([t for _, t, _ in calls]))
-        keys = np.concatenate([k for *_, k in calls])
+        stamps.append(np.concatenate([t for _, t, _, _ in calls]))
+        keys = np.concatenate([k for _, _, k, _ in calls])
+        assert all(true is None for *_, true in calls)  # level 0: no true depth beside the image
         # Frame keys name renders: equal keys hold the same image (the writer trusts them, unhashed).
         depth = captured[-1]["depth"]
         flat_k, flat_d = keys.ravel(), depth.reshape(-1, *depth.shape[2:])
@@ -139,6 +140,34 @@ def test_bad_config_names_the_field():
 
 
 @pytest.mark.slow
+@pytest.mark.slow  # renders and matches IR pairs: about 40 s on 2 cores
+def test_level_one_writes_stereo_depth_with_the_truth_alongside(tmp_path):
+    from envs import stereo
+
+    d455 = stereo.StereoConfig(width=212, height=120, supersample=1, num_disparities=32, tiles=(1, 4))
+    cfg = dataclasses.replace(CFG, out_dir=str(tmp_path / "l1"), segments=1, level=1, stereo=True, d455=d455)
+    summary = generate.main(cfg)
+    (path,) = mcap_shards.list_complete_shards(cfg.out_dir, 0)
+    frames, idx, fields = mcap_shards.read_shard_frames(path)
+    truth, idx_t, _ = mcap_shards.read_shard_frames(path, true_depth=True)
+    np.testing.assert_array_equal(idx, idx_t)  # one numbering for both images
+    assert summary["samples"] == len(idx) > 0 and np.all(fields["level"] == 1)
+    both = (frames > 0) & (truth > 0)
+    assert both.sum() > 0.6 * (truth > 0).sum()  # the stereo image fills most of the truth
+    rel = np.abs(frames[both] - truth[both]) / truth[both]
+    assert np.median(rel) < 0.03 and not np.array_equal(frames, truth)  # measured, not copied
+    # The truth is the stereo camera's geometry resized as real bags are, not the sim camera's render.
+    sim = dataclasses.replace(CFG, out_dir=str(tmp_path / "l0"), segments=1)
+    generate.main(sim)
+    (p0,) = mcap_shards.list_complete_shards(sim.out_dir, 0)
+    assert not np.allclose(mcap_shards.read_shard_frames(p0)[0], truth)
+    with pytest.raises(ValueError, match=r"level=1, stereo=False: level-1 data are the stereo model's"):
+        dataclasses.replace(CFG, level=1)
+    with pytest.raises(ValueError, match="true_depth is missing"):
+        w = mcap_shards.ShardWriter(str(tmp_path / "w"), 10, META, with_true_depth=True)
+        w.add(episode_batch(np.random.default_rng(0), 2))
+
+
 def test_expert_flies_closed_loop():
     cfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=10.0))
     keys = jax.random.split(jax.random.key(5), 4)

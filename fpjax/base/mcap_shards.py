@@ -4,6 +4,8 @@ One shard `shard-p{process:05d}-{index:06d}.mcap` (MCAP profile ros2, ros2msg sc
 
   /flowpilot/depth   sensor_msgs/msg/Image, 32FC1 metres, 160x96, 0.0 = invalid. Each distinct frame
                      once per shard (consecutive samples share future frames); MCAP sequence = frame no.
+  /flowpilot/depth_true  (shards written with_true_depth, e.g. level-1 stereo data) the true depth of
+                     each frame above, same number and stamp: what the sensor model is measured against.
   /flowpilot/sample  flowpilot_msgs/msg/TrainingSample: every per-sample field of DESIGN.md, with
                      depth_seq = frame numbers of the conditioning frame and the 8 future frames.
   /flowpilot/odom    nav_msgs/msg/Odometry in the sample's ego frame (position p0 = 0, orientation q,
@@ -56,6 +58,7 @@ EGO_FRAME_ID = "flowpilot/ego"
 BODY_FRAME_ID = "flowpilot/base_link"
 TOPIC_DEPTH, TOPIC_SAMPLE = "/flowpilot/depth", "/flowpilot/sample"
 TOPIC_ODOM, TOPIC_PLAN = "/flowpilot/odom", "/flowpilot/plan"
+TOPIC_DEPTH_TRUE = "/flowpilot/depth_true"
 
 SAMPLE_SPEC = {
     "depth": ((9, 96, 160), np.float32),
@@ -145,7 +148,7 @@ def _digests(frames_FxHxW: np.ndarray) -> list[bytes]:
 class _OpenShard:
     """One shard being written under its temp name."""
 
-    def __init__(self, final_path: str, chunk_size: int):
+    def __init__(self, final_path: str, chunk_size: int, with_true_depth: bool = False):
         self.final_path = final_path
         head, tail = os.path.split(final_path)
         self.tmp_path = os.path.join(head, f".{tail}.tmp")
@@ -158,7 +161,7 @@ class _OpenShard:
             (TOPIC_SAMPLE, msgs.SAMPLE, msgs.SAMPLE_MSGDEF),
             (TOPIC_ODOM, msgs.ODOMETRY, msgs.ODOMETRY_MSGDEF),
             (TOPIC_PLAN, msgs.TRAJECTORY, msgs.TRAJECTORY_MSGDEF),
-        ]:
+        ] + ([(TOPIC_DEPTH_TRUE, msgs.IMAGE, msgs.IMAGE_MSGDEF)] if with_true_depth else []):
             schema_id = self.mcap.register_schema(name, "ros2msg", text.encode())
             self.channels[topic] = self.mcap.register_channel(topic, "cdr", schema_id)
         self.frame_of_key: dict[tuple[bytes, int], int] = {}
@@ -169,8 +172,9 @@ class _OpenShard:
     def write(self, topic: str, stamp_ns: int, seq: int, data: bytes):
         self.mcap.add_message(self.channels[topic], stamp_ns, data, stamp_ns, sequence=seq)
 
-    def frame(self, depth_HxW: np.ndarray, digest: bytes, stamp_ns: int) -> int:
-        """Frame number of this exact image rendered at stamp_ns, holding it back if it is new here.
+    def frame(self, depth_HxW: np.ndarray, digest: bytes, stamp_ns: int, true_HxW=None) -> int:
+        """Frame number of this exact image rendered at stamp_ns, holding it back if it is new here
+        (with its true depth, `true_HxW`, in a shard written with_true_depth).
 
         The key includes the render time so that every reference's stamp is that frame's own time
         (an all-invalid image, say, recurs at other times)."""
@@ -178,7 +182,10 @@ class _OpenShard:
         if number is None:
             number = self.frame_of_key[(digest, stamp_ns)] = len(self.frame_of_key)
             data = msgs.encode_image(stamp_ns, DEPTH_FRAME_ID, depth_HxW)
-            heapq.heappush(self.held, (stamp_ns, number, data))
+            heapq.heappush(self.held, (stamp_ns, number, TOPIC_DEPTH, data))
+            if true_HxW is not None:
+                true = msgs.encode_image(stamp_ns, DEPTH_FRAME_ID, true_HxW)
+                heapq.heappush(self.held, (stamp_ns, number, TOPIC_DEPTH_TRUE, true))
         return number
 
     def release_frames(self, upto_ns: int | None = None):
@@ -187,8 +194,8 @@ class _OpenShard:
         A later sample's frames are never older than that sample, so once a sample at upto_ns is
         written no frame older than upto_ns can still turn up (given non-decreasing calls)."""
         while self.held and (upto_ns is None or self.held[0][0] <= upto_ns):
-            stamp_ns, number, data = heapq.heappop(self.held)
-            self.write(TOPIC_DEPTH, stamp_ns, number, data)
+            stamp_ns, number, topic, data = heapq.heappop(self.held)
+            self.write(topic, stamp_ns, number, data)
 
     def finish(self, meta: dict[str, str]):
         self.release_frames()
@@ -246,12 +253,14 @@ class ShardWriter:
         frame_dt_ns: int = FRAME_DT_NS,
         sample_dt_ns: int = 100_000_000,
         shard_index: int | None = None,
+        with_true_depth: bool = False,
     ):
         missing = {"config", "seed", "level"} - set(metadata)
         if missing or shard_size < 1:
             raise ValueError(f"metadata lacks {sorted(missing)} or shard_size {shard_size} < 1")
         os.makedirs(out_dir, exist_ok=True)
         self.out_dir, self.shard_size, self.process_index = out_dir, shard_size, process_index
+        self.with_true_depth = with_true_depth  # add() then takes each sample's true depth too
         self.chunk_size, self.frame_dt_ns, self.sample_dt_ns = chunk_size, int(frame_dt_ns), int(sample_dt_ns)
         self.level = int(metadata["level"])
         config = metadata["config"]
@@ -276,7 +285,7 @@ class ShardWriter:
 
     def _open(self) -> _OpenShard:
         name = shard_name(self.process_index, self.next_shard_index)
-        return _OpenShard(os.path.join(self.out_dir, name), self.chunk_size)
+        return _OpenShard(os.path.join(self.out_dir, name), self.chunk_size, self.with_true_depth)
 
     def _finish_shard(self):
         meta = {**self._meta, "shard_index": str(self.next_shard_index)}
@@ -298,15 +307,26 @@ class ShardWriter:
             raise ValueError(f"stamp_ns must be >= 0 (MCAP log times are unsigned), got {arr.min()}")
         return np.broadcast_to(arr.astype(np.int64), (size,))
 
-    def add(self, batch: dict, stamp_ns=None, frame_keys=None):
+    def add(self, batch: dict, stamp_ns=None, frame_keys=None, true_depth=None):
         """Append B samples (dict of arrays, leading dim B, DESIGN keys). stamp_ns: the samples'
         simulation times in integer nanoseconds (scalar or (B,)); frame k of sample i is stamped
         stamp_ns[i] + k * frame_dt_ns. Used only as ROS times: the rows read back do not depend on it.
 
         frame_keys: optional (B, 9) integers naming each depth frame (equal keys: the same image, as a
         generator that knows which render a frame is can say); they replace the content hashes that
-        otherwise find the frames samples share, and save hashing every frame."""
+        otherwise find the frames samples share, and save hashing every frame.
+
+        true_depth: (B, 9, 96, 160) float32, the true depth of each frame; required exactly when the
+        writer was made with_true_depth."""
         arrays, size = validate_batch(batch)
+        if (true_depth is None) == self.with_true_depth:
+            raise ValueError(f"true_depth is {'missing' if true_depth is None else 'given'} but this writer "
+                             f"was made with_true_depth={self.with_true_depth}")  # fmt: skip
+        if true_depth is not None:
+            true_depth = np.ascontiguousarray(true_depth, np.float32)
+            if true_depth.shape != arrays["depth"].shape:
+                raise ValueError(f"true_depth has shape {true_depth.shape}, want {arrays['depth'].shape}")
+        arrays["_true_depth"] = true_depth
         if np.any(arrays["level"] != self.level):
             raise ValueError(f"batch levels {np.unique(arrays['level'])} != shard level {self.level}")
         stamps_ns = self._stamps(stamp_ns, size)
@@ -345,9 +365,10 @@ class ShardWriter:
         sh, out = self._shard, []
         for i in idx:  # per sample: a handful of message encodes, no per-pixel work
             t_ns, n = int(stamps_ns[i]), sh.num_samples + (i - idx.start)
-            d = arrays["depth"][i]
-            seq = [sh.frame(d[j], digests[i * 9 + j], int(frame_ns[i, j])) for j in range(9)]
-            row = {k: v[i] for k, v in arrays.items()}
+            d, true = arrays["depth"][i], arrays["_true_depth"]
+            truth = [None] * 9 if true is None else true[i]
+            seq = [sh.frame(d[j], digests[i * 9 + j], int(frame_ns[i, j]), truth[j]) for j in range(9)]
+            row = {k: v[i] for k, v in arrays.items() if k != "_true_depth"}
             out += [(t_ns, topic, n, data) for topic, data in _encode_row(t_ns, seq, row, derived, i)]
         out.sort(key=lambda m: m[0])  # stable: equal times keep the batch order
         for t_ns, topic, n, data in out:
@@ -400,9 +421,10 @@ def read_shard_metadata(path: str) -> dict[str, str]:
     raise ShardError(f"{path}: no {METADATA_NAME!r} metadata record")
 
 
-def read_shard_frames(path: str) -> tuple[np.ndarray, np.ndarray, dict]:
+def read_shard_frames(path: str, true_depth: bool = False) -> tuple[np.ndarray, np.ndarray, dict]:
     """-> (frames_Fx96x160 float32, depth_idx_Nx9 int64 into frames, other DESIGN fields (N, ...)).
-    The compact form the pyramid cache stores; `frames[depth_idx]` is the depth of each sample."""
+    The compact form the pyramid cache stores; `frames[depth_idx]` is the depth of each sample.
+    true_depth=True: the frames are /flowpilot/depth_true's (a shard written with_true_depth)."""
     meta = read_shard_metadata(path)
     if meta.get("format_version") != FORMAT_VERSION:
         raise ShardError(f"{path}: format_version {meta.get('format_version')} != {FORMAT_VERSION}")
@@ -410,15 +432,16 @@ def read_shard_frames(path: str) -> tuple[np.ndarray, np.ndarray, dict]:
     frames = np.zeros((n_frames, 96, 160), np.float32)
     seen = np.zeros(n_frames, bool)
     rows: list = [None] * n_samples
-    topic = TOPIC_DEPTH
+    image_topic = TOPIC_DEPTH_TRUE if true_depth else TOPIC_DEPTH
+    topic = image_topic
     with open(path, "rb") as f:
         try:
             messages = _open_reader(path, f).iter_decoded_messages(
-                topics=[TOPIC_DEPTH, TOPIC_SAMPLE], log_time_order=False
+                topics=[image_topic, TOPIC_SAMPLE], log_time_order=False
             )
             for _, channel, message, m in messages:
                 topic = channel.topic
-                if topic == TOPIC_DEPTH:
+                if topic == image_topic:
                     if m.encoding != "32FC1" or (m.height, m.width) != (96, 160):
                         raise ShardError(f"{m.encoding} {m.height}x{m.width}, want 32FC1 96x160")
                     frames[message.sequence] = np.frombuffer(m.data, "<f4").reshape(96, 160)
