@@ -106,9 +106,9 @@ class GenerateConfig:
 # Fields a rerun may change against the shards already in out_dir, because they do not change what
 # any shard holds: `segments` is how many shards to make (more extends the dataset), `out_dir` where
 # they live (moved, or spelled relative vs absolute), `write` bookkeeping (False writes nothing),
-# `write_threads` how many shards are written at once. Everything else changes the data,
-# `chunk_steps` included (it sets the expert's per-chunk keys).
-RESUMABLE_FIELDS = frozenset({"segments", "out_dir", "write", "write_threads"})
+# `write_threads` and `d455.threads` how many shards are written and frames matched at once.
+# Everything else changes the data, `chunk_steps` included (it sets the expert's per-chunk keys).
+RESUMABLE_FIELDS = frozenset({"segments", "out_dir", "write", "write_threads", "d455.threads"})
 
 
 PRESETS = {

@@ -164,6 +164,20 @@ def test_action_only_gets_the_full_models_steps_and_minutes(tmp_path, monkeypatc
     assert ao.timeout_s == st["action_only"].timeout_s  # its own limit already exceeds 4 min
 
 
+def test_level_one_data_join_every_training_stage(tmp_path):
+    st = _stages(dataclasses.replace(QUICK, root=str(tmp_path), level1_segments=2))
+    l1 = st["generate_l1"].cfg
+    assert list(st)[:3] == ["generate", "generate_l1", "vae"] and (l1.level, l1.stereo, l1.segments) == (
+        1,
+        True,
+        2,
+    )
+    assert l1.out_dir == str(tmp_path / "data_l1") and l1.d455.threads >= 1
+    for name in ("vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_bc"):
+        assert st[name].cfg.data.photoreal == (l1.out_dir,), name
+    assert "generate_l1" not in _stages(dataclasses.replace(QUICK, root=str(tmp_path)))
+
+
 def test_every_stage_is_checked_before_the_first_runs(tmp_path, monkeypatch):
     import jax
 

@@ -188,6 +188,10 @@ class PipelineConfig:
     segment_steps: int = 300  # replans per world per shard (0.1 s each)
     sample_every: int = 3  # keep every n-th replan as a training sample
     generate_timeout_s: float = 420.0
+    # Level-1 data (envs.generate --level=1 --stereo=true: D455 stereo depth, matched on the host's
+    # cores) mixed in by the pyramid's weights; 0: none. The paper's 8 flight-hours: 1024 worlds x 3.
+    level1_segments: int = 0
+    level1_worlds: int = 1024
     vae: TrainBox = TrainBox(steps=3000, batch_size=64, minutes=3.5, timeout_s=600)
     distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
     phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
@@ -296,11 +300,17 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
             raise cli.ConfigError(f"{flag}={name!r}: one of {', '.join(table)}")
     root, p = cfg.root, cfg.presets
     path = lambda *parts: os.path.join(root, *parts)  # noqa: E731
-    data = common.DataConfig(sim=(path("data"),), cache_dir=path("cache"))
+    level1 = (path("data_l1"),) if cfg.level1_segments else ()
+    data = common.DataConfig(sim=(path("data"),), photoreal=level1, cache_dir=path("cache"))
     model = M.PRESETS[cfg.model]
     gen = dataclasses.replace(
         generate.PRESETS[p], out_dir=path("data"), worlds=cfg.worlds, segments=cfg.segments,
         segment_steps=cfg.segment_steps, sample_every=cfg.sample_every,
+    )  # fmt: skip
+    gen_l1 = None if not cfg.level1_segments else dataclasses.replace(
+        gen, out_dir=path("data_l1"), level=1, stereo=True, worlds=cfg.level1_worlds,
+        segments=cfg.level1_segments, chunk_steps=10,
+        d455=dataclasses.replace(gen.d455, threads=os.cpu_count() or 1),  # matching on every core
     )  # fmt: skip
     vae_cfg = _train_cfg(vae.PRESETS[p], cfg, path("vae"), cfg.vae, data, vae=fvae.PRESETS[cfg.vae_model])
     enc_cfg = _train_cfg(distill.PRESETS[p], cfg, path("distill"), cfg.distill, data, vae_run=path("vae"),
@@ -357,6 +367,19 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     )  # fmt: skip
     stages = [
         Stage("generate", f"expert data in {gen.out_dir}", generate.main, gen, cfg.generate_timeout_s),
+        *(
+            [
+                Stage(
+                    "generate_l1",
+                    f"level-1 stereo data in {gen_l1.out_dir}",
+                    generate.main,
+                    gen_l1,
+                    cfg.generate_timeout_s,
+                )
+            ]
+            if cfg.level1_segments
+            else []
+        ),  # fmt: skip
         Stage("vae", f"the VAE in {vae_cfg.run_dir}", vae.main, vae_cfg, cfg.vae.timeout_s),
         Stage(
             "distill", f"the V_c encoder in {enc_cfg.run_dir}", distill.main, enc_cfg, cfg.distill.timeout_s
