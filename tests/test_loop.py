@@ -95,23 +95,24 @@ def test_fitted_schedule_ends_where_the_cap_stops_the_run():
 
 @pytest.mark.parametrize("fit", [True, False])
 def test_a_time_capped_run_ends_its_schedule_at_the_cap(tmp_path, fit):
-    # Steps take about 20 ms (the batch sleeps), so a 0.6 s cap stops a 100000-step run near step 30:
-    # with the fitted schedule its learning rate is near the floor there, without it still at the peak.
+    # Steps take about 20 ms (the batch sleeps), so a 3 s cap (compilation included) stops a 100000-step
+    # run after some 100 steps: with the fitted schedule its learning rate is near the floor there,
+    # without it still at the peak.
     import time
 
     def slow_batch_at(step):
         time.sleep(0.02)
         return _batch_at(step)
 
-    cfg = loop.LoopConfig(steps=100_000, batch_size=8, log_every=2, ckpt_every=10**6, max_minutes=0.01,
+    cfg = loop.LoopConfig(steps=100_000, batch_size=8, log_every=2, ckpt_every=10**6, max_minutes=0.05,
                           fit_schedule=fit)  # fmt: skip
     state = loop.run(str(tmp_path / "a"), cfg, OPT, _loss, _init, slow_batch_at, {"test": True})
     rows = [json.loads(x) for x in open(tmp_path / "a" / "metrics.jsonl")]
-    assert 6 <= int(state.step) < 1000
+    assert 10 <= int(state.step) < 5000
     last_lr = rows[-1]["lr"]
     if fit:
         assert last_lr < 0.35 * OPT.lr, rows[-1]
-        assert rows[-1]["schedule_steps"] < 1000
+        assert rows[-1]["schedule_steps"] < 5000
     else:
         assert last_lr > 0.99 * OPT.lr and rows[-1]["schedule_steps"] == 100_000
 
