@@ -188,10 +188,10 @@ class PipelineConfig:
     segment_steps: int = 300  # replans per world per shard (0.1 s each)
     sample_every: int = 3  # keep every n-th replan as a training sample
     generate_timeout_s: float = 420.0
-    # Level-1 data (envs.generate --level=1 --stereo=true: D455 stereo depth, matched on the host's
-    # cores) mixed in by the pyramid's weights; 0: none. The paper's 8 flight-hours: 1024 worlds x 3.
-    level1_segments: int = 0
-    level1_worlds: int = 1024
+    # Level-1 data: envs.generate --level=1 --stereo=true (D455 stereo depth, matched on the host's
+    # cores), mixed in by the pyramid's weights. The paper's 8 flight-hours: 1024 worlds x 3 segments.
+    level1_segments: int = 0  # shards of level-1 stereo data (level1_worlds x segment_steps); 0: none
+    level1_worlds: int = 1024  # envs.generate --level=1: parallel worlds
     vae: TrainBox = TrainBox(steps=3000, batch_size=64, minutes=3.5, timeout_s=600)
     distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
     phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
