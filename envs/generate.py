@@ -166,13 +166,11 @@ def stereo_frames(rec: dict, first_step: int, cfg: GenerateConfig) -> dict:
     g = math.gcd(cfg.sample_every, cfg.frame_stride)
     rows = np.flatnonzero((first_step + np.arange(rec["ir_left"].shape[0])) % g == 0)
     left, right, z = (rec.pop(k)[rows] for k in ("ir_left", "ir_right", "true_z"))
-    S, B = rec["depth"].shape[:2]
-    flat = lambda a: a.reshape(-1, *a.shape[2:])  # noqa: E731
+    flat = lambda a: a.reshape(-1, *a.shape[2:])  # noqa: E731  (rows x worlds -> frames)
     depth, true = np.zeros_like(rec["depth"]), np.zeros_like(rec["depth"])
-    depth[rows] = d455lib.stereo_from_ir_batch(flat(left), flat(right), cfg.d455).reshape(
-        len(rows), B, 96, 160
-    )
-    true[rows] = d455lib.truth_from_z(flat(z).astype(np.float32), cfg.d455).reshape(len(rows), B, 96, 160)
+    shape = depth[rows].shape
+    depth[rows] = d455lib.stereo_from_ir_batch(flat(left), flat(right), cfg.d455).reshape(shape)
+    true[rows] = d455lib.truth_from_z(flat(z).astype(np.float32), cfg.d455).reshape(shape)
     return {**rec, "depth": depth, "depth_true": true}
 
 
@@ -251,10 +249,7 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
                 stamp_ns = (buf_start + pairs[:, 0]) * cfg.step_ns  # pairs are sorted by step
                 steps = buf_start + pairs[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
                 keys = steps * cfg.worlds + pairs[:, 1:]
-                true = None
-                if cfg.stereo:
-                    frames = pairs[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
-                    true = buf["depth_true"][frames, pairs[:, 1:]]
+                true = buf["depth_true"][steps - buf_start, pairs[:, 1:]] if cfg.stereo else None
                 on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds), stamp_ns, keys, true)
         # Steps whose future window is not complete yet carry over to the next chunk.
         cut = max(buf["episode"].shape[0] - cfg.window, 0)

@@ -22,13 +22,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 
 import numpy as np
 
 from fpjax import checkpoint
-from train import common
+from train import common, loop
 
 HEADROOM = 4.0  # budgeted stages' steps: this many times the box's steps per minute, so the cap binds
 MIN_STAGE_S = 30.0  # a stage whose share is spent still trains this long, to leave a checkpoint
@@ -103,11 +102,7 @@ def with_length(train_cfg, steps: int, minutes: float):
 def steady_rate(run_dir: str) -> tuple[float, float] | None:
     """(steps per second after compilation, seconds before the first logged step) of a train.loop run
     from its metrics.jsonl (rows of one invocation, `wall_s` since its start); None if it cannot tell."""
-    try:
-        with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-            rows = [r for r in map(json.loads, f) if "wall_s" in r and r.get("finite", True)]
-    except OSError:
-        return None
+    rows = [r for r in loop.metrics_rows(run_dir) if "wall_s" in r and r.get("finite", True)]
     if len(rows) < 2 or rows[-1]["wall_s"] <= rows[0]["wall_s"]:
         return None
     rate = (rows[-1]["step"] - rows[0]["step"]) / (rows[-1]["wall_s"] - rows[0]["wall_s"])

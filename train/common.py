@@ -22,7 +22,7 @@ import numpy as np
 
 from fpjax import checkpoint, optim, vae
 from fpjax.base import cli
-from train import data
+from train import data, loop
 
 STATS_FILE = "latent_stats.json"
 
@@ -166,11 +166,7 @@ def loss_tail(run_dir: str, key: str = "loss", frac: float = 0.2) -> dict:
     """Whether a run's training loss had flattened: over the last `frac` of its logged steps
     (metrics.jsonl, finite rows), the least-squares line's change across that window relative to the
     window's mean loss (negative: still falling). {} with fewer than 4 rows in the window."""
-    try:
-        with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-            rows = [r for r in map(json.loads, f) if r.get("finite", True) and key in r]
-    except OSError:
-        return {}
+    rows = [r for r in loop.metrics_rows(run_dir) if r.get("finite", True) and key in r]
     if not rows:
         return {}
     last = rows[-1]["step"]

@@ -430,6 +430,18 @@ def success_of_runs(runs: list[str], cfg: EvalConfig) -> dict[str, float]:
     return out
 
 
+def by_forest(cfg: EvalConfig, final, speeds):
+    """One flight of `grid_states`'s batch cut into its forests -> [(forest, rows, episode metrics,
+    its results entry {"pooled", "by_speed"})] in `forests` order."""
+    n, out = cfg.trials * len(cfg.speeds), []
+    for j, f in enumerate(forests(cfg)):
+        sl = slice(j * n, (j + 1) * n)
+        ep = closed_loop.episode_metrics(_rows(final, sl), speeds[sl])
+        cells = {f"{v:g}": r for v, r in closed_loop.pool_by_speed(ep, cfg.speeds).items()}
+        out.append((f, sl, ep, {"pooled": closed_loop.pool(ep), "by_speed": cells}))
+    return out
+
+
 def onboard_latency_ms(cfg: EvalConfig, measured_ms: dict) -> tuple[dict, float]:
     """Each planner's onboard latency: its plan latency measured here, scaled by FlowPilot's onboard
     figure over FlowPilot's measured one (one factor for every planner, so their ratios are kept), or
@@ -462,18 +474,14 @@ def realistic_jobs(cfg: EvalConfig, planners: dict, state, measured_ms: dict) ->
 def fly_realistic(cfg: EvalConfig, fly: Flyer, jobs: list, info: dict, speeds, progress) -> dict:
     """The grid again on realistic sensing (`realistic_jobs`) -> results' "realistic" section."""
     out = {**info, "grid": {}}
-    n = cfg.trials * len(cfg.speeds)
     for job, planner, lagged, _ in jobs:
         name = job.split("@")[0]
         progress.status(f"{name}: flying {len(speeds)} episodes on realistic sensing")
         final, _ = fly(job, planner, lagged, False)
-        for j, f in enumerate(forests(cfg)):
-            sl = slice(j * n, (j + 1) * n)
-            ep = closed_loop.episode_metrics(_rows(final, sl), speeds[sl])
-            cells = {f"{v:g}": r for v, r in closed_loop.pool_by_speed(ep, cfg.speeds).items()}
-            out.setdefault(f.group, {}).setdefault(name, {})[f.label] = {"pooled": closed_loop.pool(ep),
-                                                                         "by_speed": cells}  # fmt: skip
-        pooled = np.mean(closed_loop.episode_metrics(final, speeds)["success"])
+        sections = by_forest(cfg, final, speeds)
+        for f, _, _, entry in sections:
+            out.setdefault(f.group, {}).setdefault(name, {})[f.label] = entry
+        pooled = np.mean(np.concatenate([ep["success"] for _, _, ep, _ in sections]))
         late_ms = info["applied_latency_s"][name] * 1e3
         progress.line(f"{name} realistic ({late_ms:.0f} ms late): success {pooled:.2f}")
     return out
@@ -524,25 +532,19 @@ def main(cfg: EvalConfig) -> dict:
         real_jobs, real_info = realistic_jobs(cfg, planners, state, results["latency_ms"])
     fly.compile_all(jobs + real_jobs)
     results["compile_wall_s"] = fly.compile_wall_s
-    progress.line(f"{len(jobs)} closed loops compiled in {fly.compile_wall_s:.1f} s "
+    progress.line(f"{len(jobs) + len(real_jobs)} closed loops compiled in {fly.compile_wall_s:.1f} s "
                   f"(summed {sum(fly.compile_s.values()):.1f} s)")  # fmt: skip
-    n = cfg.trials * len(cfg.speeds)  # episodes per sparsity
     for name, (planner, _) in planners.items():
         t0 = time.perf_counter()
         progress.status(f"{name}: flying {len(speeds)} episodes")
         final, trace = fly(name, planner, state, flights or name == fig_planner)
-        for j, f in enumerate(forests(cfg)):
-            sl = slice(j * n, (j + 1) * n)
-            ep = closed_loop.episode_metrics(_rows(final, sl), speeds[sl])
-            pooled = closed_loop.pool(ep)
-            cells = {f"{v:g}": r for v, r in closed_loop.pool_by_speed(ep, cfg.speeds).items()}
-            by_forest = results.setdefault(f.group, {}).setdefault(name, {})
-            by_forest[f.label] = {"pooled": pooled, "by_speed": cells}
+        for f, sl, ep, entry in by_forest(cfg, final, speeds):
+            results.setdefault(f.group, {}).setdefault(name, {})[f.label] = entry
             if f.group == "grid" and name == fig_planner and trace is not None:
                 tr = jax.tree.map(lambda a, sl=sl: a[:, sl], jax.device_get(trace))
                 traces[(name, f.world.sparsity)] = (jax.device_get(_rows(final.world, sl)), tr, ep)
             where = f"sparsity {f.label}" if f.group == "grid" else f"{f.label} forest"
-            progress.line(f"{name} {where}: success {pooled['success_rate']:.2f}")
+            progress.line(f"{name} {where}: success {entry['pooled']['success_rate']:.2f}")
         wall = time.perf_counter() - t0
         results.setdefault("fly_s", {})[name] = wall
         progress.line(f"{name}: {_count(len(speeds), 'episode')} flown in {wall:.1f} s "

@@ -242,6 +242,18 @@ def fitted_schedule(first: tuple[float, int] | None, done: int, deadline: float,
     return end
 
 
+METRICS_FILE = "metrics.jsonl"  # one JSON row per log step (and per skipped step), in run_dir
+
+
+def metrics_rows(run_dir: str) -> list[dict]:
+    """The rows of a run's metrics log, oldest first; [] if it has none."""
+    try:
+        with open(os.path.join(run_dir, METRICS_FILE)) as f:
+            return [json.loads(line) for line in f if line.strip()]
+    except FileNotFoundError:
+        return []
+
+
 def _truncate_log(path: str, step: int) -> None:
     """Drop log lines past the checkpoint we resume from (a crashed run logged steps it then lost)."""
     if not os.path.exists(path):
@@ -354,7 +366,7 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
     step_fn = make_train_step(loss_fn, optim_cfg, loop_cfg.compute_dtype, mesh, total_steps=loop_cfg.steps)
     start = int(state.step)
     progress = _Progress(loop_cfg.steps, start, desc)
-    log_path = os.path.join(run_dir, "metrics.jsonl")
+    log_path = os.path.join(run_dir, METRICS_FILE)
     writer = jax.process_index() == 0  # one metrics log per run, as one checkpoint writer
     if writer:
         _truncate_log(log_path, start)

@@ -367,19 +367,6 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     )  # fmt: skip
     stages = [
         Stage("generate", f"expert data in {gen.out_dir}", generate.main, gen, cfg.generate_timeout_s),
-        *(
-            [
-                Stage(
-                    "generate_l1",
-                    f"level-1 stereo data in {gen_l1.out_dir}",
-                    generate.main,
-                    gen_l1,
-                    cfg.generate_timeout_s,
-                )
-            ]
-            if cfg.level1_segments
-            else []
-        ),  # fmt: skip
         Stage("vae", f"the VAE in {vae_cfg.run_dir}", vae.main, vae_cfg, cfg.vae.timeout_s),
         Stage(
             "distill", f"the V_c encoder in {enc_cfg.run_dir}", distill.main, enc_cfg, cfg.distill.timeout_s
@@ -388,6 +375,9 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         Stage("phase2", f"Phase 2 in {p2.run_dir}", _trainer("phase2"), p2, cfg.phase2.timeout_s),
         *rounds,
     ]
+    if gen_l1 is not None:
+        what = f"level-1 stereo data in {gen_l1.out_dir}"
+        stages.insert(1, Stage("generate_l1", what, generate.main, gen_l1, cfg.generate_timeout_s))
     candidates = [path("phase2")] + [st.cfg.run_dir for st in rounds if st.name.startswith("phase2_agg")]
     if cfg.choose_trials > 0 and len(candidates) > 1:
         val = dataclasses.replace(

@@ -14,7 +14,6 @@ the expert trajectory over the horizon; `val_loss` gives the training losses on 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 
 import jax
@@ -178,9 +177,8 @@ def train(cfg: WAMTrainConfig, desc: str) -> dict:
     params = jax.device_get(optim.ema_params(state.opt))
     summary = {"steps": int(state.step), "params": M.count_params(params), **ds.split_summary(),
                "skipped_steps": int(state.skipped), "skipped_files": ds.skipped_files}  # fmt: skip
-    log = os.path.join(cfg.run_dir, "metrics.jsonl")
-    with open(log) as f:
-        last = [json.loads(line) for line in f][-1]
+    rows = loop.metrics_rows(cfg.run_dir)  # process 0's log: another host may see none
+    last = rows[-1] if rows else {}
     summary.update({k: last[k] for k in ("loss", "loss_action", "loss_video") if k in last})
     summary.update(common.loss_tail(cfg.run_dir))
     val = ds.val_batches(cfg.eval_batches)
