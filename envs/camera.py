@@ -2,7 +2,7 @@
 
 A D455-like pinhole camera (`CameraConfig`, `pixel_dirs`, `camera_pose`); its image is cut into tiles
 (`tile_pixels`, `untile`), and `cull` tests every obstacle against each tile's frustum with the exact
-support function of a box or of a vertical cylinder (envs.depth's docstring describes the scheme).
+support function of a box, a vertical cylinder or a capsule (envs.depth's docstring describes the scheme).
 Shapes as in envs.depth.
 """
 
@@ -34,13 +34,14 @@ class CameraConfig:
     tiles: tuple[int, int] = (1, 8)  # culling tiles (rows, columns): 8 strips of 20 columns
     k_trees: int = 16  # trunks ray-cast per tile before the fallback loop
     k_boxes: int = 12  # boxes ray-cast per tile before the fallback loop
+    k_caps: int = 24  # capsules (a rich forest's trunks, branches, bushes, mounds) likewise
     # "auto": envs.depth_pallas on a GPU (one Triton kernel per tile, looping over that tile's own
     # culling survivors, the faster on a GPU: results/envs_bench.json), envs.depth elsewhere;
     # "xla": envs.depth; "pallas": envs.depth_pallas (interpreted off a GPU: slow).
     backend: str = "auto"
 
     def __post_init__(self):
-        for name in ("width", "height", "k_trees", "k_boxes"):
+        for name in ("width", "height", "k_trees", "k_boxes", "k_caps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"CameraConfig.{name}={getattr(self, name)!r} must be >= 1")
         if not 0 < self.hfov_deg < 180:
@@ -141,6 +142,13 @@ def _support_box(n_Sx3, center_Mx3, half_Mx3, yaw_M):
     )
 
 
+def _support_capsule(n_Sx3, a_Kx3, b_Kx3, r_K):
+    """max over each capsule of n . p, (S, K): the farther segment end plus the radius (exact)."""
+    na = jnp.matmul(n_Sx3, a_Kx3.T, precision=_HI)
+    nb = jnp.matmul(n_Sx3, b_Kx3.T, precision=_HI)
+    return jnp.maximum(na, nb) + r_K[None] * jnp.linalg.norm(n_Sx3, axis=-1, keepdims=True)
+
+
 def _score(support_fn, valid_N, cam_pos_x3, cam_R_3x3, cfg):
     """Nearest depth of each obstacle that may be in each tile's view, +inf for the culled, (T, N)."""
     axis = cam_R_3x3[:, 0]
@@ -163,7 +171,7 @@ def _score(support_fn, valid_N, cam_pos_x3, cam_R_3x3, cfg):
 
 
 def cull(world: World, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
-    """`_score` of every tree and every box for every tile: (T, N), (T, M), +inf where culled."""
+    """`_score` of every tree, box and capsule for every tile: (T, N), (T, M), (T, K), +inf where culled."""
     trees, zeros = world.trees_Nx3, jnp.zeros_like(world.trees_Nx3[:, 2])
     score_t = _score(
         lambda n: _support_cyl(n, trees[:, :2], trees[:, 2], zeros, zeros + world.tree_h),
@@ -174,4 +182,6 @@ def cull(world: World, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
     )
     ctr, half, yaw = world.box_center_Mx3, world.box_half_Mx3, world.box_yaw_M
     score_b = _score(lambda n: _support_box(n, ctr, half, yaw), world.box_valid_M, cam_pos_x3, cam_R_3x3, cfg)
-    return score_t, score_b
+    a, b, r = world.cap_a_Kx3, world.cap_b_Kx3, world.cap_r_K
+    score_c = _score(lambda n: _support_capsule(n, a, b, r), world.cap_valid_K, cam_pos_x3, cam_R_3x3, cfg)
+    return score_t, score_b, score_c

@@ -1,4 +1,5 @@
-"""Batched depth camera: analytic ray casting against the ground plane, vertical cylinders and boxes.
+"""Batched depth camera: analytic ray casting against the ground plane, vertical cylinders, boxes and
+capsules (spheres included).
 
 A D455-like pinhole camera (160x96, hfov 87 deg, square pixels, principal point at the image centre)
 at the front of the body, optical axis along body x. Output is planar z-depth along the optical axis
@@ -9,7 +10,7 @@ Culling (envs.camera, shared with envs.depth_pallas), per image tile (default 8 
 columns): every obstacle is tested against the tile's frustum (four side planes, the camera plane, and
 a far plane at max_range, pulled in to the ground hit when the whole tile looks down) with the exact
 support function of a box or of a vertical cylinder. Survivors are ranked by nearest depth and the
-``k_trees`` / ``k_boxes`` nearest are selected with `lax.top_k`, so per-pixel work is O(K), not
+``k_trees`` / ``k_boxes`` / ``k_caps`` nearest are selected with `lax.top_k`, so per-pixel work is O(K), not
 O(forest). If more survive, a `lax.while_loop` casts the rest in further chunks of K, nearest first:
 no obstacle is ever dropped, and the loop runs zero times when K suffices. K = 16 trunks and 12 boxes
 cover every tile in tests at sparsity 10 and 15 and indoors with roll and pitch up to 0.45 rad; steeper
@@ -93,6 +94,46 @@ def ray_boxes(o_x3, d_P3, center_Kx3, half_Kx3, yaw_K):
     return jnp.where((t_near > 0) & (t_far >= t_near), t_near, INF)
 
 
+def ray_capsules(o_x3, d_P3, a_Kx3, b_Kx3, r_K):
+    """Ray parameter of the first hit on each capsule (its body or either end sphere), (P, K); inf if
+    none or if the ray starts inside. ``d_P3`` as in `ray_cylinders`; a capsule with a == b is a sphere.
+
+    The capsule is the union of the finite cylinder about a-b and the two spheres, so its first hit is
+    the least of theirs. Per capsule the origin's offset across the axis is formed once (``o_perp``),
+    so the per-pixel terms are dot products with it: no cancellation between large squares.
+    """
+    ab = b_Kx3 - a_Kx3
+    length = jnp.sqrt(jnp.sum(ab * ab, -1))
+    u = ab / jnp.where(length > 0, length, 1.0)[:, None]
+    oa = o_x3 - a_Kx3
+    oa_u = jnp.sum(oa * u, -1)
+    o_perp = oa - oa_u[:, None] * u
+    r2 = r_K * r_K
+    dx, dy, dz = (c[:, None] for c in d_P3)
+    dd = dx * dx + dy * dy + dz * dz
+    dot = lambda v: dx * v[:, 0] + dy * v[:, 1] + dz * v[:, 2]  # noqa: E731
+    d_u = dot(u)
+    c_body = jnp.sum(o_perp * o_perp, -1) - r2
+    half_b = dot(o_perp)
+    a_body = dd - d_u * d_u
+    disc = half_b * half_b - a_body * c_body
+    q = -half_b + jnp.sqrt(jnp.maximum(disc, 0.0))
+    t_body = c_body / jnp.where(q > 0, q, 1.0)
+    s = oa_u + t_body * d_u
+    body_ok = (length > 0) & (c_body > 0) & (half_b < 0) & (disc >= 0) & (s >= 0) & (s <= length)
+    t = jnp.where(body_ok, t_body, INF)
+    inside = (c_body <= 0) & (oa_u >= 0) & (oa_u <= length)
+    for o_c in (oa, oa - ab):  # the end spheres, centred at a and at b
+        c_s = jnp.sum(o_c * o_c, -1) - r2
+        hb = dot(o_c)
+        disc_s = hb * hb - dd * c_s
+        q_s = -hb + jnp.sqrt(jnp.maximum(disc_s, 0.0))
+        ok = (c_s > 0) & (hb < 0) & (disc_s >= 0)
+        t = jnp.minimum(t, jnp.where(ok, c_s / jnp.where(q_s > 0, q_s, 1.0), INF))
+        inside |= c_s <= 0
+    return jnp.where(inside, INF, t)
+
+
 def _min_hits(hit_fn, idx_K, ok_K, t_P):
     """Running min of hit_fn over the obstacles idx_K (those with ok_K), one at a time.
 
@@ -131,7 +172,7 @@ def use_pallas(cfg: camera.CameraConfig) -> bool:
 
 
 def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraConfig):
-    """Depth (H, W) and, per tile, the numbers of trees and boxes that passed culling (T,), (T,)."""
+    """Depth (H, W) and, per tile, the numbers of trees, boxes and capsules that passed culling, (T,) each."""
     if use_pallas(cfg):
         from envs import depth_pallas
 
@@ -142,7 +183,7 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraCon
     t_ground = jnp.where((dz < 0) & (pz > 0), pz / jnp.where(dz < 0, -dz, 1.0), INF)
 
     trees, h = world.trees_Nx3, world.tree_h
-    score_t, score_b = camera.cull(world, cam_pos_x3, cam_R_3x3, cfg)
+    score_t, score_b, score_c = camera.cull(world, cam_pos_x3, cam_R_3x3, cfg)
     t_tree, n_trees = jax.vmap(
         lambda sc, d: _cast(sc, cfg.k_trees, lambda i: ray_cylinders(cam_pos_x3, d, trees[i], h), n_pix)
     )(score_t, dirs_3xTxP)
@@ -152,9 +193,15 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraCon
             sc, cfg.k_boxes, lambda i: ray_boxes(cam_pos_x3, d, ctr[i], half[i], yaw[i]), n_pix
         )
     )(score_b, dirs_3xTxP)
-    t = jnp.minimum(jnp.minimum(t_ground, t_tree), t_box)
+    ca, cb, cr = world.cap_a_Kx3, world.cap_b_Kx3, world.cap_r_K
+    t_cap, n_caps = jax.vmap(
+        lambda sc, d: _cast(
+            sc, cfg.k_caps, lambda i: ray_capsules(cam_pos_x3, d, ca[i], cb[i], cr[i]), n_pix
+        )
+    )(score_c, dirs_3xTxP)
+    t = jnp.minimum(jnp.minimum(jnp.minimum(t_ground, t_tree), t_box), t_cap)
     depth = jnp.where(t <= cfg.max_range, t, 0.0).astype(jnp.float32)
-    return camera.untile(depth, cfg), n_trees, n_boxes
+    return camera.untile(depth, cfg), n_trees, n_boxes, n_caps
 
 
 def render(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraConfig):

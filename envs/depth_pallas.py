@@ -13,12 +13,15 @@ max_range); the geometry differs only in rounding:
   cancellation-free ``c / q`` with a division per (pixel, trunk). Its absolute error is about
   eps x (distance to the ray's closest approach), under a micrometre at 6 m.
 - a box's slab test forms ``1 / dz`` once per pixel.
+- a capsule's roots are ``(-b/2 - sqrt(disc)) / a`` likewise (``1 / |d|^2`` once per pixel for its end
+  spheres); its cross-axis offset is formed once per capsule, as in envs.depth.
 
 On a GPU the kernel compiles through Triton; elsewhere ``interpret=True`` runs it in Pallas's
 interpreter (tests, CPU). Triton needs power-of-two blocks, so pixels per tile, trees and boxes are
 padded to powers of two and the padding is never read (pixels) or never listed (obstacles).
 
-Shape legend: T tiles, P pixels per tile (P2 padded), N trees (N2 padded), M boxes (M2 padded).
+Shape legend: T tiles, P pixels per tile (P2 padded), N trees (N2 padded), M boxes (M2 padded),
+K capsules (K2 padded).
 """
 
 from __future__ import annotations
@@ -52,8 +55,8 @@ def _compact(score_TxN, n_pad: int):
     return order, jnp.sum(vis, axis=1, dtype=jnp.int32)
 
 
-def _kernel(cam_ref, mu_ref, mv_ref, trees_ref, torder_ref, boxes_ref, border_ref, count_ref, out_ref,
-            *, max_range: float):  # fmt: skip
+def _kernel(cam_ref, mu_ref, mv_ref, trees_ref, torder_ref, boxes_ref, border_ref, caps_ref, corder_ref,
+            count_ref, out_ref, *, max_range: float):  # fmt: skip
     px, py, pz = cam_ref[0], cam_ref[1], cam_ref[2]
     h = cam_ref[12]
     mu, mv = mu_ref[...], mv_ref[...]  # (1, P2) camera-frame ray components -u, -v
@@ -105,6 +108,39 @@ def _kernel(cam_ref, mu_ref, mv_ref, trees_ref, torder_ref, boxes_ref, border_re
         return jnp.minimum(t, jnp.where((near > 0) & (far >= near), near, INF))
 
     t = jax.lax.fori_loop(0, count_ref[0, 1], box, t)
+
+    dd = dx * dx + dy * dy + dz * dz
+    inv_dd = 1.0 / dd
+
+    def sphere_hit(ox, oy, oz, r2):
+        c = ox * ox + oy * oy + oz * oz - r2
+        hb = dx * ox + dy * oy + dz * oz
+        disc = hb * hb - dd * c
+        ts = (-hb - jnp.sqrt(jnp.maximum(disc, 0.0))) * inv_dd
+        return jnp.where((c > 0) & (hb < 0) & (disc >= 0), ts, INF), c <= 0
+
+    def capsule(j, t):
+        i = corder_ref[0, j]
+        ux, uy, uz, length, r = caps_ref[i, 3], caps_ref[i, 4], caps_ref[i, 5], caps_ref[i, 6], caps_ref[i, 7]
+        ox, oy, oz = px - caps_ref[i, 0], py - caps_ref[i, 1], pz - caps_ref[i, 2]
+        oa_u = ox * ux + oy * uy + oz * uz
+        qx, qy, qz = ox - oa_u * ux, oy - oa_u * uy, oz - oa_u * uz  # the origin's offset across the axis
+        r2 = r * r
+        c_body = qx * qx + qy * qy + qz * qz - r2
+        d_u = dx * ux + dy * uy + dz * uz
+        half_b = dx * qx + dy * qy + dz * qz
+        a_body = dd - d_u * d_u
+        disc = half_b * half_b - a_body * c_body
+        t_body = (-half_b - jnp.sqrt(jnp.maximum(disc, 0.0))) / jnp.maximum(a_body, TINY)
+        s = oa_u + t_body * d_u
+        body = (length > 0) & (c_body > 0) & (half_b < 0) & (disc >= 0) & (s >= 0) & (s <= length)
+        t_a, in_a = sphere_hit(ox, oy, oz, r2)
+        t_b, in_b = sphere_hit(ox - length * ux, oy - length * uy, oz - length * uz, r2)
+        inside = ((c_body <= 0) & (oa_u >= 0) & (oa_u <= length)) | in_a | in_b
+        hit = jnp.minimum(jnp.where(body, t_body, INF), jnp.minimum(t_a, t_b))
+        return jnp.minimum(t, jnp.where(inside, INF, hit))
+
+    t = jax.lax.fori_loop(0, count_ref[0, 2], capsule, t)
     out_ref[...] = jnp.where(t <= max_range, t, 0.0)
 
 
@@ -115,19 +151,25 @@ def _camera_record(world: World, cam_pos_x3, cam_R_3x3):
 
 
 def _obstacles(world: World):
-    """Trees (N2, 4): x, y, radius, 0; boxes (M2, 8): centre, half extents, cos yaw, sin yaw."""
-    n, m = world.trees_Nx3.shape[0], world.box_center_Mx3.shape[0]
+    """Trees (N2, 4): x, y, radius, 0; boxes (M2, 8): centre, half extents, cos yaw, sin yaw;
+    capsules (K2, 8): end a, unit axis, length, radius."""
+    n, m, k = world.trees_Nx3.shape[0], world.box_center_Mx3.shape[0], world.cap_r_K.shape[0]
     trees = jnp.pad(world.trees_Nx3, ((0, _pow2(n) - n), (0, 1)))
     yaw = world.box_yaw_M
     boxes = jnp.concatenate(
         [world.box_center_Mx3, world.box_half_Mx3, jnp.cos(yaw)[:, None], jnp.sin(yaw)[:, None]], axis=1
     )
-    return trees.astype(jnp.float32), jnp.pad(boxes, ((0, _pow2(m) - m), (0, 0))).astype(jnp.float32)
+    ab = world.cap_b_Kx3 - world.cap_a_Kx3
+    length = jnp.linalg.norm(ab, axis=-1)
+    u = ab / jnp.where(length > 0, length, 1.0)[:, None]
+    caps = jnp.concatenate([world.cap_a_Kx3, u, length[:, None], world.cap_r_K[:, None]], axis=1)
+    f32 = lambda x, rows: jnp.pad(x, ((0, _pow2(rows) - rows), (0, 0))).astype(jnp.float32)  # noqa: E731
+    return trees.astype(jnp.float32), f32(boxes, m), f32(caps, k)
 
 
 def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraConfig, *,
                       interpret: bool | None = None):  # fmt: skip
-    """Depth (H, W) and the per-tile culling survivor counts of trees and boxes, as envs.depth's.
+    """Depth (H, W) and the per-tile culling survivor counts of trees, boxes and capsules, as envs.depth's.
     vmap it over worlds (Pallas batches the grid). ``interpret``: None runs Triton on a GPU and the
     interpreter elsewhere."""
     if interpret is None:
@@ -136,11 +178,12 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraCon
     n_tiles, n_pix = dirs.shape[:2]
     p2 = _pow2(n_pix)
     mu, mv = (jnp.asarray(np.pad(dirs[..., k], ((0, 0), (0, p2 - n_pix)))) for k in (1, 2))
-    score_t, score_b = camera.cull(world, cam_pos_x3, cam_R_3x3, cfg)
-    trees, boxes = _obstacles(world)
+    score_t, score_b, score_c = camera.cull(world, cam_pos_x3, cam_R_3x3, cfg)
+    trees, boxes, caps = _obstacles(world)
     torder, tcount = _compact(score_t, trees.shape[0])
     border, bcount = _compact(score_b, boxes.shape[0])
-    counts = jnp.stack([tcount, bcount], axis=1)  # (T, 2)
+    corder, ccount = _compact(score_c, caps.shape[0])
+    counts = jnp.stack([tcount, bcount, ccount, jnp.zeros_like(tcount)], axis=1)  # (T, 4): powers of two
     whole = lambda shape: pl.BlockSpec(shape, lambda t: (0,) * len(shape))  # noqa: E731
     per_tile = lambda width: pl.BlockSpec((1, width), lambda t: (t, 0))  # noqa: E731
     params = None
@@ -160,11 +203,13 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraCon
             per_tile(trees.shape[0]),
             whole(boxes.shape),
             per_tile(boxes.shape[0]),
-            per_tile(2),
+            whole(caps.shape),
+            per_tile(caps.shape[0]),
+            per_tile(4),
         ],
         out_specs=per_tile(p2),
         interpret=interpret,
         compiler_params=params,
         name="depth_tiles",
-    )(_camera_record(world, cam_pos_x3, cam_R_3x3), mu, mv, trees, torder, boxes, border, counts)
-    return camera.untile(out[:, :n_pix], cfg), tcount, bcount
+    )(_camera_record(world, cam_pos_x3, cam_R_3x3), mu, mv, trees, torder, boxes, border, caps, corder, counts)
+    return camera.untile(out[:, :n_pix], cfg), tcount, bcount, ccount

@@ -1,4 +1,5 @@
-"""The world: procedural forests of vertical cylinders, or man-made box-and-wall layouts, on flat ground.
+"""The world: procedural forests of vertical cylinders, or man-made box-and-wall layouts, on flat ground;
+with `WorldConfig.rich`, forests of leaning and forked trunks, branches, bushes, rocks and mounds.
 
 A world is data (padded arrays), not MuJoCo geoms: the depth renderer (envs.depth) and the collision
 check below read it directly, so thousands of different worlds batch in one program. Padding slots
@@ -10,8 +11,13 @@ if no earlier (lower index) eligible candidate is closer than the two radii plus
 ``n_target = area / sparsity`` survivors are kept. No sequential loop, so a reset costs O(C^2) vector
 work and jit/vmaps cleanly (auto-reset in envs.env relies on that).
 
-Shape legend: N trees (max_trees), M boxes (max_boxes), C candidates; ``trees_Nx3`` is (x, y, radius);
-``box_center_Mx3``, ``box_half_Mx3`` half extents in the box frame, ``box_yaw_M`` rotation about z.
+Capsules (segment a-b swept by a radius; a sphere when a == b) are the third primitive: the rich
+layout's trunks, forks, branches and bushes, and its uneven ground as mounds (large spheres buried
+in the ground plane, their caps showing). envs.scenery generates them.
+
+Shape legend: N trees (max_trees), M boxes (max_boxes), K capsules, C candidates; ``trees_Nx3`` is
+(x, y, radius); ``box_center_Mx3``, ``box_half_Mx3`` half extents in the box frame, ``box_yaw_M``
+rotation about z; ``cap_a_Kx3``, ``cap_b_Kx3`` the capsules' segment ends, ``cap_r_K`` their radii.
 """
 
 from __future__ import annotations
@@ -51,6 +57,20 @@ class WorldConfig:
     wall_spacing: float = 8.0  # m between partition walls across the route
     door_width: float = 1.6  # m, one gap per partition wall
     wall_thickness: float = 0.2  # m
+    # rich forest (envs.scenery; any of these non-zero makes `rich` true and every trunk a capsule)
+    lean_max_deg: float = 0.0  # trunk lean from vertical ~ U(0, lean_max_deg), random azimuth
+    fork_fraction: float = 0.0  # share of trunks that fork into two limbs
+    branches_per_tree: int = 0  # thin branches per trunk, some at flight height
+    branch_radius: tuple[float, float] = (0.03, 0.07)  # m
+    branch_length: tuple[float, float] = (0.8, 2.2)  # m
+    branch_height: tuple[float, float] = (0.6, 3.5)  # m, where a branch leaves its trunk
+    bush_sparsity: float = 0.0  # m^2 per bush (a sphere at the ground); 0: none
+    bush_radius: tuple[float, float] = (0.3, 0.8)  # m
+    rock_sparsity: float = 0.0  # m^2 per rock (a low yawed box); 0: none
+    rock_size: tuple[float, float] = (0.3, 1.0)  # m, side; height is 0.3-0.7 of it
+    mound_sparsity: float = 0.0  # m^2 per mound (a buried sphere: uneven ground); 0: none
+    mound_radius: tuple[float, float] = (3.0, 8.0)  # m
+    mound_height: tuple[float, float] = (0.1, 0.5)  # m, how far its cap rises above z = 0
 
     def __post_init__(self):
         positive = ("sparsity", "length", "width", "route_length", "tree_height", "box_sparsity")
@@ -69,6 +89,22 @@ class WorldConfig:
                 f"WorldConfig.route_length={self.route_length!r} is longer than the world "
                 f"(length={self.length!r})"
             )
+        for name in ("lean_max_deg", "fork_fraction", "branches_per_tree", "bush_sparsity",
+                     "rock_sparsity", "mound_sparsity"):  # fmt: skip
+            if getattr(self, name) < 0:
+                raise ValueError(f"WorldConfig.{name}={getattr(self, name)!r} must be >= 0")
+        if self.fork_fraction > 1 or self.lean_max_deg >= 60:
+            raise ValueError(
+                f"WorldConfig.fork_fraction={self.fork_fraction!r} must be <= 1 and "
+                f"lean_max_deg={self.lean_max_deg!r} below 60"
+            )
+        for name in ("branch_radius", "branch_length", "branch_height", "bush_radius", "rock_size",
+                     "mound_radius", "mound_height"):  # fmt: skip
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi:
+                raise ValueError(f"WorldConfig.{name}={getattr(self, name)!r} must be 0 < lo <= hi")
+        if self.rich and self.layout != "forest":
+            raise ValueError("WorldConfig: the rich knobs (lean, forks, branches, ...) need layout='forest'")
         if self.max_trees is not None and self.max_trees < 1:
             raise ValueError(f"WorldConfig.max_trees={self.max_trees!r} must be >= 1")
         if not 0 < self.door_width < self.width:
@@ -87,14 +123,60 @@ class WorldConfig:
         return max(0, math.floor(free / self.wall_spacing)) if self.layout == "indoor" else 0
 
     @property
-    def n_trees(self) -> int:
-        if self.layout != "forest":
-            return 1  # one padding slot keeps shapes non-empty
+    def rich(self) -> bool:
+        """Whether this is a rich forest (envs.scenery): trunks as capsules, with the extras."""
+        knobs = (self.lean_max_deg, self.fork_fraction, self.branches_per_tree, self.bush_sparsity,
+                 self.rock_sparsity, self.mound_sparsity)  # fmt: skip
+        return any(k > 0 for k in knobs)
+
+    @property
+    def n_slot_trees(self) -> int:
+        """Trunks placed (a forest's tree slots, also a rich forest's trunk count)."""
         return self.max_trees or self.n_target
+
+    def _per_area(self, sparsity: float) -> int:
+        return round(self.length * self.width / sparsity) if sparsity > 0 else 0
+
+    @property
+    def n_bushes(self) -> int:
+        return self._per_area(self.bush_sparsity)
+
+    @property
+    def n_rocks(self) -> int:
+        return self._per_area(self.rock_sparsity)
+
+    @property
+    def n_mounds(self) -> int:
+        return self._per_area(self.mound_sparsity)
+
+    @property
+    def caps_per_tree(self) -> int:
+        """Capsule slots per trunk: stem, two fork limbs, its branches."""
+        return 3 + self.branches_per_tree
+
+    @property
+    def n_trees(self) -> int:
+        if self.layout != "forest" or self.rich:
+            return 1  # one padding slot keeps shapes non-empty
+        return self.n_slot_trees
 
     @property
     def n_boxes(self) -> int:
-        return 1 if self.layout == "forest" else 2 + 2 * self.n_walls + self.n_target
+        if self.layout == "forest":
+            return max(1, self.n_rocks)
+        return 2 + 2 * self.n_walls + self.n_target
+
+    @property
+    def n_caps(self) -> int:
+        if not self.rich:
+            return 1
+        return max(1, self.n_slot_trees * self.caps_per_tree + self.n_bushes + self.n_mounds)
+
+
+# A world without capsules holds one padding slot (numpy: no device work at import).
+_NO_CAP_X3 = np.full((1, 3), FAR, np.float32)
+_NO_CAP_R = np.zeros(1, np.float32)
+_NO_CAP_VALID = np.zeros(1, bool)
 
 
 class World(NamedTuple):
@@ -107,6 +189,10 @@ class World(NamedTuple):
     box_valid_M: jnp.ndarray
     start_x3: jnp.ndarray
     goal_x3: jnp.ndarray
+    cap_a_Kx3: jnp.ndarray = _NO_CAP_X3  # segment start, m
+    cap_b_Kx3: jnp.ndarray = _NO_CAP_X3  # segment end (== start: a sphere), m
+    cap_r_K: jnp.ndarray = _NO_CAP_R  # radius, m
+    cap_valid_K: jnp.ndarray = _NO_CAP_VALID
 
 
 def _endpoints(cfg: WorldConfig):
@@ -209,8 +295,9 @@ def _indoor(key, cfg: WorldConfig) -> World:
     )
 
 
-def from_arrays(start_x3, goal_x3, trees_Nx3=None, boxes=None, tree_h=8.0) -> World:
-    """A hand-made world: trees (x, y, r) rows and boxes (center_Mx3, half_Mx3, yaw_M); None = none."""
+def from_arrays(start_x3, goal_x3, trees_Nx3=None, boxes=None, tree_h=8.0, caps=None) -> World:
+    """A hand-made world: trees (x, y, r) rows, boxes (center_Mx3, half_Mx3, yaw_M) and capsules
+    (a_Kx3, b_Kx3, r_K); None = none."""
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
     if trees_Nx3 is None:
         trees, tree_valid = jnp.array([[FAR, FAR, 0.0]]), jnp.zeros(1, bool)
@@ -227,11 +314,22 @@ def from_arrays(start_x3, goal_x3, trees_Nx3=None, boxes=None, tree_h=8.0) -> Wo
     else:
         center, half, yaw = (f32(b) for b in boxes)
         box_valid = jnp.ones(center.shape[0], bool)
-    return World(trees, tree_valid, f32(tree_h), center, half, yaw, box_valid, f32(start_x3), f32(goal_x3))
+    if caps is None:
+        cap_a = cap_b = jnp.asarray(_NO_CAP_X3)
+        cap_r, cap_valid = jnp.asarray(_NO_CAP_R), jnp.asarray(_NO_CAP_VALID)
+    else:
+        cap_a, cap_b, cap_r = (f32(c) for c in caps)
+        cap_valid = jnp.ones(cap_r.shape[0], bool)
+    return World(trees, tree_valid, f32(tree_h), center, half, yaw, box_valid, f32(start_x3), f32(goal_x3),
+                 cap_a, cap_b, cap_r, cap_valid)  # fmt: skip
 
 
 def generate(key, cfg: WorldConfig) -> World:
     """One world from a PRNG key (jit/vmap over keys for a batch of worlds)."""
+    if cfg.rich:
+        from envs import scenery  # it builds on this module
+
+        return scenery.rich_forest(key, cfg)
     return _forest(key, cfg) if cfg.layout == "forest" else _indoor(key, cfg)
 
 
@@ -243,7 +341,7 @@ def _box_local(world: World, p_x3):
 
 
 def clearance(world: World, p_x3):
-    """Signed distance from a point to the nearest trunk axis surface or box (not the ground), m."""
+    """Signed distance from a point to the nearest trunk surface, box or capsule (not the ground), m."""
     dxy = jnp.linalg.norm(world.trees_Nx3[:, :2] - p_x3[:2], axis=-1) - world.trees_Nx3[:, 2]
     above = jnp.maximum(p_x3[2] - world.tree_h, 0.0)
     d_tree = jnp.where(world.tree_valid_N, jnp.hypot(jnp.maximum(dxy, 0.0), above), jnp.inf)
@@ -251,7 +349,17 @@ def clearance(world: World, p_x3):
     outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
     d_box = outside + jnp.minimum(jnp.max(q, axis=-1), 0.0)
     d_box = jnp.where(world.box_valid_M, d_box, jnp.inf)
-    return jnp.minimum(jnp.min(d_tree), jnp.min(d_box))
+    d_cap = jnp.where(world.cap_valid_K, capsule_distance(world, p_x3), jnp.inf)
+    return jnp.minimum(jnp.minimum(jnp.min(d_tree), jnp.min(d_box)), jnp.min(d_cap))
+
+
+def capsule_distance(world: World, p_x3):
+    """Signed distance from a point to each capsule's surface, (K,) (padding slots included)."""
+    ab = world.cap_b_Kx3 - world.cap_a_Kx3
+    ap = p_x3 - world.cap_a_Kx3
+    len2 = jnp.sum(ab * ab, -1)
+    s = jnp.clip(jnp.sum(ap * ab, -1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+    return jnp.linalg.norm(ap - s[:, None] * ab, axis=-1) - world.cap_r_K
 
 
 def collides(world: World, p_x3, radius):
@@ -277,6 +385,13 @@ def to_mjcf(world: World, trunk: str = "cylinder", material: bool = False) -> st
     for i in np.flatnonzero(w.box_valid_M):
         (cx, cy, cz), (hx, hy, hz), yaw = w.box_center_Mx3[i], w.box_half_Mx3[i], w.box_yaw_M[i]
         geoms.append(f'<geom type="box" size="{hx} {hy} {hz}" pos="{cx} {cy} {cz}" euler="0 0 {yaw}"{mat}/>')
+    for i in np.flatnonzero(w.cap_valid_K):
+        a, b, r = w.cap_a_Kx3[i], w.cap_b_Kx3[i], w.cap_r_K[i]
+        if np.linalg.norm(b - a) < 1e-6:
+            geoms.append(f'<geom type="sphere" size="{r}" pos="{a[0]} {a[1]} {a[2]}"{mat}/>')
+        else:
+            ends = " ".join(f"{v}" for v in (*a, *b))
+            geoms.append(f'<geom type="capsule" size="{r}" fromto="{ends}"{mat}/>')
     assets = '<asset><material name="m"/></asset>' if material else ""
     body = "\n    ".join(geoms)
     return f"""<mujoco model="world">

@@ -131,7 +131,7 @@ def test_k_nearest_cover_every_tile_at_flight_attitudes(kwargs):
     for seed in range(4):
         world = forest.generate(jax.random.PRNGKey(seed), wcfg)
         pos, rot = _poses(rng, world, 64, tilt=0.45)
-        _, n_t, n_b = _renderer(cfg)(world, jnp.asarray(pos), jnp.asarray(rot))
+        _, n_t, n_b, _ = _renderer(cfg)(world, jnp.asarray(pos), jnp.asarray(rot))
         worst_t, worst_b = max(worst_t, int(n_t.max())), max(worst_b, int(n_b.max()))
     assert worst_t <= cfg.k_trees and worst_b <= cfg.k_boxes
     assert worst_t + worst_b > 3  # the scenes are not trivially empty
@@ -142,7 +142,7 @@ def test_fallback_chunks_keep_every_obstacle():
     world = forest.generate(jax.random.PRNGKey(5), forest.WorldConfig(sparsity=5.0))
     pos, rot = _poses(np.random.default_rng(3), world, 8, tilt=0.7)
     small = camera.CameraConfig(width=40, height=24, k_trees=2)
-    _, n_t, _ = _renderer(small)(world, jnp.asarray(pos), jnp.asarray(rot))
+    _, n_t, _, _ = _renderer(small)(world, jnp.asarray(pos), jnp.asarray(rot))
     assert int(n_t.max()) > 3 * small.k_trees  # several extra chunks were needed
     agree, err, _, _ = _compare(world, pos, rot, small)
     assert agree >= 0.999 and err < 1e-3
@@ -155,7 +155,7 @@ def test_pallas_casts_every_survivor_of_a_dense_tile():
     pallas = dataclasses.replace(one_tile, backend="pallas")
     world = forest.generate(jax.random.PRNGKey(5), forest.WorldConfig(sparsity=5.0))
     pos, rot = _poses(np.random.default_rng(3), world, 8, tilt=0.7)
-    _, n_t, _ = _renderer(pallas)(world, jnp.asarray(pos), jnp.asarray(rot))
+    _, n_t, _, _ = _renderer(pallas)(world, jnp.asarray(pos), jnp.asarray(rot))
     assert int(n_t.max()) > one_tile.k_trees
     agree, err, _, _ = _compare(world, pos, rot, pallas)
     assert agree >= 0.999 and err < 2e-3  # float32 at 12 m: the XLA path's error is the same 1.02 mm
