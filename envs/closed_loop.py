@@ -26,7 +26,7 @@ import numpy as np
 
 from envs import env as envlib
 from envs import expert as expertlib
-from envs import forest, quadrotor
+from envs import forest, quadrotor, scenery
 from envs import guide as guidelib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
@@ -200,6 +200,7 @@ def summarize(state_B: envlib.State, speeds_B) -> dict:
 class ExpertEvalConfig:
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     sparsities: tuple[float, ...] = (10.0, 15.0)
+    scene: str = "plain"  # envs.scenery.SCENES: "rich" flies leaning, forked, branched forests
     trials: int = 100
     seed: int = 0
     max_steps: int = 300
@@ -212,7 +213,7 @@ def main(cfg: ExpertEvalConfig) -> dict:
     results = {}
     planner = expert_planner(cfg.expert)
     for s in cfg.sparsities:
-        ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=s))
+        ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=s, **scenery.scene(cfg.scene)))
         t0 = time.perf_counter()
         trial_keys = jax.random.split(jax.random.key(cfg.seed), cfg.trials)
         keys = jnp.repeat(trial_keys, len(cfg.speeds), axis=0)

@@ -30,6 +30,27 @@ import jax.numpy as jnp
 
 from envs import forest
 
+# Named scene kinds: WorldConfig keyword sets added to a forest's sparsity. "rich" is the training and
+# test mix of section 1 of the sim-to-real issue (its test grid: train.evaluate --rich).
+SCENES = {
+    "plain": {},
+    "rich": {
+        "lean_max_deg": 15.0,
+        "fork_fraction": 0.3,
+        "branches_per_tree": 2,
+        "bush_sparsity": 40.0,
+        "rock_sparsity": 60.0,
+        "mound_sparsity": 80.0,
+    },
+}
+
+
+def scene(name: str, field: str = "scene") -> dict:
+    """The WorldConfig keywords of a named scene kind."""
+    if name not in SCENES:
+        raise ValueError(f"{field}={name!r} must be one of {tuple(SCENES)}")
+    return dict(SCENES[name])
+
 
 def _unit(azimuth, elevation):
     """Unit vectors from azimuth (about z from +x) and elevation (from the horizontal plane), (..., 3)."""

@@ -163,7 +163,7 @@ def flight_json(results: dict, stages=(), done=None) -> dict:
         }  # fmt: skip
     if done:
         out["stages_wall_s"] = {n: d["wall_s"] for n, d in done.items()}
-        outside = ("phase2_bc", "action_only", "envs.bench", "train.bench", "export.bench")  # not the recipe
+        outside = ("phase2_bc", "action_only", "evaluate_rich", "envs.bench", "train.bench", "export.bench")
         out["recipe_minutes"] = sum(d["wall_s"] for n, d in done.items() if n not in outside) / 60
     return out
 

@@ -4,8 +4,9 @@ Every planner flies the same scenes and start-goal pairs: for forest f, trial i 
 key is fold_in(fold_in(root, f), i) and the speed v, identical across planners, where root is the
 `scene_set`'s root key (envs.scenes: "test" by default, "val" for choosing checkpoints and recipes;
 training never flies either). The grid's forests are the paper's sparsities; the generalisation
-forests (`GENERALISATION`) differ from every training world in density or trunk radius. A planner
-replans every 0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
+forests (`GENERALISATION`) differ from every training world in density or trunk radius. With
+``--scene=rich`` every forest is an envs.scenery rich forest (leaning and forked trunks, branches,
+bushes, rocks, mounds), on trials of its own: that scene kind's test grid. A planner replans every 0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
 
   flowpilot       a train.phase2 run, full joint denoising (the run's sample_steps Euler steps)
   flowpilot_bc    a second FlowPilot run (`bc_run`), flown the same way: behaviour cloning alone at the
@@ -46,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import closed_loop, forest, scenes
+from envs import closed_loop, forest, scenery, scenes
 from envs import env as envlib
 from envs import expert as expertlib
 from train import common, flight_mcap
@@ -64,6 +65,7 @@ GENERALISATION = {
 }
 # Key streams of the scene set beside the forests' (which fold in sparsity * 100 or 10_000 + index).
 _REPLAN_STREAM, _INDOOR_STREAM = 1 << 20, 2 << 20
+_SCENE_STREAM = 1 << 16  # added per envs.scenery scene kind to its forests' streams
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +78,9 @@ class EvalConfig:
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     sparsities: tuple[float, ...] = (10.0, 15.0)
     generalisation: tuple[str, ...] = tuple(GENERALISATION)  # forests unlike training's; empty: none
+    # envs.scenery.SCENES: "rich" flies every forest (grid and generalisation) as a rich forest of
+    # leaning, forked and branched trunks, bushes, rocks and mounds: that scene kind's own test grid.
+    scene: str = "plain"
     trials: int = 50  # per cell: 50 give a 95 % interval of about +-8 points at 90 %
     scene_set: str = "test"  # envs.scenes: "test" for the headline, "val" to choose checkpoints
     seed: int = 0
@@ -104,6 +109,7 @@ class EvalConfig:
         if self.flights_mcap < 0:
             raise ValueError(f"EvalConfig.flights_mcap={self.flights_mcap} must be >= 0")
         scenes.check(self.scene_set, "EvalConfig.scene_set")
+        scenery.scene(self.scene, "EvalConfig.scene")
         if not self.sensing or set(self.sensing) - set(SENSING):
             raise ValueError(f"EvalConfig.sensing={self.sensing!r}: one or more of {SENSING}")
         if not self.onboard_ms > 0:
@@ -173,8 +179,10 @@ def forests(cfg: EvalConfig) -> list[Forest]:
     specs = [("grid", f"{s:g}", {"sparsity": s}, int(round(s * 100))) for s in cfg.sparsities]
     specs += [("generalisation", g, GENERALISATION[g], 10_000 + list(GENERALISATION).index(g))
               for g in cfg.generalisation]  # fmt: skip
+    extra = scenery.scene(cfg.scene)
+    offset = _SCENE_STREAM * list(scenery.SCENES).index(cfg.scene)  # each scene kind its own trials
     n_max = max(forest.WorldConfig(**kw).n_target for _, _, kw, _ in specs)
-    return [Forest(g, label, forest.WorldConfig(**kw, max_trees=n_max), stream)
+    return [Forest(g, label, forest.WorldConfig(**kw, **extra, max_trees=n_max), stream + offset)
             for g, label, kw, stream in specs]  # fmt: skip
 
 

@@ -192,6 +192,13 @@ class PipelineConfig:
     # cores), mixed in by the pyramid's weights. The paper's 8 flight-hours: 1024 worlds x 3 segments.
     level1_segments: int = 0  # shards of level-1 stereo data (level1_worlds x segment_steps); 0: none
     level1_worlds: int = 1024  # envs.generate --level=1: parallel worlds
+    # The paper's middle level is also the geometrically complex one: level-1 flights fly this
+    # envs.scenery scene kind ("rich": leaning, forked, branched trunks, bushes, rocks, mounds).
+    level1_scene: str = "rich"
+    # Level-0 (ideal depth) flights in rich forests, joined to the base data: rich_worlds x
+    # segment_steps replans per shard; 0: none.
+    rich_segments: int = 0
+    rich_worlds: int = 256
     vae: TrainBox = TrainBox(steps=3000, batch_size=64, minutes=3.5, timeout_s=600)
     distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
     phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
@@ -214,6 +221,10 @@ class PipelineConfig:
     eval_indoor: bool = True  # train.evaluate: also the zero-shot indoor layouts
     eval_generalisation: bool = True  # train.evaluate: also the forests unlike training's
     sensing: tuple[str, ...] = ("ideal",)  # train.evaluate: add "realistic" for onboard-realistic sensing
+    # train.evaluate --scene=rich: the rich forests' own test grid (the same planners, trials and
+    # speeds; no generalisation forests, no indoor) in root/eval_rich, after the headline grid and
+    # outside the recipe's minutes.
+    eval_rich: bool = False
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     evaluate_timeout_s: float = 600.0
     bench: bool = False  # also run envs.bench, train.bench and export.bench, results under root/bench
@@ -229,8 +240,8 @@ _QUICK_BOXES = dict(
 )
 
 PRESETS = {
-    "gpu": PipelineConfig(minutes=24.0),
-    "base": PipelineConfig(minutes=24.0),
+    "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
+    "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     "quick": PipelineConfig(
         root="runs/quick",
         presets="quick",
@@ -301,7 +312,8 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     root, p = cfg.root, cfg.presets
     path = lambda *parts: os.path.join(root, *parts)  # noqa: E731
     level1 = (path("data_l1"),) if cfg.level1_segments else ()
-    data = common.DataConfig(sim=(path("data"),), photoreal=level1, cache_dir=path("cache"))
+    sim = (path("data"),) + ((path("data_rich"),) if cfg.rich_segments else ())
+    data = common.DataConfig(sim=sim, photoreal=level1, cache_dir=path("cache"))
     model = M.PRESETS[cfg.model]
     gen = dataclasses.replace(
         generate.PRESETS[p], out_dir=path("data"), worlds=cfg.worlds, segments=cfg.segments,
@@ -309,8 +321,13 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     )  # fmt: skip
     gen_l1 = None if not cfg.level1_segments else dataclasses.replace(
         gen, out_dir=path("data_l1"), level=1, stereo=True, worlds=cfg.level1_worlds,
-        segments=cfg.level1_segments, chunk_steps=10,
+        segments=cfg.level1_segments, chunk_steps=10, env=_scene_env(gen.env, cfg.level1_scene),
         d455=dataclasses.replace(gen.d455, threads=os.cpu_count() or 1),  # matching on every core
+    )  # fmt: skip
+    # Its own seed: the rich worlds' keys (and world ids) are not the base data's.
+    gen_rich = None if not cfg.rich_segments else dataclasses.replace(
+        gen, out_dir=path("data_rich"), worlds=cfg.rich_worlds, segments=cfg.rich_segments,
+        seed=gen.seed + 1, env=_scene_env(gen.env, "rich"),
     )  # fmt: skip
     vae_cfg = _train_cfg(vae.PRESETS[p], cfg, path("vae"), cfg.vae, data, vae=fvae.PRESETS[cfg.vae_model])
     enc_cfg = _train_cfg(distill.PRESETS[p], cfg, path("distill"), cfg.distill, data, vae_run=path("vae"),
@@ -375,8 +392,11 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         Stage("phase2", f"Phase 2 in {p2.run_dir}", _trainer("phase2"), p2, cfg.phase2.timeout_s),
         *rounds,
     ]
+    if gen_rich is not None:
+        what = f"expert data in rich forests in {gen_rich.out_dir}"
+        stages.insert(1, Stage("generate_rich", what, generate.main, gen_rich, cfg.generate_timeout_s))
     if gen_l1 is not None:
-        what = f"level-1 stereo data in {gen_l1.out_dir}"
+        what = f"level-1 stereo data ({cfg.level1_scene} scenes) in {gen_l1.out_dir}"
         stages.insert(1, Stage("generate_l1", what, generate.main, gen_l1, cfg.generate_timeout_s))
     candidates = [path("phase2")] + [st.cfg.run_dir for st in rounds if st.name.startswith("phase2_agg")]
     if cfg.choose_trials > 0 and len(candidates) > 1:
@@ -400,9 +420,25 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     stages.append(
         Stage("evaluate", f"the closed-loop grid in {ev.out_dir}", evaluate.main, ev, cfg.evaluate_timeout_s)
     )
+    if cfg.eval_rich:
+        ev_rich = dataclasses.replace(ev, scene="rich", out_dir=path("eval_rich"), generalisation=(),
+                                      indoor=False, figures=False, flights_mcap=0)  # fmt: skip
+        what = f"the rich forests' closed-loop grid in {ev_rich.out_dir}"
+        stages.append(Stage("evaluate_rich", what, evaluate.main, ev_rich, cfg.evaluate_timeout_s, False))
     if cfg.bench:
         stages += _bench_stages(cfg)
     return stages
+
+
+def _scene_env(env, name: str):
+    """`env` with its world made the envs.scenery scene kind ``name``."""
+    from envs import scenery
+
+    try:
+        extra = scenery.scene(name, "--level1_scene")
+    except ValueError as err:
+        raise cli.ConfigError(str(err)) from None
+    return dataclasses.replace(env, world=dataclasses.replace(env.world, **extra))
 
 
 def action_only_box(cfg: PipelineConfig) -> TrainBox:
@@ -521,7 +557,7 @@ def at_start(st: Stage, stages: list, done: dict, chosen: dict, spend: budget.Bu
         cfg = equal(st.cfg, stages, done)
         limit = st.timeout_s and max(st.timeout_s, 60 * cfg.loop.max_minutes + budget.STAGE_MARGIN_S)
         st = st._replace(cfg=cfg, timeout_s=limit)
-    if st.name == "evaluate":
+    if st.name in ("evaluate", "evaluate_rich"):
         ev = st.cfg
         if "action_only" in done and done["action_only"]["status"] != "ok":
             planners = tuple(x for x in ev.planners if x != "action_only")
@@ -564,6 +600,10 @@ def main(cfg: PipelineConfig) -> dict:
 
         with open(results_path) as f:
             flight = eval_report.flight_json(json.load(f), stages, done)
+        rich_path = os.path.join(cfg.root, "eval_rich", "results.json")
+        if done.get("evaluate_rich", {}).get("status") == "ok" and os.path.isfile(rich_path):
+            with open(rich_path) as f:
+                flight["rich_grid"] = eval_report.flight_json(json.load(f))["test_grid"]
         if spend is not None:  # what --minutes gave each training stage
             flight.update(budget_minutes=cfg.minutes, allotted=spend.allotted)
         common.write_json_atomic(os.path.join(cfg.root, "flight.json"), flight)
