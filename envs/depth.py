@@ -193,11 +193,10 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraCon
             sc, cfg.k_boxes, lambda i: ray_boxes(cam_pos_x3, d, ctr[i], half[i], yaw[i]), n_pix
         )
     )(score_b, dirs_3xTxP)
-    ca, cb, cr = world.cap_a_Kx3, world.cap_b_Kx3, world.cap_r_K
+    # jnp: a world built without capsules holds numpy padding, which a traced index cannot take.
+    ca, cb, cr = (jnp.asarray(x) for x in (world.cap_a_Kx3, world.cap_b_Kx3, world.cap_r_K))
     t_cap, n_caps = jax.vmap(
-        lambda sc, d: _cast(
-            sc, cfg.k_caps, lambda i: ray_capsules(cam_pos_x3, d, ca[i], cb[i], cr[i]), n_pix
-        )
+        lambda sc, d: _cast(sc, cfg.k_caps, lambda i: ray_capsules(cam_pos_x3, d, ca[i], cb[i], cr[i]), n_pix)
     )(score_c, dirs_3xTxP)
     t = jnp.minimum(jnp.minimum(jnp.minimum(t_ground, t_tree), t_box), t_cap)
     depth = jnp.where(t <= cfg.max_range, t, 0.0).astype(jnp.float32)

@@ -211,5 +211,6 @@ def render_with_stats(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraCon
         interpret=interpret,
         compiler_params=params,
         name="depth_tiles",
-    )(_camera_record(world, cam_pos_x3, cam_R_3x3), mu, mv, trees, torder, boxes, border, caps, corder, counts)
+    )(_camera_record(world, cam_pos_x3, cam_R_3x3), mu, mv, trees, torder, boxes, border, caps, corder,
+      counts)  # fmt: skip
     return camera.untile(out[:, :n_pix], cfg), tcount, bcount, ccount

@@ -96,7 +96,9 @@ def _branches(key, base_Nx3, axis_Nx3, r_N, cfg: forest.WorldConfig):
     k_h, k_az, k_el, k_len, k_r = jax.random.split(key, 5)
     u = lambda kk, lohi: jax.random.uniform(kk, (n, k), minval=lohi[0], maxval=lohi[1])  # noqa: E731
     height = u(k_h, cfg.branch_height)
-    start = base_Nx3[:, None] + (height + r_N[:, None])[..., None] / axis_Nx3[:, None, 2:3] * axis_Nx3[:, None]
+    start = (
+        base_Nx3[:, None] + (height + r_N[:, None])[..., None] / axis_Nx3[:, None, 2:3] * axis_Nx3[:, None]
+    )
     d = _unit(u(k_az, (0.0, 2 * math.pi)), jnp.radians(u(k_el, (-15.0, 40.0))))
     end = start + (u(k_len, cfg.branch_length) + r_N[:, None])[..., None] * d
     return start, end, u(k_r, cfg.branch_radius)

@@ -208,3 +208,20 @@ def test_evaluate_reports_progress_skips_figures_and_writes_flights(tmp_path, mo
     np.testing.assert_allclose([xyz(p.pose.position) for p in path.poses], want, rtol=1e-6)
     check_markers(topics[fm.TOPIC_OBSTACLES][0][2].markers, jax.tree.map(lambda a: a[0], state.world), 1.0)
     assert len(topics[fm.TOPIC_DEPTH]) == n + 1 and len(topics[fm.TOPIC_PLAN]) == n
+
+
+def test_the_rich_grid_flies_rich_forests_on_trials_of_its_own():
+    plain = evaluate.EvalConfig(sparsities=(10.0, 15.0), trials=2, generalisation=("thin",))
+    rich = dataclasses.replace(plain, scene="rich")
+    fp, fr = evaluate.forests(plain), evaluate.forests(rich)
+    assert not any(f.world.rich for f in fp) and all(f.world.rich for f in fr)
+    assert [f.world.sparsity for f in fr] == [f.world.sparsity for f in fp]  # the same grid cells
+    assert fr[-1].world.radius_max == fp[-1].world.radius_max == 0.10  # generalisation kept
+    assert {f.world.n_caps for f in fr} == {fr[0].world.n_caps}  # one shape: one compiled loop
+    for a, b in zip(fp, fr, strict=True):
+        ka, kb = (
+            np.asarray(jax.random.key_data(evaluate.scenes_of(c, f)[0])) for c, f in ((plain, a), (rich, b))
+        )
+        assert not np.array_equal(ka, kb)
+    with pytest.raises(ValueError, match="EvalConfig.scene='jungle'"):
+        evaluate.EvalConfig(scene="jungle")

@@ -75,10 +75,11 @@ def test_phase2_hyperparameters_match_train_phase2():
 def test_gpu_preset_keeps_the_time_boxes():
     st = _stages(dataclasses.replace(pipeline.PRESETS["gpu"], with_action_only=True))
     boxes = {n: s.timeout_s for n, s in st.items()}
-    assert boxes == {"generate": 420, "vae": 600, "distill": 300, "phase1": 900, "phase2": 900,
+    assert boxes == {"generate": 420, "generate_rich": 420, "vae": 600, "distill": 300, "phase1": 900,
+                     "phase2": 900,
                      "dagger1": 300, "phase2_agg1": 600, "dagger2": 300, "phase2_agg2": 600,
                      "choose": 600, "phase2_bc": 1800, "action_only": 900 + 900 + 600 + 600,
-                     "evaluate": 600}  # fmt: skip
+                     "evaluate": 600, "evaluate_rich": 600}  # fmt: skip
     assert st["action_only"].cfg.loop.max_minutes == 2.5 + 5.0 + 1.5 + 1.5  # the full model's minutes
     minutes = {n: st[n].cfg.loop.max_minutes for n in ("vae", "phase1", "phase2")}
     assert minutes == {"vae": 3.5, "phase1": 2.5, "phase2": 5.0}
@@ -176,6 +177,24 @@ def test_level_one_data_join_every_training_stage(tmp_path):
     for name in ("vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_bc"):
         assert st[name].cfg.data.photoreal == (l1.out_dir,), name
     assert "generate_l1" not in _stages(dataclasses.replace(QUICK, root=str(tmp_path)))
+
+
+def test_rich_forests_join_the_base_data_and_get_their_own_grid(tmp_path):
+    cfg = dataclasses.replace(QUICK, root=str(tmp_path), rich_segments=1, rich_worlds=4, eval_rich=True,
+                              level1_segments=1)  # fmt: skip
+    st = _stages(cfg)
+    rich, l1 = st["generate_rich"].cfg, st["generate_l1"].cfg
+    assert rich.env.world.rich and rich.worlds == 4 and rich.seed != st["generate"].cfg.seed
+    assert l1.env.world.rich and not st["generate"].cfg.env.world.rich  # the pyramid's middle level
+    for name in ("vae", "phase1", "phase2", "phase2_agg1", "phase2_bc"):
+        assert rich.out_dir in st[name].cfg.data.sim, name
+    ev, ev_rich = st["evaluate"].cfg, st["evaluate_rich"].cfg
+    assert (ev.scene, ev_rich.scene) == ("plain", "rich") and ev_rich.planners == ev.planners
+    assert ev_rich.out_dir == str(tmp_path / "eval_rich") and not st["evaluate_rich"].required
+    plain = _stages(dataclasses.replace(cfg, level1_scene="plain"))["generate_l1"].cfg
+    assert not plain.env.world.rich
+    with pytest.raises(cli.ConfigError, match="level1_scene='moon'"):
+        _stages(dataclasses.replace(cfg, level1_scene="moon"))
 
 
 def test_every_stage_is_checked_before_the_first_runs(tmp_path, monkeypatch):

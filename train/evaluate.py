@@ -6,7 +6,8 @@ key is fold_in(fold_in(root, f), i) and the speed v, identical across planners, 
 training never flies either). The grid's forests are the paper's sparsities; the generalisation
 forests (`GENERALISATION`) differ from every training world in density or trunk radius. With
 ``--scene=rich`` every forest is an envs.scenery rich forest (leaning and forked trunks, branches,
-bushes, rocks, mounds), on trials of its own: that scene kind's test grid. A planner replans every 0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
+bushes, rocks, mounds), on trials of its own: that scene kind's test grid. A planner replans every
+0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
 
   flowpilot       a train.phase2 run, full joint denoising (the run's sample_steps Euler steps)
   flowpilot_bc    a second FlowPilot run (`bc_run`), flown the same way: behaviour cloning alone at the
