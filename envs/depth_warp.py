@@ -54,6 +54,9 @@ def _quiet_warp() -> None:
 
 def scene_xml(wcfg: forest.WorldConfig, cam: CameraConfig) -> str:
     """The shared MJCF: ground, tree and box slots (placeholder sizes), a mocap camera."""
+    if wcfg.rich:  # its slots are cylinders and boxes only
+        raise ValueError("envs.depth_warp renders trunk and box slots only: WorldConfig.rich worlds "
+                         "(capsules) need envs.depth or envs.depth_pallas")  # fmt: skip
     geoms = ['<geom name="ground" type="plane" size="0 0 1"/>']
     geoms += [f'<geom name="tree{i}" type="cylinder" size="0.3 1" pos="0 0 {_BURIED_Z}"/>' for i in
               range(wcfg.n_trees)]  # fmt: skip

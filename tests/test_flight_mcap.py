@@ -209,3 +209,30 @@ def test_a_recorded_closed_loop_flight_round_trips(tmp_path):
     # write_batch wrote this flight, with outcome and time added to its metadata.
     topics = check_flight(paths[0], dataclasses.replace(flight, meta=meta))
     check_markers(topics[fm.TOPIC_OBSTACLES][0][2].markers, jax.tree.map(lambda a: a[1], state.world), 1.0)
+
+
+def test_capsules_show_as_cylinders_along_their_segments():
+    """A rich forest's capsules: the marker's z axis (scipy's rotation of its quaternion) lies along the
+    segment, centred on it, as long as it; spheres (bushes, mounds) are spheres of their radius."""
+    from scipy.spatial.transform import Rotation
+
+    from envs import scenery
+
+    wcfg = forest.WorldConfig(sparsity=15.0, **scenery.scene("rich"))
+    w = jax.tree.map(np.asarray, forest.generate(jax.random.PRNGKey(4), wcfg))
+    caps = [m for m in fm.obstacle_markers(w, 1.0) if m.ns == "capsules"]
+    assert [m.id for m in caps] == np.flatnonzero(w.cap_valid_K).tolist()
+    n_cyl = 0
+    for m in caps:
+        a, b, r = w.cap_a_Kx3[m.id], w.cap_b_Kx3[m.id], w.cap_r_K[m.id]
+        if np.allclose(a, b):
+            assert m.type == fm.SPHERE and m.scale == pytest.approx((2 * r,) * 3)
+            continue
+        qw, qx, qy, qz = m.quat_wxyz
+        z_axis = Rotation.from_quat([qx, qy, qz, qw]).apply([0.0, 0.0, 1.0])
+        seg = (b - a) / np.linalg.norm(b - a)
+        np.testing.assert_allclose(z_axis, seg, atol=1e-5)
+        np.testing.assert_allclose(m.pos, 0.5 * (a + b), rtol=1e-6)
+        assert m.type == fm.CYLINDER and m.scale[2] == pytest.approx(np.linalg.norm(b - a), rel=1e-6)
+        n_cyl += 1
+    assert n_cyl > 50 and len(caps) > n_cyl

@@ -168,6 +168,23 @@ def test_level_one_writes_stereo_depth_with_the_truth_alongside(tmp_path):
         w.add(episode_batch(np.random.default_rng(0), 2))
 
 
+def test_rich_forests_reach_the_written_frames(tmp_path):
+    """A generation in envs.scenery's rich forests writes whole episodes whose frames are not the
+    plain forests' of the same seed, and records the scene in its config."""
+    from envs import scenery
+
+    rich_env = dataclasses.replace(CFG.env, world=forest.WorldConfig(**scenery.scene("rich")))
+    frames = {}
+    for name, env in (("plain", CFG.env), ("rich", rich_env)):
+        cfg = dataclasses.replace(CFG, out_dir=str(tmp_path / name), segments=1, env=env)
+        summary = generate.main(cfg)
+        (path,) = mcap_shards.list_complete_shards(cfg.out_dir, 0)
+        frames[name], idx, fields = mcap_shards.read_shard_frames(path)
+        assert summary["samples"] == len(idx) > 0 and np.isfinite(frames[name]).all()
+    assert frames["rich"].shape == frames["plain"].shape and not np.allclose(frames["rich"], frames["plain"])
+    assert '"lean_max_deg": 15.0' in generate.config_json(dataclasses.replace(CFG, env=rich_env))
+
+
 def test_expert_flies_closed_loop():
     cfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=10.0))
     keys = jax.random.split(jax.random.key(5), 4)

@@ -297,6 +297,16 @@ def figures(results: dict, traces: dict, planners: dict, cfg) -> None:
         trees = world.trees_Nx3[b][world.tree_valid_N[b]]
         for x, y, r in trees:
             ax0.add_patch(plt.Circle((x, y), r, color="0.4"))
+        keep = world.cap_valid_K[b]  # a rich forest's capsules, seen from above
+        for a, e, r in zip(
+            world.cap_a_Kx3[b][keep], world.cap_b_Kx3[b][keep], world.cap_r_K[b][keep], strict=True
+        ):
+            if r > 2.0:  # a mound: its cap's outline on the ground
+                ax0.add_patch(plt.Circle(a[:2], np.sqrt(max(r * r - a[2] ** 2, 0.0)), color="0.85", zorder=0))
+            elif np.allclose(a, e):
+                ax0.add_patch(plt.Circle(a[:2], r, color="0.55"))
+            else:
+                ax0.plot([a[0], e[0]], [a[1], e[1]], color="0.4", lw=max(0.5, 40 * r), solid_capstyle="round")
         ax0.plot(pos[:, 0], pos[:, 1], "r-", lw=2, label=f"{name} (sparsity {s})")
         ax0.plot(*world.start_x3[b][:2], "go")
         ax0.plot(*world.goal_x3[b][:2], "b*", ms=12)

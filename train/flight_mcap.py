@@ -163,7 +163,8 @@ def encode_markers(stamp_ns: int, frame_id: str, markers: list[Marker]) -> bytes
 
 
 def obstacle_markers(world: forest.World, goal_radius: float) -> list[Marker]:
-    """One marker per valid trunk and box of one (unbatched) world, plus start and goal."""
+    """One marker per valid trunk, box and capsule of one (unbatched) world, plus start and goal. A
+    capsule shows as a cylinder along its segment (a sphere when its ends meet)."""
     w = jax.tree.map(np.asarray, world)
     h = float(w.tree_h)
     out = []
@@ -175,6 +176,20 @@ def obstacle_markers(world: forest.World, goal_radius: float) -> list[Marker]:
         q = tuple(geo.yaw_quat(float(w.box_yaw_M[i])).tolist())
         out.append(Marker("boxes", int(i), CUBE, tuple(w.box_center_Mx3[i]), q,
                           tuple(2 * w.box_half_Mx3[i]), (0.6, 0.6, 0.65, 1.0)))  # fmt: skip
+    for i in np.flatnonzero(w.cap_valid_K):
+        a, b, r = w.cap_a_Kx3[i].astype(np.float64), w.cap_b_Kx3[i].astype(np.float64), float(w.cap_r_K[i])
+        length = float(np.linalg.norm(b - a))
+        bark = (0.45, 0.32, 0.2, 1.0)
+        if length < 1e-6:
+            out.append(
+                Marker("capsules", int(i), SPHERE, tuple(a), _IDENTITY, (2 * r,) * 3, (0.3, 0.5, 0.25, 1.0))
+            )
+            continue
+        u = (b - a) / length
+        q = np.array([1.0 + u[2], -u[1], u[0], 0.0])  # wxyz: turns the marker's z onto the segment
+        q = q / np.linalg.norm(q) if q[0] > 1e-9 else np.array([0.0, 1.0, 0.0, 0.0])
+        out.append(Marker("capsules", int(i), CYLINDER, tuple(0.5 * (a + b)), tuple(q.tolist()),
+                          (2 * r, 2 * r, length), bark))  # fmt: skip
     d = 2 * goal_radius
     out.append(Marker("goal", 0, SPHERE, tuple(w.goal_x3), _IDENTITY, (d, d, d), (0.1, 0.8, 0.2, 0.4)))
     start = Marker("start", 0, SPHERE, tuple(w.start_x3), _IDENTITY, (0.3, 0.3, 0.3), (0.2, 0.4, 1.0, 0.8))
