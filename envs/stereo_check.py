@@ -5,6 +5,8 @@ rate, relative error by distance, at 4 m (the data sheet: RMS < 2 %), and at dep
 The command renders frames from random poses in training-set forests (envs.scenes stream
 STEREO_STREAM, far from the streams envs.generate and train.dagger fly), writes the statistics as JSON
 (command, date, device, commit) and a figure: true depth, stereo depth, error map, error by distance.
+With ``--fit_noise=true`` (default) it also fits the realistic profile's noise model to these frames
+(envs.sensing_fit) and records the fitted parameters and both models' statistics side by side.
 
 Shape legend: B frames, h x w output depth (96 x 160).
 """
@@ -101,6 +103,7 @@ class RunConfig:
     stereo: StereoConfig = StereoConfig()
     out: str = "results/stereo.json"
     figure: str = "results/stereo.png"  # "" for none
+    fit_noise: bool = True  # also fit envs.sensing's noise model to these frames (envs.sensing_fit)
 
     def __post_init__(self):
         for name in ("frames", "batch"):
@@ -182,6 +185,20 @@ def _figure(path: str, stereo_hxw, truth_hxw, stats: dict, max_range: float) -> 
     return f"figure written to {path}"
 
 
+def noise_model_record(stereo_b, truth_b, stats: dict, max_range: float) -> dict:
+    """envs.sensing_fit on these frames: the fitted parameters, the search, and the stereo statistics
+    beside the fitted model's and the current default's."""
+    from envs import sensing, sensing_fit
+
+    fitted, search = sensing_fit.fit(stereo_b, truth_b)
+    out = {"fitted": {**dataclasses.asdict(fitted.depth), "edge_fatten_px": fitted.edge_fatten_px},
+           "search": search}  # fmt: skip
+    for name, cfg in (("fitted", fitted), ("default", sensing.SensingConfig())):
+        model = statistics(sensing_fit.model_depth(truth_b, cfg), truth_b, max_range)
+        out[f"stereo_vs_{name}"] = sensing_fit.compare(stats, model)
+    return out
+
+
 def main(cfg: RunConfig) -> dict:
     import time
 
@@ -224,6 +241,8 @@ def main(cfg: RunConfig) -> dict:
         },
         "statistics": stats,
     }
+    if cfg.fit_noise:
+        result["noise_model"] = noise_model_record(stereo_b, truth_b, stats, sc.max_range)
     os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
     with open(cfg.out + ".tmp", "w") as f:
         json.dump(result, f, indent=1)
@@ -231,6 +250,14 @@ def main(cfg: RunConfig) -> dict:
     if cfg.figure:
         result["figure"] = _figure(cfg.figure, stereo_b[0], truth_b[0], stats, sc.max_range)
         print(f"stereo_check: {result['figure']}")
+    if cfg.fit_noise:
+        nm = result["noise_model"]
+        print(
+            "stereo_check: noise model fitted: " + ", ".join(f"{k} {v:.4g}" for k, v in nm["fitted"].items())
+        )
+        for k, (st, md) in nm["stereo_vs_fitted"].items():
+            print(f"stereo_check:   {k:24s} stereo {st if st is None else round(st, 4)}  "
+                  f"model {md if md is None else round(md, 4)}")  # fmt: skip
     a, f4, nan = stats["all"], stats["at_4m"], float("nan")
     per = 1e3 / cfg.frames
     print(
