@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from envs import camera, controller, depth, env, forest, quadrotor
+from envs import camera, controller, depth, env, forest, quadrotor, scenery
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
 from fpjax import trace_summary
@@ -126,8 +126,8 @@ def _other_backend(cam, worlds, pos_Bx3, quat_Bx4, render_b, reps: int, profile_
 
 
 def run(world_counts, reps: int, baseline_max: int, sparsity: float, progress=None, depth_only=False,
-        warp=False, profile_dir="", compare=False, backend="auto"):  # fmt: skip
-    wcfg = forest.WorldConfig(sparsity=sparsity)
+        warp=False, profile_dir="", compare=False, backend="auto", scene="plain"):  # fmt: skip
+    wcfg = forest.WorldConfig(sparsity=sparsity, **scenery.scene(scene))
     cam = camera.CameraConfig(backend=backend)
     ecfg = env.EnvConfig(world=wcfg, camera=cam)
     qcfg, ccfg = ecfg.quad, ecfg.control
@@ -189,6 +189,7 @@ class BenchConfig:
     reps: int = 5  # timed repetitions per measurement
     baseline_max: int = 1024  # world cap of the brute-force baseline (its memory is B x pixels x geoms)
     sparsity: float = 10.0  # the forests' WorldConfig.sparsity
+    scene: str = "plain"  # envs.scenery.SCENES: "rich" times the rich forests (capsules, rocks, mounds)
     depth_only: bool = False  # skip the physics and env columns
     warp: bool = False  # also time envs.depth_warp (needs the warp extra)
     backend: str = "auto"  # the renderer, CameraConfig.backend: auto, xla or pallas
@@ -200,6 +201,7 @@ class BenchConfig:
             raise ValueError(f"backend must be auto, xla or pallas, got {self.backend!r}")
         if self.compare not in ("auto", "on", "off"):
             raise ValueError(f"compare must be auto, on or off, got {self.compare!r}")
+        scenery.scene(self.scene, "BenchConfig.scene")
         if not self.worlds or min(self.worlds) < 1 or self.reps < 1 or self.baseline_max < 1:
             raise ValueError("worlds, reps and baseline_max must be >= 1")
 
@@ -217,8 +219,9 @@ def main(cfg: BenchConfig):
     main_be, other_be = _backends(cam)
     print(
         f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}); depth {cam.width}x"
-        f"{cam.height}, sparsity {cfg.sparsity}, renderer {main_be} (backend={cfg.backend}); baseline: "
-        "mjx.ray per pixel over every geom (capsule trunks + ground) of the batch's first world"
+        f"{cam.height}, sparsity {cfg.sparsity} ({cfg.scene}), renderer {main_be} (backend={cfg.backend}); "
+        "baseline: mjx.ray per pixel over every geom (capsule trunks, boxes, capsules, spheres + ground) "
+        "of the batch's first world"
     )
     head = f"{'worlds':>7} {'depth fr/s':>12} {'physics st/s':>13} {'env st/s':>10} "
     head += f"{'base worlds':>11} {'base fr/s':>10} {'speed-up':>9} {'warp fr/s':>10} "
@@ -245,6 +248,7 @@ def main(cfg: BenchConfig):
         profile_dir=cfg.profile_dir,
         compare=cfg.compare == "on" or (cfg.compare == "auto" and jax.default_backend() == "gpu"),
         backend=cfg.backend,
+        scene=cfg.scene,
     )
     return rows
 
