@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import camera, forest, scenes
+from envs import camera, forest, scenes, sensing_fit
 from envs.stereo import StereoConfig, ir_pair_batch, stereo_from_ir_batch, truth_from_z
 
 STEREO_STREAM = 0x57E0  # scenes.stream_key path of this module's poses: far from generate/dagger streams
@@ -188,7 +188,7 @@ def _figure(path: str, stereo_hxw, truth_hxw, stats: dict, max_range: float) -> 
 def noise_model_record(stereo_b, truth_b, stats: dict, max_range: float) -> dict:
     """envs.sensing_fit on these frames: the fitted parameters, the search, and the stereo statistics
     beside the fitted model's and the current default's."""
-    from envs import sensing, sensing_fit
+    from envs import sensing
 
     fitted, search = sensing_fit.fit(stereo_b, truth_b)
     out = {"fitted": {**dataclasses.asdict(fitted.depth), "edge_fatten_px": fitted.edge_fatten_px},

@@ -167,3 +167,8 @@ def test_cli_writes_json(tmp_path):
     assert saved["frames"] == 2 and saved["device"] == "CPU" and saved["scene_set"] == "train"
     assert 0 < saved["statistics"]["all"]["fill_rate"] <= 1
     assert result["timing"]["match_s_per_frame"] > 0
+    nm = saved["noise_model"]  # the realistic profile's noise model fitted to these frames
+    assert set(nm) == {"fitted", "search", "stereo_vs_fitted", "stereo_vs_default"}
+    assert nm["fitted"]["edge_dropout"] in stereo_check.sensing_fit.DROPOUTS
+    fill_stereo, fill_model = nm["stereo_vs_fitted"]["fill_elsewhere"]
+    assert fill_model == pytest.approx(fill_stereo, abs=0.03)
