@@ -9,7 +9,8 @@ The D455 is an active IR stereo pair (95 mm baseline) with an emitter between th
      soft saturation and sensor noise. No return (sky, beyond `ir_range`) reads dark. Emitter shadows
      are not modelled (the emitter lights every surface that a camera sees).
   2. `match` runs OpenCV's semi-global matcher on the uint8 pair (frames in a thread pool: cv2 frees
-     the GIL), `disparity_to_depth` turns disparity into z = f_px B / d with the D455's range limits
+     the GIL), or with ``matcher="jax"`` envs.stereo_sgm matches a batch of frames on the device;
+     `disparity_to_depth` turns disparity into z = f_px B / d with the D455's range limits
      (min from the largest searched disparity, max = `max_range`; invalid reads 0.0), and
      fpjax.base.depth_preprocess.preprocess_depth (the very function train.rosbag applies to real
      bags) resizes to 160x96 and fills small holes.
@@ -79,6 +80,13 @@ class StereoConfig:
     # around SGBM's integer disparity is close to unbiased. 0 turns the refinement off.
     refine_window: int = 9
     threads: int = 2
+    # "sgbm": OpenCV on the host's cores (`threads`); "jax": envs.stereo_sgm, the same kind of matcher
+    # (pre-filtered SAD, 4-path SGM, uniqueness, left-right check, the SSD re-fit) jitted over
+    # `jax_batch` frames at a time on the default device; "auto": jax on a GPU, sgbm elsewhere.
+    matcher: str = "auto"
+    jax_batch: int = 32
+    sgm_p1: float = 800.0  # the jax matcher's SGM penalties (SAD units: block_size^2 x pre-filter)
+    sgm_p2: float = 3200.0
 
     def __post_init__(self):
         positive = ("baseline_m", "hfov_deg", "max_range", "ir_range", "dot_pitch_px", "dot_sigma_px")
@@ -99,6 +107,10 @@ class StereoConfig:
         ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"StereoConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if self.matcher not in ("sgbm", "jax", "auto"):
+            raise ValueError(f"StereoConfig.matcher={self.matcher!r} must be 'sgbm', 'jax' or 'auto'")
+        if self.jax_batch < 1:
+            raise ValueError(f"StereoConfig.jax_batch={self.jax_batch!r} must be >= 1")
         if not 0 < self.hfov_deg < 180:
             raise ValueError(f"StereoConfig.hfov_deg={self.hfov_deg!r} must be in (0, 180)")
         if self.ir_range < self.max_range:
@@ -323,7 +335,7 @@ def refine_subpixel(left_u8_HxW, right_u8_HxW, disp16_HxW, cfg: StereoConfig) ->
 def _band(disp16_HxW, cfg: StereoConfig):
     """Where the match window reaches past the right image's left edge (into match's padding)."""
     half = max(cfg.block_size, cfg.refine_window) // 2
-    return np.arange(disp16_HxW.shape[1]) - disp16_HxW / 16.0 < half
+    return np.arange(disp16_HxW.shape[-1]) - disp16_HxW / 16.0 < half
 
 
 def disparity_to_depth(disp16_HxW: np.ndarray, cfg: StereoConfig) -> np.ndarray:
@@ -353,10 +365,46 @@ def stereo_from_ir(left_u8_HxW, right_u8_HxW, cfg: StereoConfig) -> np.ndarray:
     return depth_preprocess.preprocess_depth(z, 1.0, depth_config(cfg))
 
 
+def uses_jax_matcher(cfg: StereoConfig) -> bool:
+    return cfg.matcher == "jax" or (cfg.matcher == "auto" and jax.default_backend() == "gpu")
+
+
+def sgm_config(cfg: StereoConfig):
+    """The jax matcher's config, derived from this one's matching fields."""
+    from envs import stereo_sgm
+
+    return stereo_sgm.SGMConfig(
+        num_disparities=cfg.num_disparities, p1=cfg.sgm_p1, p2=cfg.sgm_p2,
+        uniqueness_ratio=cfg.uniqueness_ratio, disp12_max_diff=cfg.disp12_max_diff,
+        block_size=cfg.block_size, pre_filter_cap=float(cfg.pre_filter_cap), refine_window=cfg.refine_window,
+    )  # fmt: skip
+
+
+def match_batch_jax(left_u8_BxHxW, right_u8_BxHxW, cfg: StereoConfig) -> np.ndarray:
+    """envs.stereo_sgm's disparity of every frame, `jax_batch` frames per call (the last call padded to
+    the same shape: one compile), with `match`'s left band removed: int16 (B, H, W) in 1/16 px."""
+    from envs import stereo_sgm
+
+    scfg, n, k = sgm_config(cfg), len(left_u8_BxHxW), cfg.jax_batch
+    out = []
+    for lo in range(0, n, k):
+        l, r = left_u8_BxHxW[lo : lo + k], right_u8_BxHxW[lo : lo + k]
+        pad = ((0, k - len(l)), (0, 0), (0, 0)) if n > k else ((0, 0),) * 3
+        disp = np.asarray(stereo_sgm.match_batch(np.pad(l, pad), np.pad(r, pad), scfg))[: len(l)]
+        out.append(np.where(_band(disp, cfg), np.int16(-16), disp))
+    return np.concatenate(out)
+
+
 def stereo_from_ir_batch(left_BxHxW, right_BxHxW, cfg: StereoConfig) -> np.ndarray:
-    """`stereo_from_ir` over frames in a thread pool (B, h, w)."""
+    """`stereo_from_ir` over frames (B, h, w): matched by cfg's matcher, converted and resized in a
+    thread pool."""
     left, right = to_u8(left_BxHxW), to_u8(right_BxHxW)
+    dc = depth_config(cfg)
     with concurrent.futures.ThreadPoolExecutor(cfg.threads) as pool:
+        if uses_jax_matcher(cfg):
+            disp = match_batch_jax(left, right, cfg)
+            one = lambda i: depth_preprocess.preprocess_depth(disparity_to_depth(disp[i], cfg), 1.0, dc)  # noqa: E731
+            return np.stack(list(pool.map(one, range(len(left)))))
         return np.stack(list(pool.map(lambda i: stereo_from_ir(left[i], right[i], cfg), range(len(left)))))
 
 
