@@ -7,7 +7,7 @@ many seconds after the observation). Every draw comes from the episode's own key
 so every planner meets the same noise on the same scene.
 
 Depth (`noisy_depth`, jnp, in jit; the same model and `NoiseConfig` as envs.depth_noise's host
-version, plus edge fattening): foreground spreads `edge_fatten_px` pixels sideways over a background
+version, plus edge fattening; its parameters `STEREO_FIT`, fitted to the stereo model): foreground spreads `edge_fatten_px` pixels sideways over a background
 more than `edge_jump` behind it (block matching's fattening), Gaussian error sigma_0 + sigma_z2 z^2,
 pixels at depth discontinuities dropped with probability `edge_dropout`, random square holes, and
 returns outside [min_range, max_range] read 0.
@@ -40,9 +40,14 @@ from fpjax import statevec as sv
 _EPISODE_SALT = 0x5E45  # folded into each world's key for its episode's odometry errors
 
 
+# The noise model fitted to envs.stereo's D455 model on training forests (envs.sensing_fit, run by
+# `python -m envs.stereo_check`; its results/stereo.json lays both models' statistics side by side).
+STEREO_FIT = NoiseConfig(sigma_0=0.0011, sigma_z2=0.0046, edge_dropout=0.0, hole_rate=0.0022)
+
+
 @dataclasses.dataclass(frozen=True)
 class SensingConfig:
-    depth: NoiseConfig = NoiseConfig()
+    depth: NoiseConfig = STEREO_FIT
     edge_fatten_px: int = 1  # foreground spreads this far sideways over a farther background
     # Visual-inertial odometry at drone speeds: 0.5-2 % of distance flown is typical of published VIO
     # drift figures; 1 % scale error, a few cm of random walk and about 1 degree of yaw per 30 s.
