@@ -7,10 +7,10 @@ many seconds after the observation). Every draw comes from the episode's own key
 so every planner meets the same noise on the same scene.
 
 Depth (`noisy_depth`, jnp, in jit; the same model and `NoiseConfig` as envs.depth_noise's host
-version, plus edge fattening; its parameters `STEREO_FIT`, fitted to the stereo model): foreground spreads `edge_fatten_px` pixels sideways over a background
-more than `edge_jump` behind it (block matching's fattening), Gaussian error sigma_0 + sigma_z2 z^2,
-pixels at depth discontinuities dropped with probability `edge_dropout`, random square holes, and
-returns outside [min_range, max_range] read 0.
+version, plus edge fattening; its parameters `STEREO_FIT`, fitted to the stereo model): foreground
+spreads `edge_fatten_px` pixels sideways over a background more than `edge_jump` behind it (block
+matching's fattening), Gaussian error sigma_0 + sigma_z2 z^2, pixels at depth discontinuities dropped
+with probability `edge_dropout`, random square holes, and returns outside [min_range, max_range] read 0.
 
 Odometry (`Odometry`, drawn once per episode): the estimate's displacement from the start is the
 true one scaled by (1 + s), s ~ N(0, scale_sigma) per axis (a VIO's scale error: drift in proportion

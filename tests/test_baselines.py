@@ -140,6 +140,7 @@ def _ref_cells(img, pos, yaw, origin):
     d = img.reshape(-1).astype(np.float64)
     pts = cam + (d[:, None] * _cam_rays()) @ rot.T
     lo, hi = ECFG.band
+    lo, hi = max(lo, pos[2] - ECFG.band_about_drone), min(hi, pos[2] + ECFG.band_about_drone)
     keep = (d > 0) & (pts[:, 2] >= lo) & (pts[:, 2] <= hi)
     idx = np.floor(pts[keep, :2] / ECFG.cell).astype(int) - origin
     idx = idx[np.all((idx >= 0) & (idx < ECFG.cells), 1)]
@@ -264,3 +265,25 @@ def test_closed_loop_progress_from_onboard_sensing(name):
     assert np.isfinite(np.asarray(trace["ctrl_ego"])).all()
     assert not np.asarray(final.status.collision).any()
     assert np.all(np.asarray(final.metrics.progress) > 0.3)  # 40 replans = 4 s at up to 4 m/s of 40 m
+
+
+def test_ego_band_follows_the_drone_past_low_obstacles():
+    """A rock whose top is 1.1 m below the drone is not a column to avoid; a branch at its height is.
+    With the band alone (band_about_drone=0) the rock blocks its cells too."""
+    world = forest.from_arrays(
+        [0, 0, 1.5], [40, 0, 1.5], boxes=([[4.0, 0.8, 0.2]], [[0.4, 0.4, 0.2]], [0.0]),
+        caps=([[5.0, -1.5, 1.5]], [[5.0, -0.3, 1.5]], [0.05]),
+    )  # fmt: skip
+    p, q = jnp.array([0.0, 0.0, 1.5], jnp.float32), sv.yaw_quat(jnp.float32(0.0))
+    img = _render(world, p, q)
+    marked = {}
+    for about in (ECFG.band_about_drone, 0.0):
+        cfg = dataclasses.replace(ECFG, band_about_drone=about)
+        m = ego.fuse(ego.empty_map(p, cfg), img, p, q, CAM, cfg)
+        occ = np.argwhere(np.asarray(ego.occupied(m, cfg)))
+        xy = (occ + np.asarray(m.origin_x2) + 0.5) * cfg.cell
+        marked[about] = (np.sum(np.abs(xy[:, 1] - 0.8) < 0.45), np.sum(xy[:, 1] < -0.2))  # rock, branch
+    assert ECFG.band_about_drone == 1.0
+    rock, branch = marked[1.0]
+    assert rock == 0 and branch > 3
+    assert marked[0.0][0] > 3  # the absolute band alone marks the rock

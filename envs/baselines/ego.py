@@ -6,9 +6,10 @@ read from the simulator state as a VIO would report it); never the world.
 Map: a robot-centric 2-D occupancy grid of the flight band (``cells`` x ``cells`` of ``cell`` metres,
 world-axis aligned). Every replan it is re-centred on the drone by a whole-cell shift (so re-expressing
 it loses nothing), and the current depth frame is fused: each valid pixel is back-projected with the
-odometry pose, returns inside the altitude band (ground and canopy excluded) add ``l_hit`` log-odds to
-their cell, clamped to [0, l_max]. A cell is occupied above ``l_occ``. No free-space carving: the
-scene is static and the pose exact, so hits never need retracting.
+odometry pose, returns inside the altitude band (ground and canopy excluded; within ``band_about_drone``
+of the drone's altitude) add ``l_hit`` log-odds to their cell, clamped to [0, l_max]. A cell is
+occupied above ``l_occ``. No free-space carving: the scene is static and the pose exact, so hits never
+need retracting.
 
 Distance field: exact Euclidean distance transform of the grid, separable (columns, then rows), each
 pass the lower envelope of parabolas evaluated by brute force, O(N^3) per pass: cheap for N = 100
@@ -49,6 +50,10 @@ class EgoConfig:
     cells: int = 100  # grid side: +-10 m around the drone
     cell: float = 0.2  # m
     band: tuple[float, float] = (0.3, 3.5)  # world z of returns that mark their column
+    # ... and within this far of the drone's own altitude (0: the band alone). A column map cannot
+    # tell a rock, a bush top or a mound's cap below the flight path from a trunk across it: without
+    # this it blocks them all (rich forests); in plain forests every trunk spans the band either way.
+    band_about_drone: float = 1.0
     l_hit: float = 0.85
     l_occ: float = 0.5
     l_max: float = 3.5
@@ -119,6 +124,9 @@ def fuse(m: Map, depth_HxW, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoC
     pts, valid = depth_points(depth_HxW, pos_x3, quat_x4, cam)
     idx = jnp.floor(pts[:, :2] / cfg.cell).astype(jnp.int32) - m.origin_x2
     lo, hi = cfg.band
+    if cfg.band_about_drone > 0:
+        lo = jnp.maximum(lo, pos_x3[2] - cfg.band_about_drone)
+        hi = jnp.minimum(hi, pos_x3[2] + cfg.band_about_drone)
     keep = valid & (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & jnp.all((idx >= 0) & (idx < cfg.cells), -1)
     flat = jnp.where(keep, idx[:, 0] * cfg.cells + idx[:, 1], cfg.cells * cfg.cells)  # out of range: dropped
     # A cell counts once per frame however many pixels land in it, so log-odds measure frames, not area.
