@@ -141,10 +141,12 @@ def test_bad_config_names_the_field():
 
 @pytest.mark.slow
 @pytest.mark.slow  # renders and matches IR pairs: about 40 s on 2 cores
-def test_level_one_writes_stereo_depth_with_the_truth_alongside(tmp_path):
+@pytest.mark.parametrize("matcher", ["sgbm", "jax"])
+def test_level_one_writes_stereo_depth_with_the_truth_alongside(tmp_path, matcher):
     from envs import stereo
 
-    d455 = stereo.StereoConfig(width=212, height=120, supersample=1, num_disparities=32, tiles=(1, 4))
+    d455 = stereo.StereoConfig(width=212, height=120, supersample=1, num_disparities=32, tiles=(1, 4),
+                               matcher=matcher, jax_batch=8)  # fmt: skip
     cfg = dataclasses.replace(CFG, out_dir=str(tmp_path / "l1"), segments=1, level=1, stereo=True, d455=d455)
     summary = generate.main(cfg)
     (path,) = mcap_shards.list_complete_shards(cfg.out_dir, 0)
