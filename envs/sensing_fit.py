@@ -2,7 +2,8 @@
 
 The closed-loop evaluation flies the noise model, not the stereo matcher (host OpenCV, far too slow for
 thousands of worlds per step), so the model must be shown to reproduce the stereo statistics. `fit`
-takes stereo and true depth of the same frames (envs.stereo_check) and chooses the model's parameters:
+takes stereo and true depth of the same frames (envs.stereo_check renders them) and chooses the
+model's parameters:
 
   sigma_0, sigma_z2   weighted least squares of sigma(z) = sigma_0 + sigma_z2 z^2 on the robust (MAD)
                       spread of stereo minus truth in each distance bin: the matcher's inlier noise
@@ -26,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import sensing
+from envs import depth_stats, sensing
 
 DROPOUTS = (0.0, 0.15, 0.3, 0.45, 0.6, 0.75, 0.9)
 FATTEN_PX = (0, 1, 2)
@@ -74,12 +75,10 @@ def _edge_stats(st: dict) -> np.ndarray:
 def fit(stereo, truth, base: sensing.SensingConfig | None = None, seed: int = 0):
     """-> (fitted SensingConfig, the search's record). Odometry fields are kept from `base` (default:
     SensingConfig())."""
-    from envs import stereo_check
-
     base = sensing.SensingConfig() if base is None else base
     stereo, truth = np.asarray(stereo, np.float32), np.asarray(truth, np.float32)
     rng_max = base.depth.max_range
-    target = stereo_check.statistics(stereo, truth, rng_max)
+    target = depth_stats.statistics(stereo, truth, rng_max)
     s0, s2 = fit_sigma(robust_sigma_by_distance(stereo, truth, np.arange(0.5, rng_max + 1e-9, 0.5)))
     noise = dataclasses.replace(base.depth, sigma_0=s0, sigma_z2=s2, hole_rate=0.0)
     want = _edge_stats(target)
@@ -87,7 +86,7 @@ def fit(stereo, truth, base: sensing.SensingConfig | None = None, seed: int = 0)
     trials = []
 
     def model_stats(cfg):
-        return stereo_check.statistics(model_depth(truth, cfg, seed), truth, rng_max)
+        return depth_stats.statistics(model_depth(truth, cfg, seed), truth, rng_max)
 
     for _ in range(2):  # the edge pair given the holes, then the holes given the pair, twice
         best = None
