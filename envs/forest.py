@@ -354,11 +354,15 @@ def clearance(world: World, p_x3):
 
 def capsule_distance(world: World, p_x3):
     """Signed distance from a point to each capsule's surface, (K,) (padding slots included)."""
-    ab = world.cap_b_Kx3 - world.cap_a_Kx3
-    ap = p_x3 - world.cap_a_Kx3
+    return _capsule_distance(world.cap_a_Kx3, world.cap_b_Kx3, world.cap_r_K, p_x3)
+
+
+def _capsule_distance(a_Kx3, b_Kx3, r_K, p_x3):
+    ab = b_Kx3 - a_Kx3
+    ap = p_x3 - a_Kx3
     len2 = jnp.sum(ab * ab, -1)
     s = jnp.clip(jnp.sum(ap * ab, -1) / jnp.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-    return jnp.linalg.norm(ap - s[:, None] * ab, axis=-1) - world.cap_r_K
+    return jnp.linalg.norm(ap - s[:, None] * ab, axis=-1) - r_K
 
 
 def collides(world: World, p_x3, radius):
@@ -431,6 +435,11 @@ def _unit(azimuth, elevation):
     return jnp.stack([ce * jnp.cos(azimuth), ce * jnp.sin(azimuth), jnp.sin(elevation)], -1)
 
 
+def _on_stem(base_Nx3, axis_Nx3, r_N, height_N):
+    """The point of each stem's axis at about `height_N` m above the ground (the base lies r below)."""
+    return base_Nx3 + ((height_N + r_N) / axis_Nx3[:, 2])[:, None] * axis_Nx3
+
+
 def _trunks(key, xy_Nx2, r_N, cfg: WorldConfig):
     """Stem and limb capsules of every trunk: (a, b, r, valid) each of shape (N, 3, ...)."""
     n = r_N.shape[0]
@@ -440,10 +449,10 @@ def _trunks(key, xy_Nx2, r_N, cfg: WorldConfig):
     axis_Nx3 = _unit(az, 0.5 * math.pi - lean)
     base = jnp.concatenate([xy_Nx2, jnp.zeros((n, 1))], -1) - r_N[:, None] * axis_Nx3  # reaches below z = 0
     h = cfg.tree_height
-    top = base + (h + r_N)[:, None] / axis_Nx3[:, 2:3] * axis_Nx3  # up to z = h
+    top = _on_stem(base, axis_Nx3, r_N, jnp.full(n, h))
     forked = jax.random.uniform(k_fork, (n,)) < cfg.fork_fraction
     fork_h = jax.random.uniform(k_fh, (n,), minval=1.8, maxval=4.0)
-    fork = base + (fork_h + r_N)[:, None] / axis_Nx3[:, 2:3] * axis_Nx3
+    fork = _on_stem(base, axis_Nx3, r_N, fork_h)
     stem_end = jnp.where(forked[:, None], fork, top)
     # Limbs: the axis turned by +-spread in the plane of the axis and a random horizontal direction.
     spread = jnp.radians(jax.random.uniform(k_spread, (n,), minval=12.0, maxval=30.0))
@@ -469,9 +478,7 @@ def _branches(key, base_Nx3, axis_Nx3, r_N, cfg: WorldConfig):
     k_h, k_az, k_el, k_len, k_r = jax.random.split(key, 5)
     u = lambda kk, lohi: jax.random.uniform(kk, (n, k), minval=lohi[0], maxval=lohi[1])  # noqa: E731
     height = u(k_h, cfg.branch_height)
-    start = (
-        base_Nx3[:, None] + (height + r_N[:, None])[..., None] / axis_Nx3[:, None, 2:3] * axis_Nx3[:, None]
-    )
+    start = jax.vmap(_on_stem, (None, None, None, 1), 1)(base_Nx3, axis_Nx3, r_N, height)  # (N, k, 3)
     d = _unit(u(k_az, (0.0, 2 * math.pi)), jnp.radians(u(k_el, (-15.0, 40.0))))
     end = start + (u(k_len, cfg.branch_length) + r_N[:, None])[..., None] * d
     return start, end, u(k_r, cfg.branch_radius)
@@ -486,12 +493,12 @@ def _scatter(key, n: int, cfg: WorldConfig):
 
 
 def _rich_forest(key, cfg: WorldConfig) -> World:
-    """One rich forest (`rich_forest` below) from a PRNG key; jit/vmap over keys."""
+    """One rich forest (this section's elements) from a PRNG key; jit/vmap over keys."""
     k_site, k_trunk, k_branch, k_bush, k_rock, k_mound = jax.random.split(key, 6)
     n = cfg.n_slot_trees
     banned = _near_endpoints(cfg)
-    xy, r, tree_ok = _thin(k_site, 3 * cfg.n_target, cfg.n_target, n, cfg, cfg.radius_min,
-                                  cfg.radius_max, banned)  # fmt: skip
+    xy, r, tree_ok = _thin(k_site, 3 * cfg.n_target, cfg.n_target, n, cfg, cfg.radius_min, cfg.radius_max,
+                           banned)  # fmt: skip
     xy = jnp.where(tree_ok[:, None], xy, 0.0)  # padding sites get a finite pose, then stay invalid
     r = jnp.where(tree_ok, r, cfg.radius_min)
     a, b, rad, valid, base, axis = _trunks(k_trunk, xy, r, cfg)
@@ -515,17 +522,16 @@ def _rich_forest(key, cfg: WorldConfig) -> World:
         parts.append((c, c, big, jnp.ones(m, bool)))
     cap_a, cap_b, cap_r, cap_valid = (jnp.concatenate(p) for p in zip(*parts, strict=True))
     start, goal = _endpoints(cfg)
-    probe = World(*from_arrays(start, goal)[:9], cap_a, cap_b, cap_r, cap_valid)
     keep_out = min(cfg.clearance, 0.6 * cfg.altitude)
     for end in (start, goal):  # every episode starts and ends free
-        cap_valid &= capsule_distance(probe, end) >= keep_out
+        cap_valid &= _capsule_distance(cap_a, cap_b, cap_r, end) >= keep_out
     cap_a = jnp.where(cap_valid[:, None], cap_a, FAR)
     cap_b = jnp.where(cap_valid[:, None], cap_b, FAR)
     cap_r = jnp.where(cap_valid, cap_r, 0.0)
     box = _rocks(k_rock, cfg, start, goal, keep_out)
     trees = jnp.full((1, 3), FAR).at[:, 2].set(0.0)
     return World(trees, jnp.zeros(1, bool), jnp.asarray(cfg.tree_height, jnp.float32), *box,
-                        start, goal, cap_a, cap_b, cap_r, cap_valid)  # fmt: skip
+                 start, goal, cap_a, cap_b, cap_r, cap_valid)  # fmt: skip
 
 
 def _rocks(key, cfg: WorldConfig, start, goal, keep_out: float):
