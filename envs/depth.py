@@ -9,7 +9,7 @@ in metres; a pixel with no return within ``max_range`` reads 0.0 (DESIGN.md). Ea
 Culling (envs.camera, shared with envs.depth_pallas), per image tile (default 8 vertical strips of 20
 columns): every obstacle is tested against the tile's frustum (four side planes, the camera plane, and
 a far plane at max_range, pulled in to the ground hit when the whole tile looks down) with the exact
-support function of a box or of a vertical cylinder. Survivors are ranked by nearest depth and the
+support function of a box, a vertical cylinder or a capsule. Survivors are ranked by nearest depth and the
 ``k_trees`` / ``k_boxes`` / ``k_caps`` nearest are selected with `lax.top_k`, so per-pixel work is O(K), not
 O(forest). If more survive, a `lax.while_loop` casts the rest in further chunks of K, nearest first:
 no obstacle is ever dropped, and the loop runs zero times when K suffices. K = 16 trunks and 12 boxes

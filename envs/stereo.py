@@ -359,10 +359,14 @@ def truth_from_z(z_BxHxW, cfg: StereoConfig) -> np.ndarray:
     return np.stack([depth_preprocess.preprocess_depth(z, 1.0, dc) for z in np.asarray(z_BxHxW)])
 
 
+def depth_from_disparity(disp16_HxW, cfg: StereoConfig) -> np.ndarray:
+    """Either matcher's disparity -> preprocessed stereo depth (h, w) float32 m, 0 = none."""
+    return depth_preprocess.preprocess_depth(disparity_to_depth(disp16_HxW, cfg), 1.0, depth_config(cfg))
+
+
 def stereo_from_ir(left_u8_HxW, right_u8_HxW, cfg: StereoConfig) -> np.ndarray:
     """One frame's IR pair -> preprocessed stereo depth (h, w) float32 m, 0 = none."""
-    z = disparity_to_depth(match(left_u8_HxW, right_u8_HxW, cfg), cfg)
-    return depth_preprocess.preprocess_depth(z, 1.0, depth_config(cfg))
+    return depth_from_disparity(match(left_u8_HxW, right_u8_HxW, cfg), cfg)
 
 
 def uses_jax_matcher(cfg: StereoConfig) -> bool:
@@ -399,12 +403,10 @@ def stereo_from_ir_batch(left_BxHxW, right_BxHxW, cfg: StereoConfig) -> np.ndarr
     """`stereo_from_ir` over frames (B, h, w): matched by cfg's matcher, converted and resized in a
     thread pool."""
     left, right = to_u8(left_BxHxW), to_u8(right_BxHxW)
-    dc = depth_config(cfg)
     with concurrent.futures.ThreadPoolExecutor(cfg.threads) as pool:
         if uses_jax_matcher(cfg):
             disp = match_batch_jax(left, right, cfg)
-            one = lambda i: depth_preprocess.preprocess_depth(disparity_to_depth(disp[i], cfg), 1.0, dc)  # noqa: E731
-            return np.stack(list(pool.map(one, range(len(left)))))
+            return np.stack(list(pool.map(lambda d: depth_from_disparity(d, cfg), disp)))
         return np.stack(list(pool.map(lambda i: stereo_from_ir(left[i], right[i], cfg), range(len(left)))))
 
 

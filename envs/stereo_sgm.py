@@ -96,28 +96,32 @@ def sobel_capped(img_BxHxW, cap: float):
     return jnp.clip(gx, -cap, cap)
 
 
+def _volume(left_feat, right_feat, n_disp: int, pixel_cost, box_r: int, worst: float):
+    """Costs (B, H, W, D): pixel_cost(left feature, right feature at x - d, whether x - d >= 0) summed
+    over a (2 box_r + 1) square, `worst` where x - d < 0."""
+    w = left_feat.shape[-1]
+    cols = jnp.arange(w)
+    shifted = lambda d: jnp.pad(right_feat, ((0, 0), (0, 0), (d, 0)))[..., :w]  # noqa: E731
+    vols = [pixel_cost(left_feat, shifted(d), cols >= d) for d in range(n_disp)]
+    c = _box(jnp.stack(vols, -1), box_r)
+    return jnp.where(cols[:, None] >= jnp.arange(n_disp)[None], c, worst)
+
+
 def sad_volume(left_BxHxW, right_BxHxW, n_disp: int, block: int, cap: float):
     """Box-summed (block x block) absolute differences of the pre-filtered images (B, H, W, D);
     the largest possible cost where x - d < 0."""
     fl, fr = sobel_capped(left_BxHxW, cap), sobel_capped(right_BxHxW, cap)
-    w = fl.shape[-1]
-    worst = 2 * cap * block * block
-    vols = [jnp.abs(fl - jnp.pad(fr, ((0, 0), (0, 0), (d, 0)))[..., :w]) for d in range(n_disp)]
-    c = _box(jnp.stack(vols, -1), block // 2)
-    return jnp.where(jnp.arange(w)[:, None] >= jnp.arange(n_disp)[None], c, worst)
+    sad = lambda lf, rf, _inside: jnp.abs(lf - rf)  # noqa: E731  (zero padding beyond the edge)
+    return _volume(fl, fr, n_disp, sad, block // 2, 2 * cap * block * block)
 
 
 def cost_volume(left_BxHxW, right_BxHxW, n_disp: int):
     """Box-summed census Hamming costs C (B, H, W, D), float32; MAX_COST where x - d < 0."""
-    cl, cr = census(left_BxHxW), census(right_BxHxW)
-    w = cl.shape[-1]
-    vols = []
-    for d in range(n_disp):
-        shifted = jnp.pad(cr, ((0, 0), (0, 0), (d, 0)))[..., :w]  # right pixel x - d at x
-        ham = jax.lax.population_count(cl ^ shifted).astype(jnp.float32)
-        vols.append(jnp.where(jnp.arange(w) >= d, ham, 24.0))
-    c = _box(jnp.stack(vols, -1), _BOX)
-    return jnp.where(jnp.arange(w)[:, None] >= jnp.arange(n_disp)[None], c, float(MAX_COST))
+
+    def hamming(cl, cr, inside):
+        return jnp.where(inside, jax.lax.population_count(cl ^ cr).astype(jnp.float32), 24.0)
+
+    return _volume(census(left_BxHxW), census(right_BxHxW), n_disp, hamming, _BOX, float(MAX_COST))
 
 
 def _path(c_NxLxD, p1: float, p2: float, reverse: bool):
@@ -187,7 +191,7 @@ def _right_view(s_BxHxWxD, src_WxD, ok_WxD):
 
 def refine_ssd(left_BxHxW, right_BxHxW, d_BxHxW, window: int):
     """Disparity re-fitted by a parabola through the images' SSD (window x window) at its rounded
-    value +- 1 px: a cost without the census's whole-pixel lock; kept where the fit fails."""
+    value +- 1 px: a cost without the aggregated cost's whole-pixel lock; kept where the fit fails."""
     w = left_BxHxW.shape[-1]
     d0 = jnp.rint(d_BxHxW).astype(jnp.int32)
     xs = jnp.arange(w)
