@@ -1,6 +1,7 @@
 """The depth camera's model and per-tile culling, shared by both renderers (envs.depth, envs.depth_pallas).
 
-A D455-like pinhole camera (`CameraConfig`, `pixel_dirs`, `camera_pose`); its image is cut into tiles
+A D455-like pinhole camera (`CameraConfig`, `pixel_dirs`, `camera_pose`: focal lengths `focal` across,
+`focal_y` down, unequal when the image is a resize of a wider native one); its image is cut into tiles
 (`tile_pixels`, `untile`), and `cull` tests every obstacle against each tile's frustum with the exact
 support function of a box, a vertical cylinder or a capsule (envs.depth's docstring describes the scheme).
 Shapes as in envs.depth.
@@ -28,6 +29,11 @@ class CameraConfig:
     width: int = 160
     height: int = 96
     hfov_deg: float = 87.0
+    # The image is this (height, width) square-pixel image, same hfov, resized to width x height with
+    # no crop: the D455's 424x240 (848x480 halved) as train.rosbag and envs.stereo resize it, so
+    # rows span its vertical field (56.5 deg; square 160x96 pixels would span 59.3) and simulated,
+    # stereo and real frames share one geometry. None: square pixels at width x height.
+    resized_from_hw: tuple[int, int] | None = (240, 424)
     max_range: float = 6.0  # m, z-depth beyond this reads 0.0
     mount_pos: tuple[float, float, float] = (0.09, 0.0, 0.02)  # m, body frame, at the front
     tilt_deg: float = 0.0  # camera pitch relative to the body, positive looks up
@@ -46,6 +52,12 @@ class CameraConfig:
                 raise ValueError(f"CameraConfig.{name}={getattr(self, name)!r} must be >= 1")
         if not 0 < self.hfov_deg < 180:
             raise ValueError(f"CameraConfig.hfov_deg={self.hfov_deg!r} must be in (0, 180)")
+        if self.resized_from_hw is not None and (
+            len(self.resized_from_hw) != 2 or min(int(n) for n in self.resized_from_hw) < 1
+        ):
+            raise ValueError(
+                f"CameraConfig.resized_from_hw={self.resized_from_hw!r} must be (height, width) >= 1, or None"
+            )
         if not self.max_range > 0:
             raise ValueError(f"CameraConfig.max_range={self.max_range!r} must be > 0")
         if self.backend not in ("xla", "pallas", "auto"):
@@ -58,18 +70,26 @@ class CameraConfig:
 
     @property
     def focal(self) -> float:
-        """Focal length in pixels (square pixels)."""
+        """Horizontal focal length in pixels."""
         return 0.5 * self.width / math.tan(math.radians(self.hfov_deg) / 2)
 
     @property
+    def focal_y(self) -> float:
+        """Vertical focal length in pixels: `focal` scaled by the resize's row/column ratio."""
+        if self.resized_from_hw is None:
+            return self.focal
+        h0, w0 = self.resized_from_hw
+        return self.focal * (self.height / h0) / (self.width / w0)
+
+    @property
     def vfov_deg(self) -> float:
-        return math.degrees(2 * math.atan(0.5 * self.height / self.focal))
+        return math.degrees(2 * math.atan(0.5 * self.height / self.focal_y))
 
 
 def pixel_dirs(cfg: CameraConfig) -> np.ndarray:
     """Camera-frame ray of every pixel centre, (H, W, 3), forward component 1 (row-major, top-left first)."""
     u = (np.arange(cfg.width) + 0.5 - cfg.width / 2) / cfg.focal
-    v = (np.arange(cfg.height) + 0.5 - cfg.height / 2) / cfg.focal
+    v = (np.arange(cfg.height) + 0.5 - cfg.height / 2) / cfg.focal_y
     uu, vv = np.meshgrid(u, v)
     return np.stack([np.ones_like(uu), -uu, -vv], -1).astype(np.float32)
 
@@ -89,7 +109,7 @@ def _tile_corners(cfg: CameraConfig) -> np.ndarray:
     """Camera-frame rays through the corners TL, TR, BR, BL of every tile, (T, 4, 3), row-major tiles."""
     ty, tx = cfg.tiles
     u = (np.linspace(0, cfg.width, tx + 1) - cfg.width / 2) / cfg.focal
-    v = (np.linspace(0, cfg.height, ty + 1) - cfg.height / 2) / cfg.focal
+    v = (np.linspace(0, cfg.height, ty + 1) - cfg.height / 2) / cfg.focal_y
     out = []
     for i in range(ty):
         for j in range(tx):

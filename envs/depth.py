@@ -1,7 +1,8 @@
 """Batched depth camera: analytic ray casting against the ground plane, vertical cylinders, boxes and
 capsules (spheres included).
 
-A D455-like pinhole camera (160x96, hfov 87 deg, square pixels, principal point at the image centre)
+A D455-like pinhole camera (160x96, hfov 87 deg, vfov 56.5 deg as the D455's 424x240 resized to it,
+principal point at the image centre)
 at the front of the body, optical axis along body x. Output is planar z-depth along the optical axis
 in metres; a pixel with no return within ``max_range`` reads 0.0 (DESIGN.md). Each pixel ray is
 ``R_cam @ (1, -u, -v)``: its forward component is 1, so the ray parameter at a hit *is* the z-depth.

@@ -9,8 +9,8 @@ One MjModel serves a batch of B different worlds: a ground plane, `n_trees` cyli
 `n_boxes` box slots of the WorldConfig, and one camera on a mocap body. Per world, the slots' poses go
 in through `Data.geom_xpos`/`geom_xmat` and their sizes through a per-world `Model.geom_size`
 (B, G, 3); the scene BVH is refit to them before each render. Padding slots sit far below the ground,
-where no ray from above it reaches. The camera's vertical field of view is `CameraConfig.vfov_deg`,
-so pixels are those of `envs.camera.pixel_dirs`. Output is planar z-depth, 0.0 beyond `max_range`,
+where no ray from above it reaches. The camera's intrinsics are `CameraConfig.focal` and `focal_y` in
+pixels, so pixels are those of `envs.camera.pixel_dirs`. Output is planar z-depth, 0.0 beyond `max_range`,
 exactly the convention of `envs.depth`.
 
 Warp sizes its buffers for a fixed world count, so a renderer is built for B worlds and is not
@@ -67,13 +67,19 @@ def scene_xml(wcfg: forest.WorldConfig, cam: CameraConfig) -> str:
     # here is set by the buried padding slots (about 1 km), which would hide everything nearer than
     # ~10 m: give it a unit extent and metric near/far planes instead.
     zfar = 4.0 * cam.max_range
+    # A sensor one length unit per pixel with focal lengths in pixels: MuJoCo's intrinsic camera,
+    # which (unlike fovy) allows the unequal focal lengths of a resized image.
+    intrinsics = (
+        f'resolution="{cam.width} {cam.height}" sensorsize="{cam.width} {cam.height}" '
+        f'focalpixel="{cam.focal!r} {cam.focal_y!r}"'
+    )
     return f"""<mujoco model="depth_warp">
   <statistic extent="1" center="0 0 0"/>
   <visual><map znear="{_ZNEAR_M!r}" zfar="{zfar!r}"/></visual>
   <worldbody>
     {body}
     <body name="camera" mocap="true">
-      <camera name="depth" fovy="{cam.vfov_deg!r}" resolution="{cam.width} {cam.height}"/>
+      <camera name="depth" {intrinsics}/>
     </body>
   </worldbody>
 </mujoco>

@@ -17,8 +17,8 @@ The D455 is an active IR stereo pair (95 mm baseline) with an emitter between th
   3. `truth_from_z` gives the true depth to compare with: ray-cast at the native pixel centres and put
      through the same resize (no hole filling), so both share every pixel (envs.stereo_check measures
      the statistics). Resizing 424x240 to 160x96 without a crop, as train.rosbag does, squeezes the
-     rows: the result spans a vertical field of 56.5 deg where envs.depth's square-pixel 160x96 spans
-     59.3 deg.
+     rows: the result spans a vertical field of 56.5 deg, as envs.camera's default CameraConfig
+     (`resized_from_hw`) renders the simulator's own 160x96 frames.
 
 Shape legend: B frames, H x W native IR image, h x w output depth (96 x 160); ``ir_HxW`` intensity in
 [0, 1], ``z_HxW`` z-depth m (0 = none), ``disp16_HxW`` SGBM's fixed-point disparity (1/16 px),
@@ -148,12 +148,13 @@ class StereoConfig:
     def camera(self) -> camera.CameraConfig:
         """The ray grid of the IR renders: `supersample` x the native resolution, same field of view."""
         w, h = self.width * self.supersample, self.height * self.supersample
-        c = dict(hfov_deg=self.hfov_deg, tiles=self.tiles, backend=self.backend)
+        c = dict(hfov_deg=self.hfov_deg, tiles=self.tiles, backend=self.backend, resized_from_hw=None)
         return camera.CameraConfig(width=w, height=h, max_range=self.ir_range, **c)
 
     def truth_camera(self) -> camera.CameraConfig:
         """The true depth's ray grid: native pixel centres, so truth and stereo share every pixel."""
-        return camera.CameraConfig(self.width, self.height, self.hfov_deg, self.max_range, tiles=self.tiles)
+        c = dict(hfov_deg=self.hfov_deg, tiles=self.tiles, resized_from_hw=None, max_range=self.max_range)
+        return camera.CameraConfig(self.width, self.height, **c)
 
 
 # --- Infrared images (jnp) -------------------------------------------------------------------------

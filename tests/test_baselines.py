@@ -25,8 +25,10 @@ _render = jax.jit(lambda w, p, q: depth.render_body(w, p, q, CAM))
 def _cam_rays():
     """Pixel-centre rays (forward component 1) in the camera frame from the intrinsics alone, float64."""
     f = 0.5 * CAM.width / math.tan(math.radians(CAM.hfov_deg) / 2)
+    h0, w0 = CAM.resized_from_hw  # the D455's native image, resized to 160x96 without a crop
+    fy = f * (CAM.height / h0) / (CAM.width / w0)
     u = (np.arange(CAM.width) + 0.5 - CAM.width / 2) / f
-    v = (np.arange(CAM.height) + 0.5 - CAM.height / 2) / f
+    v = (np.arange(CAM.height) + 0.5 - CAM.height / 2) / fy
     uu, vv = np.meshgrid(u, v)
     return np.stack([np.ones_like(uu), -uu, -vv], -1).reshape(-1, 3)
 
@@ -42,8 +44,8 @@ def _classify(img, pts, radius):
 
 def _in_image(pts):
     c = pts - np.asarray(CAM.mount_pos)
-    f = CAM.focal
-    col, row = -c[:, 1] / c[:, 0] * f + CAM.width / 2, -c[:, 2] / c[:, 0] * f + CAM.height / 2
+    col = -c[:, 1] / c[:, 0] * CAM.focal + CAM.width / 2
+    row = -c[:, 2] / c[:, 0] * CAM.focal_y + CAM.height / 2
     return (c[:, 0] > 0) & (col >= 0) & (col < CAM.width) & (row >= 0) & (row < CAM.height)
 
 

@@ -4,6 +4,7 @@ import dataclasses
 import functools
 import math
 
+import cv2
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -103,18 +104,40 @@ def test_planar_z_depth_and_range_limit():
     assert (img == 0).any() and (img > 0).any()
 
 
+def test_pixel_rays_are_the_native_d455_image_resized_as_real_bags_are():
+    """Each simulated pixel looks where a real bag's resized pixel does: the native 424x240 image's
+    ray slopes (square pixels), resized to 160x96 by OpenCV's bilinear resize, which is exact on a
+    quantity linear in the pixel position."""
+    h0, w0 = CAM.resized_from_hw
+    f0 = 0.5 * w0 / math.tan(math.radians(CAM.hfov_deg) / 2)
+    u0 = np.broadcast_to((np.arange(w0) + 0.5 - w0 / 2) / f0, (h0, w0))
+    v0 = np.broadcast_to(((np.arange(h0) + 0.5 - h0 / 2) / f0)[:, None], (h0, w0))
+    size = (CAM.width, CAM.height)
+    u = cv2.resize(np.ascontiguousarray(u0), size, interpolation=cv2.INTER_LINEAR)
+    v = cv2.resize(np.ascontiguousarray(v0), size, interpolation=cv2.INTER_LINEAR)
+    d = camera.pixel_dirs(CAM).astype(np.float64)
+    np.testing.assert_allclose(-d[..., 1], u, atol=1e-6)
+    np.testing.assert_allclose(-d[..., 2], v, atol=1e-6)
+    square = camera.pixel_dirs(camera.CameraConfig(resized_from_hw=None))
+    assert abs(square[0, 0, 2] - d[0, 0, 2]) > 0.02  # square pixels would look elsewhere
+
+
 def test_intrinsics_and_bad_config():
     assert CAM.width == 160 and CAM.height == 96
     d = camera.pixel_dirs(CAM)
     edge = math.degrees(math.atan(CAM.width / 2 / CAM.focal))
     assert edge == pytest.approx(43.5)
-    assert 55 < CAM.vfov_deg < 62
+    # The D455's 424x240 at hfov 87 resized to 160x96 with no crop spans 2 atan(120 tan(43.5) / 212).
+    native_vfov = math.degrees(2 * math.atan(120 * math.tan(math.radians(43.5)) / 212))
+    assert CAM.vfov_deg == pytest.approx(native_vfov)
+    assert 56 < CAM.vfov_deg < 57
     assert np.all(d[..., 0] == 1) and d[0, 0, 1] > 0 and d[0, 0, 2] > 0  # top-left looks left and up
     for kwargs, msg in [
         ({"width": 0}, "width=0"),
         ({"height": 0}, "height=0"),
         ({"tiles": (1, 7)}, r"tiles=\(1, 7\)"),
         ({"backend": "cuda"}, "backend='cuda'"),
+        ({"resized_from_hw": (0, 424)}, r"resized_from_hw=\(0, 424\)"),
     ]:
         with pytest.raises(ValueError, match=msg):
             camera.CameraConfig(**kwargs)

@@ -139,7 +139,6 @@ def test_bad_config_names_the_field():
         generate.GenerateConfig(worlds=0)
 
 
-@pytest.mark.slow
 @pytest.mark.slow  # renders and matches IR pairs: about 40 s on 2 cores
 @pytest.mark.parametrize("matcher", ["sgbm", "jax"])
 def test_level_one_writes_stereo_depth_with_the_truth_alongside(tmp_path, matcher):
@@ -165,6 +164,9 @@ def test_level_one_writes_stereo_depth_with_the_truth_alongside(tmp_path, matche
     assert not np.allclose(mcap_shards.read_shard_frames(p0)[0], truth)
     with pytest.raises(ValueError, match=r"level=1, stereo=False: level-1 data are the stereo model's"):
         dataclasses.replace(CFG, level=1)
+    square = dataclasses.replace(CFG.env, camera=dataclasses.replace(CFG.env.camera, resized_from_hw=None))
+    with pytest.raises(ValueError, match=r"resized_from_hw None\) must describe one camera"):
+        dataclasses.replace(cfg, env=square)
     with pytest.raises(ValueError, match="true_depth is missing"):
         w = mcap_shards.ShardWriter(str(tmp_path / "w"), 10, META, with_true_depth=True)
         w.add(episode_batch(np.random.default_rng(0), 2))

@@ -117,9 +117,9 @@ def classify(table, pts_Px3, cam_pos_x3, cam_R_3x3, radius, cfg: YopoConfig, cam
     )  # (forward, left, up) camera coordinates
     z = pc[:, 0]
     zs = jnp.maximum(z, 1e-3)
-    f = cam.focal
-    col_f = -pc[:, 1] / zs * f + cam.width / 2
-    row_f = -pc[:, 2] / zs * f + cam.height / 2
+    col_f = -pc[:, 1] / zs * cam.focal + cam.width / 2
+    row_f = -pc[:, 2] / zs * cam.focal_y + cam.height / 2
+    f = max(cam.focal, cam.focal_y)  # the square window covers the sphere along the longer focal
     checked = z >= cfg.near_depth
     in_img = checked & (col_f >= 0) & (col_f < cam.width) & (row_f >= 0) & (row_f < cam.height)
     col = jnp.clip(jnp.floor(col_f), 0, cam.width - 1).astype(jnp.int32)
