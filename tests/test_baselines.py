@@ -131,22 +131,26 @@ SCENE = forest.from_arrays(
     [40, 0, 1.5],
     trees_Nx3=[[8.0, 1.0, 0.25], [9.5, -1.2, 0.2], [7.0, -0.3, 0.15], [11.0, 0.5, 0.3]],
     boxes=([[10.0, 2.8, 1.0], [8.5, -2.5, 0.1]], [[0.3, 0.6, 1.0], [0.4, 0.4, 0.1]], [0.3, 0.0]),
-)  # the second box lies below the altitude band: never marked
+)  # the second box is a 0.2 m slab on the ground: it fills the lowest layer only
 
 
-def _ref_cells(img, pos, yaw, origin):
-    """Grid cells holding a return in the altitude band: float64 back-projection from the intrinsics."""
+def _ref_voxels(img, pos, yaw, origin):
+    """Voxels holding a return: float64 back-projection from the intrinsics."""
     c, s = math.cos(yaw), math.sin(yaw)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # level body: camera = body axes
     cam = np.asarray(pos, np.float64) + rot @ np.asarray(CAM.mount_pos)
     d = img.reshape(-1).astype(np.float64)
     pts = cam + (d[:, None] * _cam_rays()) @ rot.T
-    lo, hi = ECFG.band
-    lo, hi = max(lo, pos[2] - ECFG.band_about_drone), min(hi, pos[2] + ECFG.band_about_drone)
-    keep = (d > 0) & (pts[:, 2] >= lo) & (pts[:, 2] <= hi)
-    idx = np.floor(pts[keep, :2] / ECFG.cell).astype(int) - origin
-    idx = idx[np.all((idx >= 0) & (idx < ECFG.cells), 1)]
+    ixy = np.floor(pts[:, :2] / ECFG.cell).astype(int) - origin
+    iz = np.floor((pts[:, 2] - ECFG.z0) / ECFG.layer_h).astype(int)
+    idx = np.concatenate([ixy, iz[:, None]], 1)[d > 0]
+    idx = idx[np.all((idx >= 0) & (idx < [ECFG.cells, ECFG.cells, ECFG.layers]), 1)]
     return {tuple(i) for i in idx}
+
+
+def _voxel_centres(idx_Px3, origin, cfg=ECFG):
+    xy = (idx_Px3[:, :2] + np.asarray(origin) + 0.5) * cfg.cell
+    return np.concatenate([xy, cfg.z0 + (idx_Px3[:, 2:] + 0.5) * cfg.layer_h], 1)
 
 
 def test_ego_fusion_marks_the_obstacles_seen():
@@ -160,48 +164,71 @@ def test_ego_fusion_marks_the_obstacles_seen():
         m = fuse(m, img, p, q)
         origin = np.floor(pos[:2] / ECFG.cell).astype(int) - ECFG.cells // 2
         np.testing.assert_array_equal(np.asarray(m.origin_x2), origin)
-        # Earlier cells move with the re-centred grid: re-index the reference the same way.
+        # Earlier voxels move with the re-centred grid: re-index the reference the same way.
         shift = origin - (origin if prev_origin is None else prev_origin)
-        ref = {(i - shift[0], j - shift[1]) for i, j in ref} | _ref_cells(np.asarray(img), pos, yaw, origin)
+        ref = {(i - shift[0], j - shift[1], k) for i, j, k in ref} | _ref_voxels(
+            np.asarray(img), pos, yaw, origin
+        )
         ref = {c for c in ref if 0 <= c[0] < ECFG.cells and 0 <= c[1] < ECFG.cells}
         prev_origin = origin
     occ = np.asarray(ego.occupied(m, ECFG))
+    assert occ.shape == (ECFG.cells, ECFG.cells, ECFG.layers)
     got = {tuple(i) for i in np.argwhere(occ)}
-    # float32 vs float64 back-projection may put a return on the other side of a cell edge.
-    assert len(got ^ ref) <= max(1, 0.02 * len(ref)) and len(ref) > 15
-    # Geometry: every marked cell centre lies within half a cell diagonal of a trunk or box surface.
-    centers = (np.argwhere(occ) + origin + 0.5) * ECFG.cell
-    clear = jax.vmap(lambda xy: forest.clearance(SCENE, jnp.array([xy[0], xy[1], 1.5])))(jnp.asarray(centers))
-    assert np.all(np.asarray(clear) <= ECFG.cell * math.sqrt(0.5) + 1e-3)
-    # Every trunk in view has its front cell marked; the low box never is.
+    # float32 vs float64 back-projection may put a return on the other side of a voxel face.
+    assert len(got ^ ref) <= max(1, 0.02 * len(ref)) and len(ref) > 100
+    # Geometry: every marked voxel centre lies within half a voxel diagonal of an obstacle's surface.
+    centres = _voxel_centres(np.argwhere(occ), origin)
+    clear = jax.vmap(lambda p: forest.clearance(SCENE, p))(jnp.asarray(centres, jnp.float32))
+    half_diag = 0.5 * math.sqrt(2 * ECFG.cell**2 + ECFG.layer_h**2)
+    assert np.all(np.asarray(clear) <= half_diag + 1e-3)
+    # Every trunk in view has its front voxel at flight height marked; the ground slab only its layer.
+    layer = int((1.5 - ECFG.z0) // ECFG.layer_h)
     for x, y, r in [(8.0, 1.0, 0.25), (9.5, -1.2, 0.2), (7.0, -0.3, 0.15)]:
         front = np.floor(np.array([x - r + 0.02, y]) / ECFG.cell).astype(int) - origin
-        assert occ[front[0], front[1]]
+        assert occ[front[0], front[1], layer]
     low = np.floor(np.array([8.5, -2.5]) / ECFG.cell).astype(int) - origin
-    assert not occ[low[0], low[1]]
+    assert occ[low[0], low[1], 0] and not occ[low[0], low[1], 1:].any()
 
 
 def test_distance_field_matches_scipy():
+    """Against scipy's exact EDT on the anisotropic voxels, wherever it is within the truncation."""
+    cfg = dataclasses.replace(ECFG, cells=40)
     rng = np.random.default_rng(3)
-    occ = rng.uniform(size=(ECFG.cells, ECFG.cells)) < 0.03
-    occ[40:48, 50:53] = True  # a solid block, so the inside distances exceed one cell
-    got = np.asarray(ego.distance_field(jnp.asarray(occ), ECFG))
-    ref = (ndimage.distance_transform_edt(~occ) - ndimage.distance_transform_edt(occ)) * ECFG.cell
+    occ = rng.uniform(size=(cfg.cells, cfg.cells, cfg.layers)) < 0.004
+    occ[18:26, 20:23, 3:9] = True  # a solid block, so the inside distances exceed one voxel
+    got = np.asarray(ego.distance_field(jnp.asarray(occ), cfg))
+    spacing = (cfg.cell, cfg.cell, cfg.layer_h)
+    ref = np.minimum(ndimage.distance_transform_edt(~occ, sampling=spacing), cfg.trunc_m) - np.minimum(
+        ndimage.distance_transform_edt(occ, sampling=spacing), cfg.trunc_m
+    )
     np.testing.assert_allclose(got, ref, atol=1e-4)
-    empty = np.asarray(ego.distance_field(jnp.zeros((ECFG.cells, ECFG.cells), bool), ECFG))
-    np.testing.assert_allclose(empty, ECFG.cells * ECFG.cell)
+    assert (ref > 1.0).mean() > 0.1 and (ref < 0).any()  # the case covers far, near and inside
+    empty = np.asarray(ego.distance_field(jnp.zeros((cfg.cells, cfg.cells, cfg.layers), bool), cfg))
+    np.testing.assert_allclose(empty, cfg.trunc_m)
 
 
-def test_sample_field_is_bilinear():
-    n = ECFG.cells
+def test_sample_field_is_trilinear():
+    n, nz = ECFG.cells, ECFG.layers
     origin = jnp.array([-50, 7], jnp.int32)
-    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    i, j, k = np.meshgrid(np.arange(n), np.arange(n), np.arange(nz), indexing="ij")
     cx, cy = (i + origin[0] + 0.5) * ECFG.cell, (j + origin[1] + 0.5) * ECFG.cell
-    field = 0.3 * cx - 0.7 * cy + 0.1 * cx * cy  # bilinear in x, y: interpolation is exact
+    cz = ECFG.z0 + (k + 0.5) * ECFG.layer_h
+
+    def f(x, y, z):  # trilinear: interpolation is exact
+        return 0.3 * x - 0.7 * y + 0.1 * x * y + 0.5 * z - 0.2 * x * z + 0.05 * x * y * z
+
     rng = np.random.default_rng(4)
-    xy = rng.uniform([cx.min(), cy.min()], [cx.max(), cy.max()], (200, 2))
-    got = np.asarray(ego.sample_field(jnp.asarray(field, jnp.float32), origin, jnp.asarray(xy), ECFG))
-    np.testing.assert_allclose(got, 0.3 * xy[:, 0] - 0.7 * xy[:, 1] + 0.1 * xy[:, 0] * xy[:, 1], atol=1e-3)
+    pts = rng.uniform([cx.min(), cy.min(), cz.min()], [cx.max(), cy.max(), cz.max()], (200, 3))
+    field = jnp.asarray(f(cx, cy, cz), jnp.float32)
+    got = np.asarray(ego.sample_field(field, origin, jnp.asarray(pts, jnp.float32), ECFG))
+    np.testing.assert_allclose(got, f(*pts.T), atol=2e-3)
+    # Above the top slab's centre: the top slab's value; outside the columns: the truncation (free).
+    top = pts.copy()
+    top[:, 2] = 9.0
+    got_top = np.asarray(ego.sample_field(field, origin, jnp.asarray(top, jnp.float32), ECFG))
+    np.testing.assert_allclose(got_top, f(top[:, 0], top[:, 1], cz.max()), atol=2e-3)
+    out = np.asarray(ego.sample_field(field, origin, jnp.array([[1e3, 0.0, 1.5]]), ECFG))
+    assert out[0] == ECFG.trunc_m
 
 
 def _straight_context(speed=4.0):
@@ -210,7 +237,7 @@ def _straight_context(speed=4.0):
     T = ECFG.horizon_s
     v0, a0 = jnp.array([7.0 / T, 0.0, 0.0]), jnp.zeros(3)
     free = jnp.array([[float(k), 0.0, 0.0] for k in range(3, 8)])
-    field = jnp.full((ECFG.cells, ECFG.cells), 5.0)  # 5 m of clearance everywhere
+    field = jnp.full((ECFG.cells, ECFG.cells, ECFG.layers), ECFG.trunc_m)  # free everywhere
     ctx = (field, jnp.array([-50, -50], jnp.int32), jnp.array([0.0, 0.0, 1.5]), jnp.float32(0.0), v0, a0,
            jnp.array([30.0, 0.0, 0.0]), jnp.float32(speed))  # fmt: skip
     return free, ctx
@@ -269,23 +296,21 @@ def test_closed_loop_progress_from_onboard_sensing(name):
     assert np.all(np.asarray(final.metrics.progress) > 0.3)  # 40 replans = 4 s at up to 4 m/s of 40 m
 
 
-def test_ego_band_follows_the_drone_past_low_obstacles():
-    """A rock whose top is 1.1 m below the drone is not a column to avoid; a branch at its height is.
-    With the band alone (band_about_drone=0) the rock blocks its cells too."""
+def test_ego_flies_over_low_obstacles_and_sees_branches_at_its_height():
+    """A rock whose top is 1.1 m below the drone fills low voxels only (the field at flight height
+    above it stays clear); a branch across the route at flight height blocks its own layer."""
     world = forest.from_arrays(
         [0, 0, 1.5], [40, 0, 1.5], boxes=([[4.0, 0.8, 0.2]], [[0.4, 0.4, 0.2]], [0.0]),
         caps=([[5.0, -1.5, 1.5]], [[5.0, -0.3, 1.5]], [0.05]),
     )  # fmt: skip
     p, q = jnp.array([0.0, 0.0, 1.5], jnp.float32), sv.yaw_quat(jnp.float32(0.0))
-    img = _render(world, p, q)
-    marked = {}
-    for about in (ECFG.band_about_drone, 0.0):
-        cfg = dataclasses.replace(ECFG, band_about_drone=about)
-        m = ego.fuse(ego.empty_map(p, cfg), img, p, q, CAM, cfg)
-        occ = np.argwhere(np.asarray(ego.occupied(m, cfg)))
-        xy = (occ + np.asarray(m.origin_x2) + 0.5) * cfg.cell
-        marked[about] = (np.sum(np.abs(xy[:, 1] - 0.8) < 0.45), np.sum(xy[:, 1] < -0.2))  # rock, branch
-    assert ECFG.band_about_drone == 1.0
-    rock, branch = marked[1.0]
-    assert rock == 0 and branch > 3
-    assert marked[0.0][0] > 3  # the absolute band alone marks the rock
+    m = ego.fuse(ego.empty_map(p, ECFG), _render(world, p, q), p, q, CAM, ECFG)
+    occ = np.argwhere(np.asarray(ego.occupied(m, ECFG)))
+    c = _voxel_centres(occ, np.asarray(m.origin_x2))
+    rock, branch = np.abs(c[:, 1] - 0.8) < 0.45, c[:, 1] < -0.2
+    assert rock.sum() > 3 and c[rock, 2].max() < 0.4 + 0.5 * ECFG.layer_h
+    assert branch.sum() > 3 and np.all(np.abs(c[branch, 2] - 1.5) < 0.1 + ECFG.layer_h)
+    field = ego.distance_field(ego.occupied(m, ECFG), ECFG)
+    probe = jnp.array([[4.0, 0.8, 1.5], [5.0, -0.9, 1.5], [5.0, -0.9, 2.3]], jnp.float32)
+    above_rock, on_branch, over_branch = np.asarray(ego.sample_field(field, m.origin_x2, probe, ECFG))
+    assert above_rock > 1.0 and on_branch < 0.2 and over_branch > 0.6

@@ -3,32 +3,36 @@
 Sees only the depth image, the state-goal vector, the commanded speed and odometry (the vehicle pose,
 read from the simulator state as a VIO would report it); never the world.
 
-Map: a robot-centric 2-D occupancy grid of the flight band (``cells`` x ``cells`` of ``cell`` metres,
-world-axis aligned). Every replan it is re-centred on the drone by a whole-cell shift (so re-expressing
-it loses nothing), and the current depth frame is fused: each valid pixel is back-projected with the
-odometry pose, returns inside the altitude band (ground and canopy excluded; within ``band_about_drone``
-of the drone's altitude) add ``l_hit`` log-odds to their cell, clamped to [0, l_max]. A cell is
-occupied above ``l_occ``. No free-space carving: the scene is static and the pose exact, so hits never
-need retracting.
+Map: a robot-centric 3-D occupancy grid, as EGO-Planner's: ``cells`` x ``cells`` columns of ``cell``
+metres (world-axis aligned) by ``layers`` slabs of ``layer_h`` metres from world z = ``z0``. Every
+replan it is re-centred on the drone by a whole-cell horizontal shift (so re-expressing it loses
+nothing), and the current depth frame is fused: each valid pixel is back-projected with the odometry
+pose, and a return inside the grid adds ``l_hit`` log-odds to its voxel, clamped to [0, l_max]. A voxel
+is occupied above ``l_occ``. The flat ground lies below z0 and is not mapped (the altitude bounds keep
+the drone off it); mounds, rocks, bushes and branches are voxels like trunks, so the planner may pass
+over or under what a column map would block. No free-space carving: the scene is static and the pose
+exact, so hits never need retracting.
 
-Distance field: exact Euclidean distance transform of the grid, separable (columns, then rows), each
-pass the lower envelope of parabolas evaluated by brute force, O(N^3) per pass: cheap for N = 100
-and branch-free, so it jits and vmaps. Signed: positive outside obstacles, negative inside.
+Distance field: the Euclidean distance transform of the voxel grid in metres (anisotropic voxels),
+separable (x, y, then z), each pass a min-plus over offsets, truncated at ``trunc_m``: exact wherever
+the true distance is within it, which covers every distance the collision cost reads. Signed:
+positive outside obstacles, negative inside; it jits and vmaps.
 
 Optimization: the five free control points b3..b7 (ego frame) minimise smoothness (jerk) + collision
-(hinge on the bilinearly interpolated signed distance) + feasibility (speed and acceleration limits)
+(hinge on the trilinearly interpolated signed distance) + feasibility (speed and acceleration limits)
 + goal (end point near the goal-directed local target, speed tracking) + altitude bounds, by Adam on
 `jax.grad`. Several starts run in parallel: the straight goal-directed min-jerk guess, guesses fanned
-a few degrees off it (a stand-in for EGO's collision-free guide paths), and the previous plan shifted
-by one replan interval (EGO's warm start); the lowest final cost wins.
+a few degrees off it and up or down (a stand-in for EGO's collision-free guide paths), and the
+previous plan shifted by one replan interval (EGO's warm start); the lowest final cost wins.
 
-Shape legend: B worlds, N grid side, ``logodds_NxN`` indexed [x, y], P points, K starts, I iterations,
-M samples, ``free_5x3`` b3..b7, ``ctrl_8x3`` ego-frame control points, H x W image.
+Shape legend: B worlds, N grid side, L layers, ``logodds_NxNxL`` indexed [x, y, z], P points, K starts,
+I iterations, M samples, ``free_5x3`` b3..b7, ``ctrl_8x3`` ego-frame control points, H x W image.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
@@ -49,16 +53,16 @@ class EgoConfig:
     replan_dt: float = 0.1  # s, to shift the previous plan for the warm start
     cells: int = 100  # grid side: +-10 m around the drone
     cell: float = 0.2  # m
-    band: tuple[float, float] = (0.3, 3.5)  # world z of returns that mark their column
-    # ... and within this far of the drone's own altitude (0: the band alone). A column map cannot
-    # tell a rock, a bush top or a mound's cap below the flight path from a trunk across it: without
-    # this it blocks them all (rich forests); in plain forests every trunk spans the band either way.
-    band_about_drone: float = 1.0
+    layers: int = 14  # voxel slabs from z0: 0.1 to 3.6 m
+    layer_h: float = 0.25  # m
+    z0: float = 0.1  # m, world z of the lowest slab's bottom: the flat ground stays unmapped
+    trunc_m: float = 2.0  # m, the distance field's truncation (the collision hinge reads < 1 m)
     l_hit: float = 0.85
     l_occ: float = 0.5
     l_max: float = 3.5
     n_fan: int = 5  # goal-directed starts: the straight guess and fanned ones
     fan_deg: float = 40.0  # widest start bearing off the goal
+    fan_dz: tuple[float, ...] = (-0.6, 0.0, 0.6)  # m, each bearing's end point also this far up or down
     iters: int = 40
     lr: float = 0.08  # m per Adam step
     n_samples: int = 24
@@ -78,16 +82,18 @@ class EgoConfig:
     w_infeasible: float = 100.0  # added after optimization when the distance field is hit
 
     def __post_init__(self):
-        for name in ("horizon_s", "cell", "lr", "drone_radius", "a_max", "brake_acc"):
+        for name in ("horizon_s", "cell", "layer_h", "trunc_m", "lr", "drone_radius", "a_max", "brake_acc"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EgoConfig.{name}={getattr(self, name)!r} must be > 0")
-        if self.cells < 4 or self.n_fan < 1 or self.iters < 1 or self.n_samples < 2:
+        if self.cells < 4 or self.layers < 2 or self.n_fan < 1 or self.iters < 1 or self.n_samples < 2:
             raise ValueError(f"EgoConfig: cells, n_fan, iters or n_samples too small in {self!r}")
 
 
 class Map(NamedTuple):
-    logodds_NxN: jnp.ndarray  # [ix, iy]; cell (ix, iy) spans world [(origin + i) cell, (origin + i + 1) cell)
-    origin_x2: jnp.ndarray  # int32, world cell index of grid cell (0, 0)
+    # [ix, iy, iz]; voxel (ix, iy, iz) spans world x in [(origin + ix) cell, (origin + ix + 1) cell), y
+    # likewise, z in [z0 + iz layer_h, z0 + (iz + 1) layer_h)
+    logodds_NxNxL: jnp.ndarray
+    origin_x2: jnp.ndarray  # int32, world cell index of column (0, 0)
 
 
 def _origin(pos_x3, cfg: EgoConfig):
@@ -95,7 +101,7 @@ def _origin(pos_x3, cfg: EgoConfig):
 
 
 def empty_map(pos_x3, cfg: EgoConfig) -> Map:
-    return Map(jnp.zeros((cfg.cells, cfg.cells), jnp.float32), _origin(pos_x3, cfg))
+    return Map(jnp.zeros((cfg.cells, cfg.cells, cfg.layers), jnp.float32), _origin(pos_x3, cfg))
 
 
 def recenter(m: Map, pos_x3, cfg: EgoConfig) -> Map:
@@ -104,8 +110,8 @@ def recenter(m: Map, pos_x3, cfg: EgoConfig) -> Map:
     d = new - m.origin_x2
     ix, iy = jnp.arange(cfg.cells) + d[0], jnp.arange(cfg.cells) + d[1]
     ok = ((ix >= 0) & (ix < cfg.cells))[:, None] & ((iy >= 0) & (iy < cfg.cells))[None]
-    moved = m.logodds_NxN[jnp.clip(ix, 0, cfg.cells - 1)][:, jnp.clip(iy, 0, cfg.cells - 1)]
-    return Map(jnp.where(ok, moved, 0.0), new)
+    moved = m.logodds_NxNxL[jnp.clip(ix, 0, cfg.cells - 1)][:, jnp.clip(iy, 0, cfg.cells - 1)]
+    return Map(jnp.where(ok[..., None], moved, 0.0), new)
 
 
 def depth_points(depth_HxW, pos_x3, quat_x4, cam: camera.CameraConfig):
@@ -118,61 +124,90 @@ def depth_points(depth_HxW, pos_x3, quat_x4, cam: camera.CameraConfig):
     return pts, d > 0
 
 
+def voxel_index(pts_Px3, origin_x2, cfg: EgoConfig):
+    """Grid index (ix, iy, iz) of world points, (P, 3) int32 (out of the grid where outside it)."""
+    ixy = jnp.floor(pts_Px3[:, :2] / cfg.cell).astype(jnp.int32) - origin_x2
+    iz = jnp.floor((pts_Px3[:, 2:] - cfg.z0) / cfg.layer_h).astype(jnp.int32)
+    return jnp.concatenate([ixy, iz], -1)
+
+
 def fuse(m: Map, depth_HxW, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoConfig) -> Map:
-    """Re-centre on the drone, then add one frame's returns in the altitude band."""
+    """Re-centre on the drone, then add one frame's returns inside the grid."""
     m = recenter(m, pos_x3, cfg)
     pts, valid = depth_points(depth_HxW, pos_x3, quat_x4, cam)
-    idx = jnp.floor(pts[:, :2] / cfg.cell).astype(jnp.int32) - m.origin_x2
-    lo, hi = cfg.band
-    if cfg.band_about_drone > 0:
-        lo = jnp.maximum(lo, pos_x3[2] - cfg.band_about_drone)
-        hi = jnp.minimum(hi, pos_x3[2] + cfg.band_about_drone)
-    keep = valid & (pts[:, 2] >= lo) & (pts[:, 2] <= hi) & jnp.all((idx >= 0) & (idx < cfg.cells), -1)
-    flat = jnp.where(keep, idx[:, 0] * cfg.cells + idx[:, 1], cfg.cells * cfg.cells)  # out of range: dropped
-    # A cell counts once per frame however many pixels land in it, so log-odds measure frames, not area.
-    hit = jnp.zeros(cfg.cells * cfg.cells, jnp.float32).at[flat].max(1.0, mode="drop")
-    lo_new = jnp.clip(m.logodds_NxN + cfg.l_hit * hit.reshape(cfg.cells, cfg.cells), 0.0, cfg.l_max)
+    idx = voxel_index(pts, m.origin_x2, cfg)
+    dims = jnp.array([cfg.cells, cfg.cells, cfg.layers])
+    keep = valid & jnp.all((idx >= 0) & (idx < dims), -1)
+    n_vox = cfg.cells * cfg.cells * cfg.layers
+    flat = jnp.where(keep, (idx[:, 0] * cfg.cells + idx[:, 1]) * cfg.layers + idx[:, 2], n_vox)  # dropped
+    # A voxel counts once per frame however many pixels land in it, so log-odds measure frames, not area.
+    hit = jnp.zeros(n_vox, jnp.float32).at[flat].max(1.0, mode="drop")
+    lo_new = jnp.clip(m.logodds_NxNxL + cfg.l_hit * hit.reshape(m.logodds_NxNxL.shape), 0.0, cfg.l_max)
     return Map(lo_new, m.origin_x2)
 
 
 def occupied(m: Map, cfg: EgoConfig):
-    return m.logodds_NxN > cfg.l_occ
+    return m.logodds_NxNxL > cfg.l_occ
 
 
-def _edt_sq(seed_NxN):
-    """Squared distance (cells) from every cell to the nearest True cell; >= BIG if there is none."""
-    n = seed_NxN.shape[0]
-    k = jnp.arange(n, dtype=jnp.float32)
-    sq_NxN = (k[:, None] - k[None]) ** 2
-    f = jnp.where(seed_NxN, 0.0, BIG)
-    g = jnp.min(sq_NxN[:, :, None] + f[None], axis=1)  # along x: g[i, j] = min_k (i - k)^2 + f[k, j]
-    return jnp.min(g[:, None, :] + sq_NxN[None], axis=2)  # along y: min_k g[i, k] + (j - k)^2
+def _min_plus(f, axis: int, step_m: float, reach: int):
+    """min over |d| <= reach of f shifted by d along `axis` plus (d step_m)^2; beyond the grid: BIG."""
+    n = f.shape[axis]
+    out = f
+    for d in range(1, min(reach, n - 1) + 1):
+        pad = [(0, 0)] * f.ndim
+        lo = jax.lax.slice_in_dim(f, d, n, axis=axis)  # f[i + d] at i
+        hi = jax.lax.slice_in_dim(f, 0, n - d, axis=axis)  # f[i - d] at i
+        pad[axis] = (0, d)
+        ahead = jnp.pad(lo, pad, constant_values=BIG)
+        pad[axis] = (d, 0)
+        behind = jnp.pad(hi, pad, constant_values=BIG)
+        out = jnp.minimum(out, jnp.minimum(ahead, behind) + (d * step_m) ** 2)
+    return out
 
 
-def distance_field(occ_NxN, cfg: EgoConfig):
-    """Signed distance between cell centres in metres: to the nearest occupied cell outside obstacles,
-    minus the distance to the nearest free cell inside; capped at the grid size."""
-    cap = float(cfg.cells)
-    out = jnp.sqrt(jnp.minimum(_edt_sq(occ_NxN), cap * cap))
-    inside = jnp.sqrt(jnp.minimum(_edt_sq(~occ_NxN), cap * cap))
-    return (out - inside) * cfg.cell
+def _edt_sq_m(seed_NxNxL, cfg: EgoConfig):
+    """Squared distance (m^2) from every voxel centre to the nearest True one, exact where it is at
+    most trunc_m (each axis's offset is then within its reach), >= trunc_m^2 elsewhere (or BIG)."""
+    f = jnp.where(seed_NxNxL, 0.0, BIG)
+    f = _min_plus(f, 0, cfg.cell, math.ceil(cfg.trunc_m / cfg.cell))
+    f = _min_plus(f, 1, cfg.cell, math.ceil(cfg.trunc_m / cfg.cell))
+    return _min_plus(f, 2, cfg.layer_h, math.ceil(cfg.trunc_m / cfg.layer_h))
 
 
-def sample_field(field_NxN, origin_x2, xy_Px2, cfg: EgoConfig):
-    """Bilinear interpolation of the field at world points, (P,); outside the grid: the cap (free)."""
-    g = xy_Px2 / cfg.cell - origin_x2 - 0.5  # continuous index, cell centres at integers
+def distance_field(occ_NxNxL, cfg: EgoConfig):
+    """Signed distance between voxel centres in metres: to the nearest occupied voxel outside
+    obstacles, minus the distance to the nearest free voxel inside; within +-trunc_m."""
+    cap = cfg.trunc_m**2
+    out = jnp.sqrt(jnp.minimum(_edt_sq_m(occ_NxNxL, cfg), cap))
+    inside = jnp.sqrt(jnp.minimum(_edt_sq_m(~occ_NxNxL, cfg), cap))
+    return out - inside
+
+
+def sample_field(field_NxNxL, origin_x2, pts_Px3, cfg: EgoConfig):
+    """Trilinear interpolation of the field at world points, (P,). Outside the grid's columns: the
+    truncation (free); above or below its slabs: the top or bottom slab's value."""
+    gxy = pts_Px3[:, :2] / cfg.cell - origin_x2 - 0.5  # continuous index, voxel centres at integers
+    gz = jnp.clip((pts_Px3[:, 2] - cfg.z0) / cfg.layer_h - 0.5, 0.0, cfg.layers - 1.0)
+    g = jnp.concatenate([gxy, gz[:, None]], -1)
     g0 = jnp.floor(g)
     w = g - g0
     i0 = g0.astype(jnp.int32)
-    n = cfg.cells
+    n, nz = cfg.cells, cfg.layers
 
-    def at(di, dj):
-        i, j = i0[:, 0] + di, i0[:, 1] + dj
+    def at(di, dj, dk):
+        i, j, k = i0[:, 0] + di, i0[:, 1] + dj, jnp.minimum(i0[:, 2] + dk, nz - 1)
         ok = (i >= 0) & (i < n) & (j >= 0) & (j < n)
-        return jnp.where(ok, field_NxN[jnp.clip(i, 0, n - 1), jnp.clip(j, 0, n - 1)], n * cfg.cell)
+        return jnp.where(ok, field_NxNxL[jnp.clip(i, 0, n - 1), jnp.clip(j, 0, n - 1), k], cfg.trunc_m)
 
-    wx, wy = w[:, 0], w[:, 1]
-    return (1 - wx) * ((1 - wy) * at(0, 0) + wy * at(0, 1)) + wx * ((1 - wy) * at(1, 0) + wy * at(1, 1))
+    wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+
+    def plane(dk):
+        return (1 - wx) * ((1 - wy) * at(0, 0, dk) + wy * at(0, 1, dk)) + wx * (
+            (1 - wy) * at(1, 0, dk) + wy * at(1, 1, dk)
+        )
+
+    return (1 - wz) * plane(0) + wz * plane(1)
 
 
 def _shifted_prev(prev_8x3, v0_x3, a0_x3, cfg: EgoConfig):
@@ -197,8 +232,9 @@ def cost(free_5x3, ctx, cfg: EgoConfig):
     a = bz.acceleration(ctrl, t_M, T)
     j = bz.jerk(ctrl, t_M, T)
     pw = sv.ego_to_world_points(p, pos, yaw)
-    clear = sample_field(field, origin, pw[:, :2], cfg)
-    safe = cfg.drone_radius + cfg.margin + 0.5 * cfg.cell  # half a cell: obstacles anywhere in their cell
+    clear = sample_field(field, origin, pw, cfg)
+    # Half a voxel: an obstacle lies anywhere in its voxel.
+    safe = cfg.drone_radius + cfg.margin + 0.5 * max(cfg.cell, cfg.layer_h)
     c_col = jnp.mean(jnp.maximum(safe - clear, 0.0) ** 2) / cfg.margin**2
     vn, an = expertlib.safe_norm(v), expertlib.safe_norm(a)
     c_feas = jnp.mean(
@@ -236,7 +272,7 @@ def optimize(free_Kx5x3, ctx, cfg: EgoConfig):
     z = jnp.zeros_like(free_Kx5x3)
     (x, _, _), _ = jax.lax.scan(step, (free_Kx5x3, z, z), jnp.arange(cfg.iters, dtype=jnp.float32))
     total, clear = jax.vmap(lambda f: cost(f, ctx, cfg))(x)
-    total = total + cfg.w_infeasible * (clear < cfg.drone_radius + 0.5 * cfg.cell)
+    total = total + cfg.w_infeasible * (clear < cfg.drone_radius + 0.5 * max(cfg.cell, cfg.layer_h))
     # A start whose descent went non-finite never wins (argmin would pick a NaN); if every start did,
     # fly the first one unoptimized, which is finite whenever the inputs are.
     ok = jnp.isfinite(total) & jnp.all(jnp.isfinite(x), axis=(1, 2))
@@ -253,10 +289,11 @@ def plan_one(m: Map, obs, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoCon
     speed = jnp.maximum(jnp.asarray(obs.speed_cmd, jnp.float32), 0.5)
     fan = expertlib.ExpertConfig(
         horizon_s=cfg.horizon_s, n_yaw=cfg.n_fan, max_yaw_deg=cfg.fan_deg if cfg.n_fan > 1 else 0.0,
-        dz=(0.0,), speed_fracs=(1.0,), z_min=-1.0e3, z_max=1.0e3,
+        dz=cfg.fan_dz, speed_fracs=(1.0,), z_min=-1.0e3, z_max=1.0e3,
     )  # fmt: skip
     starts = expertlib.candidates(jnp.zeros(3), v0, a0, goal, speed, fan)[:, 3:]
-    warm = jnp.where(obs.prev_valid, _shifted_prev(obs.prev_ctrl_8x3, v0, a0, cfg), starts[cfg.n_fan // 2])
+    straight = (cfg.n_fan // 2) * len(cfg.fan_dz) + len(cfg.fan_dz) // 2  # middle bearing, middle dz
+    warm = jnp.where(obs.prev_valid, _shifted_prev(obs.prev_ctrl_8x3, v0, a0, cfg), starts[straight])
     starts = jnp.concatenate([starts, warm[None]], 0)
     ctx = (field, m.origin_x2, pos_x3, sv.yaw_of_quat(quat_x4), v0, a0, goal, speed)
     free, _ = optimize(starts, ctx, cfg)
