@@ -24,15 +24,24 @@ GOAL_S, H = 2.0, 0.05
 # --- preprocess_depth ----------------------------------------------------------------------------
 
 
-def test_nearest_resize_is_centre_sampling_with_range_clipping():
+@pytest.mark.parametrize("encoding", ["16UC1", "32FC1", "int32"])
+def test_nearest_resize_is_centre_sampling_with_range_clipping(encoding):
     rng = np.random.default_rng(0)
     raw = rng.integers(0, 9000, size=(480, 848)).astype(np.uint16)  # mm, some beyond 6 m
-    cfg = dp.DepthConfig(fill_holes=False)
-    got = dp.preprocess_depth(raw, 0.001, cfg)
+    scale = 0.001
+    if encoding == "32FC1":  # metres, with the non-finite and negative values a driver may emit
+        raw, scale = raw.astype(np.float32) * 1e-3, 1.0
+        raw[rng.random(raw.shape) < 0.05] = np.nan
+        raw[rng.random(raw.shape) < 0.02] = np.inf
+        raw[rng.random(raw.shape) < 0.02] = -1.0
+    elif encoding == "int32":  # a dtype OpenCV's resize does not take
+        raw = raw.astype(np.int32)
+    cfg = dp.DepthConfig(fill_holes=False, min_range_m=0.3)
+    got = dp.preprocess_depth(raw, scale, cfg)
     ys = np.floor((np.arange(96) + 0.5) * 480 / 96).astype(int)
     xs = np.floor((np.arange(160) + 0.5) * 848 / 160).astype(int)
-    ref = raw[np.ix_(ys, xs)].astype(np.float64) * 1e-3
-    ref[(ref > 6.0) | (ref <= 0)] = 0.0
+    ref = raw[np.ix_(ys, xs)].astype(np.float64) * scale
+    ref[~np.isfinite(ref) | (ref > 6.0) | (ref <= 0) | (ref < 0.3)] = 0.0
     assert got.shape == (96, 160) and got.dtype == np.float32
     np.testing.assert_allclose(got, ref, rtol=1e-6, atol=0)
 
