@@ -202,7 +202,7 @@ def test_distance_field_matches_scipy():
         ndimage.distance_transform_edt(occ, sampling=spacing), cfg.trunc_m
     )
     np.testing.assert_allclose(got, ref, atol=1e-4)
-    assert (ref > 1.0).mean() > 0.1 and (ref < 0).any()  # the case covers far, near and inside
+    assert (ref >= cfg.trunc_m).mean() > 0.1 and (ref < 0).any()  # the case covers far, near and inside
     empty = np.asarray(ego.distance_field(jnp.zeros((cfg.cells, cfg.cells, cfg.layers), bool), cfg))
     np.testing.assert_allclose(empty, cfg.trunc_m)
 
@@ -313,4 +313,4 @@ def test_ego_flies_over_low_obstacles_and_sees_branches_at_its_height():
     field = ego.distance_field(ego.occupied(m, ECFG), ECFG)
     probe = jnp.array([[4.0, 0.8, 1.5], [5.0, -0.9, 1.5], [5.0, -0.9, 2.3]], jnp.float32)
     above_rock, on_branch, over_branch = np.asarray(ego.sample_field(field, m.origin_x2, probe, ECFG))
-    assert above_rock > 1.0 and on_branch < 0.2 and over_branch > 0.6
+    assert above_rock > 0.9 and on_branch < 0.2 and over_branch > 0.6

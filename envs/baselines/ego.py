@@ -56,7 +56,9 @@ class EgoConfig:
     layers: int = 14  # voxel slabs from z0: 0.1 to 3.6 m
     layer_h: float = 0.25  # m
     z0: float = 0.1  # m, world z of the lowest slab's bottom: the flat ground stays unmapped
-    trunc_m: float = 2.0  # m, the distance field's truncation (the collision hinge reads < 1 m)
+    # m, the distance field's truncation: exact below it, and the collision hinge reads only distances
+    # under drone_radius + margin + half a voxel (0.725 m), whose neighbours (1-Lipschitz) are < 1 m
+    trunc_m: float = 1.0
     l_hit: float = 0.85
     l_occ: float = 0.5
     l_max: float = 3.5
@@ -151,18 +153,19 @@ def occupied(m: Map, cfg: EgoConfig):
 
 
 def _min_plus(f, axis: int, step_m: float, reach: int):
-    """min over |d| <= reach of f shifted by d along `axis` plus (d step_m)^2; beyond the grid: BIG."""
+    """min over |d| <= reach of f shifted by d along `axis` plus (d step_m)^2; beyond the grid: BIG.
+
+    Static slices of one BIG-padded copy, so that the whole pass is one elementwise fusion."""
     n = f.shape[axis]
+    r = min(reach, n - 1)
+    pad = [(0, 0)] * f.ndim
+    pad[axis] = (r, r)
+    padded = jnp.pad(f, pad, constant_values=BIG)
     out = f
-    for d in range(1, min(reach, n - 1) + 1):
-        pad = [(0, 0)] * f.ndim
-        lo = jax.lax.slice_in_dim(f, d, n, axis=axis)  # f[i + d] at i
-        hi = jax.lax.slice_in_dim(f, 0, n - d, axis=axis)  # f[i - d] at i
-        pad[axis] = (0, d)
-        ahead = jnp.pad(lo, pad, constant_values=BIG)
-        pad[axis] = (d, 0)
-        behind = jnp.pad(hi, pad, constant_values=BIG)
-        out = jnp.minimum(out, jnp.minimum(ahead, behind) + (d * step_m) ** 2)
+    for d in range(-r, r + 1):
+        if d:
+            shifted = jax.lax.slice_in_dim(padded, r + d, r + d + n, axis=axis)  # f[i + d] at i
+            out = jnp.minimum(out, shifted + (d * step_m) ** 2)
     return out
 
 
