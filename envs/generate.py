@@ -83,18 +83,18 @@ class GenerateConfig:
                 f"GenerateConfig.level={self.level}, stereo={self.stereo}: level-1 data are the stereo "
                 "model's (--level=1 --stereo=true), and only they are"
             )
-        cam, d = self.env.camera, self.d455
-        # The stereo image, resized to out_wh, must have the sim camera's focal lengths.
-        (w, h), f = d.out_wh, d.focal
-        if self.stereo and not (
-            (w, h) == (cam.width, cam.height)
-            and math.isclose(f * w / d.width, cam.focal, rel_tol=1e-6)
-            and math.isclose(f * h / d.height, cam.focal_y, rel_tol=1e-6)
+        cam, out = self.env.camera, self.d455.out_camera() if self.stereo else None
+        if out is not None and not (
+            (out.width, out.height) == (cam.width, cam.height)
+            and math.isclose(out.focal, cam.focal, rel_tol=1e-6)
+            and math.isclose(out.focal_y, cam.focal_y, rel_tol=1e-6)
         ):
+            d = self.d455
             raise ValueError(
-                f"GenerateConfig.d455 (native {d.width}x{d.height}, hfov {d.hfov_deg}, out {w}x{h}) and "
-                f"env.camera ({cam.width}x{cam.height}, hfov {cam.hfov_deg}, resized_from_hw "
-                f"{cam.resized_from_hw}) must describe one camera: level-1 frames would not match level 0's"
+                f"GenerateConfig.d455 (native {d.width}x{d.height}, hfov {d.hfov_deg}, out "
+                f"{out.width}x{out.height}) and env.camera ({cam.width}x{cam.height}, hfov {cam.hfov_deg}, "
+                f"resized_from_hw {cam.resized_from_hw}) must describe one camera: level-1 frames would "
+                "not match level 0's"
             )
 
     @property

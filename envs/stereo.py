@@ -151,6 +151,12 @@ class StereoConfig:
         c = dict(hfov_deg=self.hfov_deg, tiles=self.tiles, backend=self.backend, resized_from_hw=None)
         return camera.CameraConfig(width=w, height=h, max_range=self.ir_range, **c)
 
+    def out_camera(self) -> camera.CameraConfig:
+        """The geometry of the output: the native image resized to `out_wh` without a crop."""
+        w, h = self.out_wh
+        c = dict(hfov_deg=self.hfov_deg, resized_from_hw=(self.height, self.width), tiles=(1, 1))
+        return camera.CameraConfig(w, h, **c)
+
     def truth_camera(self) -> camera.CameraConfig:
         """The true depth's ray grid: native pixel centres, so truth and stereo share every pixel."""
         c = dict(hfov_deg=self.hfov_deg, tiles=self.tiles, resized_from_hw=None, max_range=self.max_range)

@@ -137,6 +137,11 @@ def test_config_changes_names_absent_fields():
 def test_bad_config_names_the_field():
     with pytest.raises(ValueError, match="worlds"):
         generate.GenerateConfig(worlds=0)
+    # Level-1 frames must share the sim camera's geometry (the same native image resized).
+    level1 = dataclasses.replace(CFG, level=1, stereo=True)
+    square = dataclasses.replace(CFG.env, camera=dataclasses.replace(CFG.env.camera, resized_from_hw=None))
+    with pytest.raises(ValueError, match=r"resized_from_hw None\) must describe one camera"):
+        dataclasses.replace(level1, env=square)
 
 
 @pytest.mark.slow  # renders and matches IR pairs: about 40 s on 2 cores
@@ -164,9 +169,6 @@ def test_level_one_writes_stereo_depth_with_the_truth_alongside(tmp_path, matche
     assert not np.allclose(mcap_shards.read_shard_frames(p0)[0], truth)
     with pytest.raises(ValueError, match=r"level=1, stereo=False: level-1 data are the stereo model's"):
         dataclasses.replace(CFG, level=1)
-    square = dataclasses.replace(CFG.env, camera=dataclasses.replace(CFG.env.camera, resized_from_hw=None))
-    with pytest.raises(ValueError, match=r"resized_from_hw None\) must describe one camera"):
-        dataclasses.replace(cfg, env=square)
     with pytest.raises(ValueError, match="true_depth is missing"):
         w = mcap_shards.ShardWriter(str(tmp_path / "w"), 10, META, with_true_depth=True)
         w.add(episode_batch(np.random.default_rng(0), 2))

@@ -88,7 +88,12 @@ class EgoConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"EgoConfig.{name}={getattr(self, name)!r} must be > 0")
         if self.cells < 4 or self.layers < 2 or self.n_fan < 1 or self.iters < 1 or self.n_samples < 2:
-            raise ValueError(f"EgoConfig: cells, n_fan, iters or n_samples too small in {self!r}")
+            raise ValueError(f"EgoConfig: cells, layers, n_fan, iters or n_samples too small in {self!r}")
+
+    @property
+    def half_voxel(self) -> float:
+        """m an obstacle may lie from its voxel's centre along the coarser axis."""
+        return 0.5 * max(self.cell, self.layer_h)
 
 
 class Map(NamedTuple):
@@ -236,8 +241,7 @@ def cost(free_5x3, ctx, cfg: EgoConfig):
     j = bz.jerk(ctrl, t_M, T)
     pw = sv.ego_to_world_points(p, pos, yaw)
     clear = sample_field(field, origin, pw, cfg)
-    # Half a voxel: an obstacle lies anywhere in its voxel.
-    safe = cfg.drone_radius + cfg.margin + 0.5 * max(cfg.cell, cfg.layer_h)
+    safe = cfg.drone_radius + cfg.margin + cfg.half_voxel  # an obstacle lies anywhere in its voxel
     c_col = jnp.mean(jnp.maximum(safe - clear, 0.0) ** 2) / cfg.margin**2
     vn, an = expertlib.safe_norm(v), expertlib.safe_norm(a)
     c_feas = jnp.mean(
@@ -275,7 +279,7 @@ def optimize(free_Kx5x3, ctx, cfg: EgoConfig):
     z = jnp.zeros_like(free_Kx5x3)
     (x, _, _), _ = jax.lax.scan(step, (free_Kx5x3, z, z), jnp.arange(cfg.iters, dtype=jnp.float32))
     total, clear = jax.vmap(lambda f: cost(f, ctx, cfg))(x)
-    total = total + cfg.w_infeasible * (clear < cfg.drone_radius + 0.5 * max(cfg.cell, cfg.layer_h))
+    total = total + cfg.w_infeasible * (clear < cfg.drone_radius + cfg.half_voxel)
     # A start whose descent went non-finite never wins (argmin would pick a NaN); if every start did,
     # fly the first one unoptimized, which is finite whenever the inputs are.
     ok = jnp.isfinite(total) & jnp.all(jnp.isfinite(x), axis=(1, 2))

@@ -41,6 +41,13 @@ def _fill_small_holes(depth_HxW: np.ndarray, max_hole_px: int) -> np.ndarray:
     return out
 
 
+def _metres_in_range(raw: np.ndarray, scale_m: float, cfg: DepthConfig):
+    """Counts -> (float32 metres with 0 where invalid, validity mask), per pixel."""
+    d64 = raw.astype(np.float64) * scale_m  # float64 so 6000 mm is exactly 6 m
+    valid = np.isfinite(d64) & (d64 > 0) & (d64 >= cfg.min_range_m) & (d64 <= cfg.max_range_m)
+    return np.where(valid, d64, 0.0).astype(np.float32), valid
+
+
 def preprocess_depth(raw_HxW: np.ndarray, scale_m: float = 0.001, cfg: DepthConfig = DepthConfig()):
     """Raw depth image (counts or metres) -> (96, 160) float32 metres, 0 = invalid (module doc)."""
     import cv2
@@ -48,17 +55,14 @@ def preprocess_depth(raw_HxW: np.ndarray, scale_m: float = 0.001, cfg: DepthConf
     w, h = cfg.out_wh
     raw = np.asarray(raw_HxW)
     if cfg.resize == "nearest":
-        # One source pixel per output pixel, so the range test commutes with the resize: sample
-        # first and test 15,360 pixels, not the 407,040 of an 848x480 frame (onboard CPU time).
+        # One source pixel per output pixel, so the per-pixel range test commutes with the resize:
+        # sample first and test 15,360 pixels, not the 407,040 of an 848x480 frame (onboard CPU time).
         if raw.dtype not in (np.uint8, np.uint16, np.int16, np.float32, np.float64):
             raw = raw.astype(np.float64)
-        raw = cv2.resize(np.ascontiguousarray(raw), (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
-    d64 = raw.astype(np.float64) * scale_m  # float64 so 6000 mm is exactly 6 m
-    valid = np.isfinite(d64) & (d64 > 0) & (d64 >= cfg.min_range_m) & (d64 <= cfg.max_range_m)
-    d = np.where(valid, d64, 0.0).astype(np.float32)
-    if cfg.resize == "nearest":
-        out = d
+        small = cv2.resize(np.ascontiguousarray(raw), (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+        out, _ = _metres_in_range(small, scale_m, cfg)
     elif cfg.resize == "area":
+        d, valid = _metres_in_range(raw, scale_m, cfg)
         num = cv2.resize(d, (w, h), interpolation=cv2.INTER_AREA)
         frac = cv2.resize(valid.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
         ok = frac >= cfg.area_min_valid
