@@ -42,6 +42,9 @@ class OptimConfig:
     eps: float = 1e-8
     weight_decay: float = 0.01  # applied only to leaves with ndim >= 2
     warmup_steps: int = 1000  # the cosine then runs to the run's last step (update's total_steps)
+    # The warmup is at most this fraction of the schedule's length: a time cap that shortens the run
+    # (train.loop refits total_steps to it) shortens the warmup with it instead of ending mid-ramp.
+    warmup_frac: float = 1.0
     final_lr_frac: float = 0.1  # floor of the cosine, as a fraction of lr
     clip_norm: float | None = 1.0  # None or <= 0 disables clipping
     ema_decay: float = 0.999
@@ -56,6 +59,7 @@ class OptimConfig:
             "eps must be > 0": self.eps > 0,
             "weight_decay must be >= 0": self.weight_decay >= 0,
             "warmup_steps must be >= 0": self.warmup_steps >= 0,
+            "warmup_frac must be in (0, 1]": 0 < self.warmup_frac <= 1,
             "final_lr_frac must be in [0, 1]": 0 <= self.final_lr_frac <= 1,
             "ema_decay must be in [0, 1]": 0 <= self.ema_decay <= 1,
         }
@@ -81,17 +85,19 @@ def decay_mask(params: PyTree) -> PyTree:
 def learning_rate(step, cfg: OptimConfig, total_steps) -> jax.Array:
     """Learning rate of the update with 0-based index ``step`` in a run of ``total_steps`` updates.
 
-    Linear warmup ``lr * (step + 1) / warmup_steps`` (so the first update is not wasted
-    on lr = 0), then cosine from ``lr`` down to ``lr * final_lr_frac`` at ``total_steps``; the lr
-    stays at the floor afterwards. ``total_steps`` may be traced.
+    Linear warmup ``lr * (step + 1) / W`` over ``W = min(warmup_steps, ceil(warmup_frac *
+    total_steps))`` updates (so the first update is not wasted on lr = 0), then cosine from ``lr``
+    down to ``lr * final_lr_frac`` at ``total_steps``; the lr stays at the floor afterwards.
+    ``total_steps`` may be traced.
     """
     step = jnp.asarray(step, jnp.float32)
-    warm = max(cfg.warmup_steps, 1)
-    warmup = cfg.lr * jnp.minimum(step + 1.0, warm) / warm
-    span = jnp.maximum(jnp.asarray(total_steps, jnp.float32) - cfg.warmup_steps, 1.0)
-    progress = jnp.clip((step - cfg.warmup_steps) / span, 0.0, 1.0)
+    total = jnp.asarray(total_steps, jnp.float32)
+    warm = jnp.minimum(float(cfg.warmup_steps), jnp.ceil(cfg.warmup_frac * total))
+    warmup = cfg.lr * jnp.minimum(step + 1.0, jnp.maximum(warm, 1.0)) / jnp.maximum(warm, 1.0)
+    span = jnp.maximum(total - warm, 1.0)
+    progress = jnp.clip((step - warm) / span, 0.0, 1.0)
     frac = cfg.final_lr_frac + (1.0 - cfg.final_lr_frac) * 0.5 * (1.0 + jnp.cos(math.pi * progress))
-    return jnp.where(step < cfg.warmup_steps, warmup, cfg.lr * frac)
+    return jnp.where(step < warm, warmup, cfg.lr * frac)
 
 
 def ema_decay_at(step, cfg: OptimConfig) -> jax.Array:

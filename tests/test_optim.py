@@ -51,10 +51,12 @@ def make_grads(params, n, seed=1):
 
 # ---------------------------------------------------------------- numpy float64 reference
 def ref_lr(step, c, total=TOTAL):
-    """0-based step -> lr: linear warmup to c.lr, cosine down to c.lr * final_lr_frac at `total`."""
-    if step < c.warmup_steps:
-        return c.lr * (step + 1) / c.warmup_steps
-    t = min(1.0, (step - c.warmup_steps) / max(1, total - c.warmup_steps))
+    """0-based step -> lr: linear warmup to c.lr over min(warmup_steps, ceil(warmup_frac * total))
+    steps, cosine down to c.lr * final_lr_frac at `total`."""
+    w = min(c.warmup_steps, math.ceil(c.warmup_frac * total))
+    if step < w:
+        return c.lr * (step + 1) / w
+    t = min(1.0, (step - w) / max(1, total - w))
     return c.lr * (c.final_lr_frac + (1 - c.final_lr_frac) * (1 + math.cos(math.pi * t)) / 2)
 
 
@@ -168,6 +170,22 @@ def test_schedule_landmarks():
     assert float(optim.learning_rate(0, no_warm, 110)) == pytest.approx(2.0)
     # A longer run stretches the same cosine: halfway is at step 110 of 210.
     assert float(optim.learning_rate(110, c, 210)) == pytest.approx(lr(60))
+
+
+def test_warmup_frac_shortens_the_warmup_of_a_short_schedule():
+    # A time cap that refits the schedule to 40 steps: a 30-step warmup would leave 10 steps of
+    # cosine; capped at 10 % the warmup is 4 steps, the peak is reached, and the cosine ends at 40.
+    c = optim.OptimConfig(lr=2.0, warmup_steps=30, final_lr_frac=0.25, warmup_frac=0.1)
+    vals = np.asarray(jax.jit(lambda s, n: optim.learning_rate(s, c, n))(np.arange(50), 40))
+    np.testing.assert_allclose(vals, [ref_lr(s, c, 40) for s in range(50)], rtol=1e-6)
+    np.testing.assert_allclose(vals[:5], [0.5, 1.0, 1.5, 2.0, 2.0], rtol=1e-6)
+    assert vals[22] == pytest.approx(0.5 + 1.5 * 0.5)  # halfway along steps 4..40
+    assert vals[40] == pytest.approx(0.5)
+    # A long schedule keeps the configured warmup (10 % of 1000 is more than 30).
+    assert float(optim.learning_rate(29, c, 1000)) == pytest.approx(2.0)
+    assert float(optim.learning_rate(14, c, 1000)) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="warmup_frac"):
+        optim.OptimConfig(warmup_frac=0.0)
 
 
 def test_decay_mask_is_ndim_based():

@@ -86,6 +86,9 @@ def test_gpu_preset_keeps_the_time_boxes():
     p2 = st["phase2"].cfg
     assert (p2.loop.steps, p2.loop.batch_size, p2.loop.compute_dtype) == (16000, 128, "bfloat16")
     assert p2.optim.warmup_steps == 300 and p2.model.d_video == st["phase1"].cfg.model.d_video
+    # Under --minutes the caps refit each schedule; the warmup shrinks with it (the quick preset,
+    # no --minutes, keeps train.phase2's own optimizer so the two resume each other's runs).
+    assert {s.cfg.optim.warmup_frac for s in st.values() if hasattr(s.cfg, "optim")} == {0.1}
 
 
 def test_the_ablation_gets_the_rounds_measured_minutes(tmp_path):

@@ -278,6 +278,9 @@ PHASE2_OPTIM = {
 }
 
 
+WARMUP_FRAC = 0.1  # under --minutes, a training stage's warmup is at most this fraction of its schedule
+
+
 def _train_cfg(base, cfg: PipelineConfig, run_dir: str, box: TrainBox, data: common.DataConfig, **kw):
     lp = dataclasses.replace(
         base.loop,
@@ -290,9 +293,12 @@ def _train_cfg(base, cfg: PipelineConfig, run_dir: str, box: TrainBox, data: com
         ckpt_every=cfg.ckpt_every,
         compute_dtype=cfg.compute_dtype,
     )
-    # The schedule's length is loop.steps; a warmup longer than the run would never end.
+    # The schedule's length is loop.steps; a warmup longer than the run would never end. Under
+    # --minutes a stage's cap refits the schedule to the steps it will reach (the base VAE makes a few
+    # hundred), and the warmup follows at WARMUP_FRAC of them rather than eat the run.
     warmup = base.optim.warmup_steps if cfg.warmup_steps is None else cfg.warmup_steps
-    opt = dataclasses.replace(base.optim, warmup_steps=min(warmup, box.steps))
+    frac = WARMUP_FRAC if cfg.minutes > 0 else base.optim.warmup_frac
+    opt = dataclasses.replace(base.optim, warmup_steps=min(warmup, box.steps), warmup_frac=frac)
     return dataclasses.replace(base, run_dir=run_dir, data=data, loop=lp, optim=opt, **kw)
 
 
