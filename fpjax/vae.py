@@ -26,6 +26,7 @@ Shape legend: B batch, T frames, H, W pixels, Tz latent frames, h, w latent grid
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -42,10 +43,13 @@ class VAEConfig:
     temporal_down: tuple[bool, ...] = (False, True, True, False)  # stages that also halve time
     max_range: float = 6.0  # metres, the sensor's range (DESIGN.md)
     kl_weight: float = 1e-4
+    conv3d: str = "stacked"  # how causal 3-D convolutions run (fpjax.conv.causal_conv3d): not the model
 
     def __post_init__(self):
         if len(self.widths) != len(self.temporal_down):
             raise ValueError("widths and temporal_down need one entry per stage")
+        if self.conv3d not in conv.CONV3D_IMPLS:
+            raise ValueError(f"VAEConfig.conv3d={self.conv3d!r}: one of {', '.join(conv.CONV3D_IMPLS)}")
 
     @property
     def spatial_factor(self) -> int:
@@ -108,14 +112,15 @@ def depth_to_input(cfg: VAEConfig, depth_x):
 def encode(params, cfg: VAEConfig, depth_BxTxHxW):
     """Posterior mean and log-variance of a depth clip of 1 + 4k frames (or a single frame)."""
     latent_frames(cfg, depth_BxTxHxW.shape[1])
-    p = params["encoder"]
-    x = conv.causal_conv3d(p["conv_in"], depth_to_input(cfg, depth_BxTxHxW))
+    p, impl = params["encoder"], cfg.conv3d
+    conv3 = functools.partial(conv.causal_conv3d, impl=impl)
+    x = conv3(p["conv_in"], depth_to_input(cfg, depth_BxTxHxW))
     for i, td in enumerate(cfg.temporal_down):
         stage = p["down"][str(i)]
-        x = conv.resblock(stage["res"], x)
-        x = conv.causal_conv3d(stage["conv"], x, stride=(2 if td else 1, 2, 2))
-    x = conv.resblock(p["mid"], x)
-    x = conv.causal_conv3d(p["conv_out"], jax.nn.silu(nn.rmsnorm(p["norm_out"], x)))
+        x = conv.resblock(stage["res"], x, impl)
+        x = conv3(stage["conv"], x, stride=(2 if td else 1, 2, 2))
+    x = conv.resblock(p["mid"], x, impl)
+    x = conv3(p["conv_out"], jax.nn.silu(nn.rmsnorm(p["norm_out"], x)))
     mean, logvar = jnp.split(x, 2, axis=-1)
     return mean, jnp.clip(logvar, *LOGVAR_RANGE)
 
@@ -127,15 +132,16 @@ def encode_frame(params, cfg: VAEConfig, depth_BxHxW):
 
 def decode(params, cfg: VAEConfig, z_BxTzxhxwxC):
     """Latent clip -> depth in metres (B, 1 + 4 (Tz - 1), H, W)."""
-    p = params["decoder"]
-    x = conv.resblock(p["mid"], conv.causal_conv3d(p["conv_in"], z_BxTzxhxwxC))
+    p, impl = params["decoder"], cfg.conv3d
+    conv3 = functools.partial(conv.causal_conv3d, impl=impl)
+    x = conv.resblock(p["mid"], conv3(p["conv_in"], z_BxTzxhxwxC), impl)
     for i in reversed(range(len(cfg.widths))):
         stage = p["up"][str(i)]
-        x = conv.resblock(stage["res"], x)
+        x = conv.resblock(stage["res"], x, impl)
         if "time_conv" in stage:
-            x = conv.upsample_time(stage["time_conv"], x)
-        x = conv.causal_conv3d(stage["conv"], conv.upsample_space(x))
-    y = conv.causal_conv3d(p["conv_out"], jax.nn.silu(nn.rmsnorm(p["norm_out"], x)))[..., 0]
+            x = conv.upsample_time(stage["time_conv"], x, impl)
+        x = conv3(stage["conv"], conv.upsample_space(x))
+    y = conv3(p["conv_out"], jax.nn.silu(nn.rmsnorm(p["norm_out"], x)))[..., 0]
     return cfg.max_range * 0.5 * (1.0 + y)
 
 

@@ -1,5 +1,6 @@
 """Causal convolutions against numpy loops, VAE shapes/causality/loss pieces, the distilled encoder."""
 
+import dataclasses
 import math
 
 import jax
@@ -37,14 +38,34 @@ def test_causal_conv3d_and_conv2d_match_loops():
     for kernel, stride in (((3, 3, 3), (1, 1, 1)), ((3, 3, 3), (2, 2, 2)), ((1, 3, 3), (1, 2, 2))):
         p = conv.conv_init(jax.random.PRNGKey(1), 3, 4, kernel)
         p["bias"] = jnp.asarray(rand(2, 4))
-        got = conv.causal_conv3d(p, jnp.asarray(x), stride)
         want = ref_causal_conv3d(x, np.asarray(p["weight"], float), np.asarray(p["bias"]), stride)
-        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+        for impl in conv.CONV3D_IMPLS:
+            got = conv.causal_conv3d(p, jnp.asarray(x), stride, impl=impl)
+            np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4, err_msg=impl)
+    with pytest.raises(ValueError, match="impl='cudnn'"):
+        conv.causal_conv3d(p, jnp.asarray(x), impl="cudnn")
     # 2-D is the kT = 1 special case of the same loops.
     p2 = conv.conv_init(jax.random.PRNGKey(3), 3, 4, (3, 3))
     got = conv.conv2d(p2, jnp.asarray(x[:, 0]), stride=2)
     want = ref_causal_conv3d(x[:, :1], np.asarray(p2["weight"])[:, :, None], 0.0, (1, 2, 2))[:, 0]
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_vae_conv3d_impls_agree_forward_and_gradient():
+    # The impl is how, not what: the whole VAE's loss and every parameter's gradient agree.
+    cfg = vae.VAEConfig(latent_channels=4, widths=(4, 8), temporal_down=(True, True))
+    params = vae.init(jax.random.PRNGKey(0), cfg)
+    depth = jnp.asarray(np.abs(rand(5, 2, 5, 32, 48)) * 3.0)
+    out = {}
+    for impl in conv.CONV3D_IMPLS:
+        c = dataclasses.replace(cfg, conv3d=impl)
+        out[impl] = jax.value_and_grad(lambda p, c=c: vae.loss(p, c, jax.random.PRNGKey(1), depth)[0])(params)
+    (l0, g0), (l1, g1) = out["stacked"], out["native"]
+    assert float(l0) == pytest.approx(float(l1), rel=1e-5)
+    for a, b in zip(jax.tree.leaves(g0), jax.tree.leaves(g1), strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-6 * float(jnp.max(jnp.abs(a))))
+    with pytest.raises(ValueError, match="conv3d='cudnn'"):
+        vae.VAEConfig(conv3d="cudnn")
 
 
 def test_upsample_time_orders_frames():

@@ -10,6 +10,8 @@ Measured in one run on whatever device JAX has:
     with the fixed grid's AdaLN modulations folded once (fpjax.flow.fold_schedule) and the weights
     joined and packed once (fpjax.flow.sampling_weights), beside the same plan in bfloat16, with the
     weights as a plain tree, unfolded, and one unfolded model evaluation.
+  * the depth VAE (train.bench_vae, `--vae=`): its train step and the latent cache's encoder, under
+    each causal-convolution implementation, with FLOP and byte floors.
 Model FLOPs = 3 x forward (fpjax.model_cost), the usual fwd + bwd convention; XLA's own count of the
 compiled step is printed beside it. The VAE encoder is not in the step: the latents of a frozen VAE
 can be computed once per sample (train.common.encode_clip), as the paper's frozen Wan VAE.
@@ -30,7 +32,7 @@ from fpjax import flow, model_cost, optim, trace_summary
 from fpjax import joint_attention as ja
 from fpjax import model as M
 from fpjax.mesh import data_mesh
-from train import loop
+from train import bench_vae, loop
 
 PEAK_TFLOPS = {"h100": {"bfloat16": 989.0, "float32": 494.0}, "h200": {"bfloat16": 989.0, "float32": 494.0}}
 
@@ -49,13 +51,25 @@ class BenchConfig:
     plan_only: bool = False  # skip the train step (e.g. to compare XLA_FLAGS on the plan alone)
     attention: str = "auto"  # fpjax.joint_attention backend of the main rows: auto, xla, pallas
     compare: bool | None = None  # also time the other attention backend; None: on a GPU
+    vae: str = "base"  # fpjax.vae preset of the VAE rows (train.bench_vae); "": none
+    vae_batch: int = 64  # clips of 9 frames, the recipe's VAE batch
+    vae_runs: int = 10
     out: str = ""
 
 
 PRESETS = {
     "default": BenchConfig(),
     "cpu": BenchConfig(
-        model="small", batch_size=16, dtype="float32", steps=5, plan_runs=20, matmul_n=1024, sweep=()
+        model="small",
+        batch_size=16,
+        dtype="float32",
+        steps=5,
+        plan_runs=20,
+        matmul_n=1024,
+        sweep=(),
+        vae="tiny",
+        vae_batch=2,
+        vae_runs=2,
     ),
 }
 
@@ -312,6 +326,8 @@ def main(cfg: BenchConfig) -> dict:
                 if k.startswith((other, "plan_ctrl", "step_speedup", "plan_speedup"))
             }
         )
+    if cfg.vae and not cfg.plan_only:
+        rows.update(bench_vae.rows(cfg.vae, cfg.dtype, cfg.vae_batch, cfg.vae_runs, ceiling))
     # The sweep comes last: its large-batch compiles are the slowest part, and a timeout there
     # should not cost the plan's numbers.
     for batch_size in () if cfg.plan_only else cfg.sweep:
