@@ -183,16 +183,16 @@ def test_evaluate_grid_compiles_each_planner_once_and_writes_results(runs, tmp_p
     assert "| Success rate |" in open(tmp_path / "eval" / "table.md").read()
 
 
-def test_latent_cache_gives_the_encoders_numbers_and_is_reused(runs):
+def test_latent_cache_gives_the_encoders_numbers_and_is_reused(runs, tmp_path):
     from train import latent_cache
 
     root, _, _, p1 = runs
     frozen = common.FrozenVAE(str(root / "vae"))
     ds = common.build_dataset(p1.data, 4, 0)
-    path = latent_cache.cache_file(ds, frozen, p1.data.cache_dir)
+    (path,) = latent_cache.cache_files(ds, frozen, p1.data.cache_dir)  # one per input file
     assert os.path.isfile(path)  # the training runs of the fixture built it
     mtime = os.stat(path).st_mtime_ns
-    lat = latent_cache.build(ds, frozen, path)
+    lat = latent_cache.build(ds, frozen, p1.data.cache_dir)
     assert os.stat(path).st_mtime_ns == mtime and len(lat) == len(ds)  # reused, not rebuilt
     cached = latent_cache.LatentBatches(ds, lat).batch_at(5)
     direct = ds.batch_at(5)
@@ -205,10 +205,27 @@ def test_latent_cache_gives_the_encoders_numbers_and_is_reused(runs):
     b = wam.model_batch(frozen, frozen.params, direct)
     for k in ("cond_latent", "future_latent"):
         np.testing.assert_allclose(np.asarray(a[k]), np.asarray(b[k]), atol=2e-5, rtol=1e-5)
-    # A different VAE checkpoint (or data) gets a different file.
+    # A different VAE checkpoint gets a different file; how the convolutions run does not.
     later = copy.copy(frozen)
     later.step = frozen.step + 1
-    assert latent_cache.cache_file(ds, later, p1.data.cache_dir) != path
+    assert latent_cache.cache_files(ds, later, p1.data.cache_dir) != [path]
+    native = copy.copy(frozen)
+    native.cfg = dataclasses.replace(frozen.cfg, conv3d="native")
+    assert latent_cache.cache_files(ds, native, p1.data.cache_dir) == [path]
+    # A dataset that grows by a file (an aggregation round's shards) encodes only that file.
+    extra = tmp_path / "agg"
+    extra.mkdir()
+    _write_shards(extra, n=6, seed=3)
+    grown_cfg = dataclasses.replace(p1.data, sim=(str(root / "data"), str(extra)))
+    grown = common.build_dataset(grown_cfg, 4, 0)
+    paths = latent_cache.cache_files(grown, frozen, p1.data.cache_dir)
+    assert paths[0] == path and not os.path.exists(paths[1])
+    table = latent_cache.build(grown, frozen, p1.data.cache_dir)
+    assert os.stat(path).st_mtime_ns == mtime and os.path.isfile(paths[1])
+    assert len(table) == len(ds) + 6 == len(grown)
+    rows = np.array([len(grown) - 1, 0, len(ds), 3])  # both files, out of order
+    want = common.encode_clip(frozen.params, frozen.cfg, frozen.stats, grown.gather(rows)["depth"])
+    np.testing.assert_allclose(table[rows], np.asarray(want), atol=2e-5, rtol=1e-5)
 
 
 @pytest.mark.slow  # compiles the policy, the expert and the branches in one chunk: ~1 min on 2 cores

@@ -462,6 +462,10 @@ class PyramidDataset:
         files = [[os.path.abspath(p), os.stat(p).st_size, os.stat(p).st_mtime_ns] for p in self.paths]
         return [CACHE_VERSION, files, len(self)]
 
+    def clip_index(self, rows: np.ndarray) -> np.ndarray:
+        """Each row's clip as indices of its file's frames (rows, 9): what the row's depth is."""
+        return self._depth_idx[np.asarray(rows, np.int64)]
+
     def process_rows(self, step: int) -> np.ndarray:
         """This process's slice of the global batch of row indices for `step`."""
         n = self.batch_size // self.process_count

@@ -1,24 +1,30 @@
-"""The frozen VAE's latents of every training sample, computed once and memory-mapped.
+"""The frozen VAE's latents of every training sample, computed once and memory-mapped, per input file.
 
 Phase 1 and Phase 2 see the depth clips only through the frozen VAE's posterior mean
 (train.common.encode_clip), which is deterministic, and nothing (no augmentation) comes before it. So
 encoding each sample once gives exactly the latents the loss would compute at every visit, and a
 training step then moves 3 latent frames instead of 9 depth frames and skips the encoder's
-convolutions. The cache is one float32 array (N, Tz, h, w, C) in `cache_dir`, named by a hash of the
-dataset's files and of the VAE checkpoint, written to a temporary name and moved into place when done, so
-an interrupted build is redone and a finished one is reused by every later run (and every phase).
+convolutions.
 
-Beside it, `<cache>.json` holds its digest (train.data.npy_digest: shape, dtype, size, a hash of
+One cache per input file of the dataset: a float32 array (n_f, Tz, h, w, C) in `cache_dir`, named by a
+hash of the file (path, size, mtime, the clip indices of its rows) and of the VAE checkpoint (its run,
+step and config, less `conv3d`, which says how and not what), written to a temporary name and moved
+into place when done. So an interrupted build redoes only the file it was on, and a dataset that grows
+(the aggregation rounds add shards to the base data) encodes only its new files: every later run, and
+every phase, reuses the rest.
+
+Beside each, `<cache>.json` holds its digest (train.data.npy_digest: shape, dtype, size, a hash of
 strided blocks), written by the first writer once the file is in place; a cache that fails it (or
 whose header does not match its size) is rebuilt with a note on stderr. Temporaries of killed builds
 (`<cache>.<host>.<pid>.tmp.npy`, their pid gone) are removed when a build starts.
 
 Each process encodes all N rows on its first local device: simple, and N is small (a few GB at most).
-Shapes: N rows, B batch.
+Shapes: N rows, n_f rows of file f, B batch.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -39,10 +45,24 @@ LATENT_KEY = "latent"  # batch key of the cached clip latents (B, Tz, h, w, C), 
 _TMP = re.compile(r"^latents-[0-9a-f]+\.npy\.(?:(?P<host>.+)\.)?(?P<pid>\d+)\.tmp\.npy$")
 
 
-def cache_file(ds: PyramidDataset, frozen: common.FrozenVAE, cache_dir: str) -> str:
-    ident = [ds.fingerprint(), os.path.abspath(frozen.run_dir), frozen.step, repr(frozen.cfg)]
-    key = hashlib.sha1(json.dumps(ident).encode()).hexdigest()[:24]
-    return os.path.join(cache_dir, f"latents-{key}.npy")
+def cache_files(ds: PyramidDataset, frozen: common.FrozenVAE, cache_dir: str) -> list[str]:
+    """The cache path of each input file of `ds`, in the dataset's order."""
+    what = dataclasses.replace(frozen.cfg, conv3d="stacked")  # the impl changes no latent
+    vae_id = [os.path.abspath(frozen.run_dir), frozen.step, repr(what)]
+    out = []
+    for path, rows in zip(ds.paths, _file_rows(ds), strict=True):
+        st = os.stat(path)
+        clips = hashlib.sha1(np.ascontiguousarray(ds.clip_index(rows)).tobytes()).hexdigest()
+        ident = [data.CACHE_VERSION, os.path.abspath(path), st.st_size, st.st_mtime_ns, len(rows), clips]
+        key = hashlib.sha1(json.dumps(ident + vae_id).encode()).hexdigest()[:24]
+        out.append(os.path.join(cache_dir, f"latents-{key}.npy"))
+    return out
+
+
+def _file_rows(ds: PyramidDataset) -> list[np.ndarray]:
+    """The dataset's rows of each input file (contiguous, in file order)."""
+    bounds = np.searchsorted(ds.file_of_row, np.arange(len(ds.paths) + 1))
+    return [np.arange(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
 
 def sidecar(path: str) -> str:
@@ -92,59 +112,95 @@ def _publish(tmp: str, path: str):
     common.write_json_atomic(sidecar(path), digest)
 
 
-def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, out_path: str, batch: int):
-    """Every row's latents into a new .npy at `out_path`."""
+def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, out_path: str, file_rows: np.ndarray, batch: int,
+            progress: dict):  # fmt: skip
+    """The latents of the dataset's `file_rows` (one file's) into a new .npy at `out_path`."""
     # Weights and statistics as arguments: closed over, jit would bake them in as constants.
     enc = jax.jit(lambda p, s, d: common.encode_clip(p, frozen.cfg, s, d))
-    n = len(ds)
+    n = len(file_rows)
     clip = jax.ShapeDtypeStruct((batch, 9, 96, 160), jnp.float32)
     shape = jax.eval_shape(enc, frozen.params, frozen.stats, clip).shape[1:]
     out = np.lib.format.open_memmap(out_path, mode="w+", dtype=np.float32, shape=(n, *shape))
-    t0 = last_shown = time.perf_counter()
     tty = sys.stderr.isatty()
     for start in range(0, n, batch):
-        rows = np.arange(start, min(start + batch, n))
+        rows = file_rows[start : start + batch]
         depth = ds.gather(rows)["depth"]
         if len(rows) < batch:  # one compiled shape: pad the last batch
             depth = np.concatenate([depth, np.zeros((batch - len(rows), *depth.shape[1:]), depth.dtype)])
-        out[rows] = np.asarray(enc(frozen.params, frozen.stats, depth))[: len(rows)]
-        done = rows[-1] + 1
-        now = time.perf_counter()
-        if tty or now - last_shown > 10.0 or done == n:  # a log file gets a line every 10 s at most
-            last_shown, rate = now, done / max(now - t0, 1e-9)
-            cli.progress_print(f"latent cache: {done}/{n} samples encoded, {rate:,.0f}/s")
-    cli.progress_close()
+        out[start : start + len(rows)] = np.asarray(enc(frozen.params, frozen.stats, depth))[: len(rows)]
+        progress["done"] += len(rows)
+        now, done, todo = time.perf_counter(), progress["done"], progress["todo"]
+        if tty or now - progress["shown"] > 10.0 or done == todo:  # a log file: a line per 10 s at most
+            progress["shown"], rate = now, done / max(now - progress["t0"], 1e-9)
+            cli.progress_print(f"latent cache: {done}/{todo} samples encoded, {rate:,.0f}/s")
     out.flush()
 
 
-def build(ds: PyramidDataset, frozen: common.FrozenVAE, path: str, batch: int = 128) -> np.ndarray:
-    """Encode every row of `ds` (or reuse a complete, intact cache at `path`) -> read-only memmap (N, ...)."""
-    data.remove_stale_temps(os.path.dirname(os.path.abspath(path)), _TMP)
+def _reuse(path: str, n: int) -> np.ndarray | None:
+    """The complete, intact cache of n rows at `path`, or None (a broken one is removed, with a note)."""
     if os.path.isfile(path):
-        lat, why = _open(path, len(ds))
+        lat, why = _open(path, n)
         if lat is not None:
             return lat
         print(f"latent cache: {why}; rebuilding {path}", file=sys.stderr)
         _remove(path)
     elif os.path.exists(sidecar(path)):
         _remove(path)  # a sidecar whose file was deleted would fail the file built next
-    tmp = f"{path}.{data.HOST}.{os.getpid()}.tmp.npy"
-    try:
-        _encode(ds, frozen, tmp, batch)
-        _publish(tmp, path)
-    finally:
-        if os.path.exists(tmp):  # an error (or Ctrl-C) mid-build: no full-size leftover
-            os.remove(tmp)
-    lat, why = _open(path, len(ds))
-    if lat is None:
-        raise data.CacheError(f"latent cache {path} is unusable right after its build: {why}")
-    return lat
+    return None
+
+
+def build(ds: PyramidDataset, frozen: common.FrozenVAE, cache_dir: str, batch: int = 128) -> LatentTable:
+    """Every row's latents: each input file's cache reused when complete and intact, else encoded."""
+    os.makedirs(cache_dir, exist_ok=True)
+    data.remove_stale_temps(cache_dir, _TMP)
+    paths, rows = cache_files(ds, frozen, cache_dir), _file_rows(ds)
+    parts = [_reuse(p, len(r)) for p, r in zip(paths, rows, strict=True)]
+    todo = sum(len(r) for part, r in zip(parts, rows, strict=True) if part is None)
+    progress = {"done": 0, "todo": todo, "t0": time.perf_counter(), "shown": time.perf_counter()}
+    for i, (path, file_rows) in enumerate(zip(paths, rows, strict=True)):
+        if parts[i] is not None:
+            continue
+        tmp = f"{path}.{data.HOST}.{os.getpid()}.tmp.npy"
+        try:
+            _encode(ds, frozen, tmp, file_rows, batch, progress)
+            _publish(tmp, path)
+        finally:
+            if os.path.exists(tmp):  # an error (or Ctrl-C) mid-build: no full-size leftover
+                os.remove(tmp)
+        parts[i], why = _open(path, len(file_rows))
+        if parts[i] is None:
+            raise data.CacheError(f"latent cache {path} is unusable right after its build: {why}")
+    if todo:
+        cli.progress_close()
+    return LatentTable(parts, ds.file_of_row)
+
+
+class LatentTable:
+    """The per-file caches as one table: `table[rows]` gathers global dataset rows (N, Tz, h, w, C)."""
+
+    def __init__(self, parts: list[np.ndarray], file_of_row: np.ndarray):
+        self.parts, self.file_of_row = parts, file_of_row
+        self.offsets = np.concatenate([[0], np.cumsum([len(p) for p in parts])])
+        if self.offsets[-1] != len(file_of_row):
+            raise ValueError(f"latent caches hold {self.offsets[-1]} rows, the dataset {len(file_of_row)}")
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getitem__(self, rows) -> np.ndarray:
+        rows = np.asarray(rows, np.int64)
+        out = np.empty((len(rows), *self.parts[0].shape[1:]), np.float32)
+        fid = self.file_of_row[rows]
+        for f in np.unique(fid):  # one gather per file touched
+            sel = np.flatnonzero(fid == f)
+            out[sel] = self.parts[f][rows[sel] - self.offsets[f]]
+        return out
 
 
 class LatentBatches:
     """`batch_at(step)`: the dataset's rows for `step` with their cached latents in place of depth."""
 
-    def __init__(self, ds: PyramidDataset, latents_NxTxhxwxC: np.ndarray):
+    def __init__(self, ds: PyramidDataset, latents_NxTxhxwxC: LatentTable | np.ndarray):
         if len(latents_NxTxhxwxC) != len(ds):
             raise ValueError(f"latent cache has {len(latents_NxTxhxwxC)} rows, the dataset {len(ds)}")
         self.ds, self.latents = ds, latents_NxTxhxwxC

@@ -200,6 +200,7 @@ class PipelineConfig:
     rich_segments: int = 0
     rich_worlds: int = 256
     vae: TrainBox = TrainBox(steps=3000, batch_size=64, minutes=3.5, timeout_s=600)
+    latents_timeout_s: float = 600.0  # the latent cache of the base data (before Phase 1)
     distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
     phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
     phase2: TrainBox = TrainBox(steps=16000, batch_size=128, minutes=5.0, timeout_s=900)
@@ -264,6 +265,7 @@ PRESETS = {
         trials=2,
         speeds=(5.0, 8.0),
         generate_timeout_s=0.0,  # a CPU's speed varies too much for a wall limit to mean anything
+        latents_timeout_s=0.0,
         evaluate_timeout_s=0.0,
         bench_timeout_s=0.0,
         **_QUICK_BOXES,
@@ -394,6 +396,19 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         Stage(
             "distill", f"the V_c encoder in {enc_cfg.run_dir}", distill.main, enc_cfg, cfg.distill.timeout_s
         ),
+        *(
+            [
+                Stage(
+                    "latents",
+                    f"the VAE's latents of every sample in {data.cache_dir}",
+                    _latents,
+                    p1,
+                    cfg.latents_timeout_s,
+                )
+            ]
+            if p1.cache_latents
+            else []
+        ),  # fmt: skip
         Stage("phase1", f"Phase 1 in {p1.run_dir}", phase1.main, p1, cfg.phase1.timeout_s),
         Stage("phase2", f"Phase 2 in {p2.run_dir}", _trainer("phase2"), p2, cfg.phase2.timeout_s),
         *rounds,
@@ -472,6 +487,21 @@ def _chooser(candidates: list[str]) -> Callable:
         return out
 
     return run
+
+
+def _latents(wam_cfg: WAMTrainConfig) -> dict:
+    """The `latents` stage: the frozen VAE's latents of every sample of Phase 1's data
+    (train.latent_cache), under its own time box rather than inside Phase 1's; later stages reuse each
+    file's, and a round's training encodes only its new shards."""
+    from train import latent_cache
+
+    frozen = common.FrozenVAE(wam_cfg.vae_run)
+    ds = common.build_dataset(wam_cfg.data, wam_cfg.loop.batch_size, wam_cfg.loop.seed)
+    t0 = time.perf_counter()
+    table = latent_cache.build(ds, frozen, wam_cfg.data.cache_dir)
+    out = {"samples": len(table), "files": len(ds.paths), "wall_s": round(time.perf_counter() - t0, 1)}
+    print("latents: " + json.dumps(out), file=sys.stderr)
+    return out
 
 
 def _trainer(desc: str) -> Callable:

@@ -157,8 +157,8 @@ def train(cfg: WAMTrainConfig, desc: str) -> dict:
     ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
     source = ds.batch_at
     if cfg.cache_latents:
-        path = latent_cache.cache_file(ds, frozen, cfg.data.cache_dir)
-        source = latent_cache.LatentBatches(ds, latent_cache.build(ds, frozen, path)).batch_at
+        lat = latent_cache.build(ds, frozen, cfg.data.cache_dir)
+        source = latent_cache.LatentBatches(ds, lat).batch_at
     loader = ds.loader(source)  # batches gathered ahead while the device trains
     try:
         state = loop.run(
