@@ -22,10 +22,11 @@ def _stages(cfg):
 def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     cfg = dataclasses.replace(QUICK, root=str(tmp_path))
     st = _stages(cfg)
-    assert list(st) == ["generate", "vae", "distill", "latents", "phase1", "phase2", "dagger1", "phase2_agg1",
-                        "choose", "phase2_bc", "evaluate"]  # fmt: skip
-    gen, vae, enc, lat, p1, p2, agg, p2_agg, choose, bc, ev = (st[n].cfg for n in st)
-    assert lat == p1  # the latents stage encodes exactly Phase 1's data, so Phase 1 finds them cached
+    assert list(st) == ["generate", "vae", "distill", "latents", "phase1", "phase2", "dagger1",
+                        "latents_agg1", "phase2_agg1", "choose", "phase2_bc", "evaluate"]  # fmt: skip
+    gen, vae, enc, lat, p1, p2, agg, lat_agg, p2_agg, choose, bc, ev = (st[n].cfg for n in st)
+    # The latents stages encode exactly the next training stage's data, which then finds them cached.
+    assert lat == p1 and lat_agg == p2_agg
     # The choice flies the runs on validation scenes only, never the test grid's.
     assert choose.scene_set == "val" and ev.scene_set == "test" and choose.planners == ("flowpilot",)
     data = vae.data
@@ -47,7 +48,7 @@ def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     assert not any(s.timeout_s for s in st.values())  # no wall limits on a CPU of unknown speed
 
     more = _stages(dataclasses.replace(cfg, with_action_only=True, bench=True))
-    assert list(more)[10:] == ["action_only", "evaluate", "envs.bench", "train.bench", "export.bench"]
+    assert list(more)[11:] == ["action_only", "evaluate", "envs.bench", "train.bench", "export.bench"]
     ao, ev = more["action_only"].cfg, more["evaluate"].cfg
     assert not ao.model.video and not ao.init_from and not more["action_only"].required
     # Equal budget: the full model's data (base and the round) and its training steps (60 + 150 + 40).
@@ -78,7 +79,8 @@ def test_gpu_preset_keeps_the_time_boxes():
     boxes = {n: s.timeout_s for n, s in st.items()}
     assert boxes == {"generate": 420, "generate_rich": 420, "vae": 600, "distill": 300, "latents": 600,
                      "phase1": 900, "phase2": 900,
-                     "dagger1": 300, "phase2_agg1": 600, "dagger2": 300, "phase2_agg2": 600,
+                     "dagger1": 300, "latents_agg1": 600, "phase2_agg1": 600,
+                     "dagger2": 300, "latents_agg2": 600, "phase2_agg2": 600,
                      "choose": 600, "phase2_bc": 1800, "action_only": 900 + 900 + 600 + 600,
                      "evaluate": 600, "evaluate_rich": 600}  # fmt: skip
     assert st["action_only"].cfg.loop.max_minutes == 2.5 + 5.0 + 1.5 + 1.5  # the full model's minutes

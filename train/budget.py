@@ -31,6 +31,7 @@ from train import common, loop
 
 HEADROOM = 4.0  # budgeted stages' steps: this many times the box's steps per minute, so the cap binds
 MIN_STAGE_S = 30.0  # a stage whose share is spent still trains this long, to leave a checkpoint
+ROUND_STAGES = ("dagger", "latents_agg", "phase2_agg")  # an aggregation round: collect, encode, train
 STAGE_MARGIN_S = 120.0  # hard wall limit of a budgeted stage past its cap (the checkpoint, the summary)
 
 
@@ -110,10 +111,10 @@ def steady_rate(run_dir: str) -> tuple[float, float] | None:
 
 
 def equal_minutes(bc, stages: list, done: dict):
-    """The ablation's run given the GPU minutes the aggregation rounds took (collection and training,
-    as measured): that time cap, and a step count (the schedule's length) that fills it at the rounds'
-    steady training rate after the overhead (compilation, latent cache) one training stage had."""
-    rounds = [st for st in stages if st.name.startswith(("dagger", "phase2_agg")) and st.name in done]
+    """The ablation's run given the GPU minutes the aggregation rounds took (collection, encoding and
+    training, as measured): that time cap, and a step count (the schedule's length) that fills it at
+    the rounds' steady training rate after the overhead (compilation) one training stage had."""
+    rounds = [st for st in stages if st.name.startswith(ROUND_STAGES) and st.name in done]
     wall = sum(done[st.name]["wall_s"] for st in rounds)
     trains = [st for st in rounds if st.name.startswith("phase2_agg")]
     rates = [steady_rate(st.cfg.run_dir) for st in trains]

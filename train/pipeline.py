@@ -200,7 +200,7 @@ class PipelineConfig:
     rich_segments: int = 0
     rich_worlds: int = 256
     vae: TrainBox = TrainBox(steps=3000, batch_size=64, minutes=3.5, timeout_s=600)
-    latents_timeout_s: float = 600.0  # the latent cache of the base data (before Phase 1)
+    latents_timeout_s: float = 600.0  # the latent caches of the base data and of each round's shards
     distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
     phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
     phase2: TrainBox = TrainBox(steps=16000, batch_size=128, minutes=5.0, timeout_s=900)
@@ -368,6 +368,13 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
                 cfg.dagger_timeout_s,
             ),  # fmt: skip
             Stage(
+                f"latents_agg{r}",
+                f"the VAE's latents of round {r}'s samples in {agg_data.cache_dir}",
+                _latents,
+                train_r,
+                cfg.latents_timeout_s,
+            ),  # fmt: skip
+            Stage(
                 f"phase2_agg{r}",
                 f"Phase 2 on the base data and rounds 1..{r} in {train_r.run_dir}",
                 _trainer("phase2"),
@@ -490,9 +497,9 @@ def _chooser(candidates: list[str]) -> Callable:
 
 
 def _latents(wam_cfg: WAMTrainConfig) -> dict:
-    """The `latents` stage: the frozen VAE's latents of every sample of Phase 1's data
-    (train.latent_cache), under its own time box rather than inside Phase 1's; later stages reuse each
-    file's, and a round's training encodes only its new shards."""
+    """The `latents` stages: the frozen VAE's latents of every sample of a training stage's data
+    (train.latent_cache), under their own time box rather than inside the training stage's. Each
+    input file is encoded once: Phase 1's stage encodes the base data, a round's only its new shards."""
     from train import latent_cache
 
     frozen = common.FrozenVAE(wam_cfg.vae_run)
