@@ -219,6 +219,39 @@ def test_every_stage_is_checked_before_the_first_runs(tmp_path, monkeypatch):
     assert not (tmp_path / "q").exists()  # nothing was generated or trained
 
 
+def test_a_rerun_keeps_finished_stages_and_redoes_the_rest(tmp_path, monkeypatch):
+    cfg = dataclasses.replace(QUICK, root=str(tmp_path))
+    ran, fail = [], {"phase1"}  # the first run is cut short in Phase 1
+    real_plan = pipeline.plan
+
+    def stand_in(st):
+        def run(c):
+            ran.append(st.name)
+            if st.name in fail:
+                raise pipeline.StageTimeout(f"{st.name} ran past its time box")
+            return {"chosen": c.flowpilot_run, "val_success": {}} if st.name == "choose" else {}
+
+        return st._replace(run=run)
+
+    monkeypatch.setattr(pipeline, "plan", lambda c: [stand_in(st) for st in real_plan(c)])
+    with pytest.raises(pipeline.StageTimeout):
+        pipeline.main(cfg)
+    assert ran == ["generate", "vae", "distill", "latents", "phase1"]
+    ran.clear(), fail.clear()
+    summary = pipeline.main(cfg)  # resumes at Phase 1: the finished stages are kept, not trained on
+    assert ran == ["phase1", "phase2", "dagger1", "latents_agg1", "phase2_agg1", "choose", "phase2_bc",
+                   "evaluate"]  # fmt: skip
+    assert summary["stages"]["vae"]["earlier_run"] and "earlier_run" not in summary["stages"]["phase1"]
+    ran.clear()
+    pipeline.main(cfg)
+    assert ran == []  # everything finished
+    # A stage whose config changed runs again (here the grid's trials); so does one whose record is gone.
+    os.remove(tmp_path / pipeline.RECORDS_DIR / "vae.json")
+    ran.clear()
+    pipeline.main(dataclasses.replace(cfg, trials=3))
+    assert ran == ["vae", "evaluate"]
+
+
 def test_time_box_stops_a_stage():
     with pytest.raises(pipeline.StageTimeout, match="slow ran past its 0.05 s time box"):
         with pipeline._time_box("slow", 0.05):

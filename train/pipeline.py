@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import os
 import signal
@@ -611,6 +612,33 @@ def at_start(st: Stage, stages: list, done: dict, chosen: dict, spend: budget.Bu
     return st
 
 
+RECORDS_DIR = "stages"  # under the root: <stage>.json for each stage that finished
+
+
+def _stage_key(st: Stage) -> str:
+    """What a stage ran: its name and its config as it started (budget shares included)."""
+    return hashlib.sha1(f"{st.name}\n{st.cfg!r}".encode()).hexdigest()
+
+
+def finished_earlier(root: str, st: Stage) -> dict | None:
+    """The record of `st` finishing in an earlier run with the same config, or None (never ran, failed,
+    was cut short, or ran with another config: it runs again)."""
+    try:
+        with open(os.path.join(root, RECORDS_DIR, f"{st.name}.json")) as f:
+            rec = json.load(f)
+    except (FileNotFoundError, ValueError):
+        return None
+    return rec if rec.get("key") == _stage_key(st) else None
+
+
+def _record_finished(root: str, st: Stage, wall_s: float, result) -> None:
+    """Written only once the stage has finished: a rerun keeps it rather than training a finished stage
+    on (a capped run resumed would train another cap, changing what later stages were built on)."""
+    os.makedirs(os.path.join(root, RECORDS_DIR), exist_ok=True)
+    rec = {"stage": st.name, "key": _stage_key(st), "wall_s": wall_s, "result": result}
+    common.write_json_atomic(os.path.join(root, RECORDS_DIR, f"{st.name}.json"), rec)
+
+
 def main(cfg: PipelineConfig) -> dict:
     maybe_initialize_distributed()
     stages = plan(cfg)
@@ -620,6 +648,12 @@ def main(cfg: PipelineConfig) -> dict:
     chosen: dict = {}
     for st in stages:
         st = at_start(st, stages, done, chosen, spend)
+        earlier = finished_earlier(cfg.root, st)
+        if earlier is not None:  # a rerun: what finished stays as it is (its outputs feed later stages)
+            done[st.name] = {"status": "ok", "wall_s": earlier["wall_s"], "earlier_run": True}
+            chosen = earlier["result"] if st.name == "choose" else chosen
+            print(f"=== {st.name}: finished in an earlier run ({earlier['wall_s']} s); kept", file=sys.stderr)
+            continue
         print(f"=== {st.name} start {time.strftime('%H:%M:%S')}: {st.message}", file=sys.stderr)
         t0 = time.perf_counter()
         try:
@@ -633,6 +667,8 @@ def main(cfg: PipelineConfig) -> dict:
                 raise
             status = f"failed: {type(err).__name__}: {err}"
         done[st.name] = {"status": status, "wall_s": round(time.perf_counter() - t0, 1)}
+        if status == "ok":
+            _record_finished(cfg.root, st, done[st.name]["wall_s"], chosen if st.name == "choose" else None)
         print(f"=== {st.name} {status} in {done[st.name]['wall_s']} s", file=sys.stderr)
     summary = {"root": cfg.root, "stages": done}
     common.write_json_atomic(os.path.join(cfg.root, "pipeline.json"), summary)
