@@ -11,6 +11,7 @@ import types
 import numpy as np
 import pytest
 
+from fpjax import vae as fvae
 from tests.test_data import dead_pid, sim_config
 from train import data as td
 from train import latent_cache as lc
@@ -25,14 +26,17 @@ def setup(tmp_path, monkeypatch):
     monkeypatch.setattr(lc.common, "encode_clip", fake_encode)
     ds = td.PyramidDataset(sim_config(tmp_path, n=8), 2)
     frozen = types.SimpleNamespace(
-        params={}, stats={"scale": np.float32(2.0)}, cfg=None, run_dir="vae", step=1
+        params={}, stats={"scale": np.float32(2.0)}, cfg=fvae.VAEConfig(), run_dir="vae", step=1
     )
     want = ds.gather(np.arange(len(ds)))["depth"][:, ::4, ::24, ::40, None] * 2
-    return ds, frozen, lc.cache_file(ds, frozen, ds.cfg.cache_dir), want
+    paths = lc.cache_files(ds, frozen, ds.cfg.cache_dir)  # one cache per input file
+    assert len(set(paths)) == len(paths) == len(ds.paths) > 1
+    return ds, frozen, paths[0], want  # the tests damage (or leave temporaries of) the first
 
 
 def build(ds, frozen, path):
-    return np.asarray(lc.build(ds, frozen, path, batch=3))
+    table = lc.build(ds, frozen, os.path.dirname(path), batch=3)
+    return table[np.arange(len(table))]
 
 
 def test_cache_is_built_with_a_sidecar_and_reused(setup):
@@ -98,5 +102,5 @@ def test_temporaries_of_killed_builds_are_removed_on_start(setup, capsys):
         writer.wait()
     assert capsys.readouterr().err.count("removing stale temporary") == 2
     left = sorted(n for n in os.listdir(d) if n.startswith("latents-"))
-    name = os.path.basename(path)
-    assert left == sorted([name, name + ".json", os.path.basename(live), os.path.basename(other_host)])
+    caches = [os.path.basename(p) + ext for p in lc.cache_files(ds, frozen, d) for ext in ("", ".json")]
+    assert left == sorted(caches + [os.path.basename(live), os.path.basename(other_host)])
