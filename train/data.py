@@ -457,11 +457,6 @@ class PyramidDataset:
         within = np.minimum((u_row * self.level_counts[level]).astype(np.int64), self.level_counts[level] - 1)
         return self._rows_by_level[self._level_start[level] + within]
 
-    def fingerprint(self) -> list:
-        """What identifies this dataset's rows: its files (path, size, mtime) in order, and the count."""
-        files = [[os.path.abspath(p), os.stat(p).st_size, os.stat(p).st_mtime_ns] for p in self.paths]
-        return [CACHE_VERSION, files, len(self)]
-
     def clip_index(self, rows: np.ndarray) -> np.ndarray:
         """Each row's clip as indices of its file's frames (rows, 9): what the row's depth is."""
         return self._depth_idx[np.asarray(rows, np.int64)]

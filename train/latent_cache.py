@@ -112,11 +112,9 @@ def _publish(tmp: str, path: str):
     common.write_json_atomic(sidecar(path), digest)
 
 
-def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, out_path: str, file_rows: np.ndarray, batch: int,
-            progress: dict):  # fmt: skip
-    """The latents of the dataset's `file_rows` (one file's) into a new .npy at `out_path`."""
-    # Weights and statistics as arguments: closed over, jit would bake them in as constants.
-    enc = jax.jit(lambda p, s, d: common.encode_clip(p, frozen.cfg, s, d))
+def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, enc, out_path: str, file_rows: np.ndarray,
+            batch: int, progress: dict):  # fmt: skip
+    """The latents of the dataset's `file_rows` (one file's) by the jitted `enc` into a new .npy."""
     n = len(file_rows)
     clip = jax.ShapeDtypeStruct((batch, 9, 96, 160), jnp.float32)
     shape = jax.eval_shape(enc, frozen.params, frozen.stats, clip).shape[1:]
@@ -157,12 +155,15 @@ def build(ds: PyramidDataset, frozen: common.FrozenVAE, cache_dir: str, batch: i
     parts = [_reuse(p, len(r)) for p, r in zip(paths, rows, strict=True)]
     todo = sum(len(r) for part, r in zip(parts, rows, strict=True) if part is None)
     progress = {"done": 0, "todo": todo, "t0": time.perf_counter(), "shown": time.perf_counter()}
+    # One compiled encoder for every file. Weights and statistics as arguments: closed over, jit would
+    # bake them in as constants.
+    enc = jax.jit(lambda p, s, d: common.encode_clip(p, frozen.cfg, s, d))
     for i, (path, file_rows) in enumerate(zip(paths, rows, strict=True)):
         if parts[i] is not None:
             continue
         tmp = f"{path}.{data.HOST}.{os.getpid()}.tmp.npy"
         try:
-            _encode(ds, frozen, tmp, file_rows, batch, progress)
+            _encode(ds, frozen, enc, tmp, file_rows, batch, progress)
             _publish(tmp, path)
         finally:
             if os.path.exists(tmp):  # an error (or Ctrl-C) mid-build: no full-size leftover
