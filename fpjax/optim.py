@@ -25,6 +25,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 PyTree = Any
 
@@ -139,7 +140,13 @@ def init(params: PyTree, cfg: OptimConfig) -> OptState:
 
 
 def update(
-    grads: PyTree, state: OptState, params: PyTree, cfg: OptimConfig, total_steps, ok=None
+    grads: PyTree,
+    state: OptState,
+    params: PyTree,
+    cfg: OptimConfig,
+    total_steps,
+    ok=None,
+    decay: PyTree | None = None,
 ) -> tuple[PyTree, OptState, dict[str, jax.Array]]:
     """One AdamW step of a run of ``total_steps`` (the schedule's length, see `learning_rate`).
     Returns (new_params, new_state, metrics with grad_norm, lr, skipped).
@@ -148,6 +155,8 @@ def update(
     scalar, is False, or, with ``cfg.skip_nonfinite``, where the gradient norm is not finite. The
     choice is made element-wise inside each leaf's update (one guard for a caller that has its own
     reasons to skip, e.g. the train loop's non-finite loss, instead of a second pass over the trees).
+    ``decay`` (default `decay_mask(params)`) holds, per leaf, a bool or a bool array of the leaf's
+    shape: where weight decay applies (fpjax.flat's buffers mix decayed and undecayed elements).
     """
     grads, grad_norm = clip_by_global_norm(grads, cfg.clip_norm)
     guard = ok
@@ -161,7 +170,7 @@ def update(
     # Bias corrections folded into two scalars, in the order torch applies them.
     step_size = lr / (1.0 - cfg.b1**tf)
     bc2_sqrt = jnp.sqrt(1.0 - cfg.b2**tf)
-    decay = lr * cfg.weight_decay
+    wd_rate = lr * cfg.weight_decay
     ema_d = ema_decay_at(t, cfg)
 
     def leaf(g, m, v, p, e, wd):
@@ -169,8 +178,10 @@ def update(
         m_new = cfg.b1 * m + (1.0 - cfg.b1) * g32
         v_new = cfg.b2 * v + (1.0 - cfg.b2) * jnp.square(g32)
         p32 = p.astype(jnp.float32)
-        if wd:
-            p32 = p32 * (1.0 - decay)
+        if isinstance(wd, bool | np.bool_):
+            p32 = p32 * (1.0 - wd_rate) if wd else p32
+        else:
+            p32 = p32 * jnp.where(wd, 1.0 - wd_rate, 1.0)
         p32 = p32 - step_size * m_new / (jnp.sqrt(v_new) / bc2_sqrt + cfg.eps)
         p_new = p32.astype(p.dtype)
         e_new = (ema_d * e.astype(jnp.float32) + (1.0 - ema_d) * p_new.astype(jnp.float32)).astype(e.dtype)
@@ -188,7 +199,7 @@ def update(
             treedef.flatten_up_to(state.nu),
             treedef.flatten_up_to(params),
             treedef.flatten_up_to(state.ema),
-            treedef.flatten_up_to(decay_mask(params)),
+            treedef.flatten_up_to(decay_mask(params) if decay is None else decay),
             strict=True,
         )
     ]

@@ -3,7 +3,9 @@
 Measured in one run on whatever device JAX has:
   * ceiling: a large matmul in the compute dtype (the baseline every MFU ratio is also given against),
   * train step: the real sharded step (train.loop.make_train_step over fpjax.flow.loss, Phase-2 losses,
-    full attention) on latents of the model's shapes, dispatched back to back as train.loop.run does
+    full attention) on latents of the model's shapes, its state in train.loop's default form (trees:
+    ~4 arrays per parameter array, or fpjax.flat buffers; the other form in `flat_state_*` or
+    `tree_state_*` rows), dispatched back to back as train.loop.run does
     (step_ms; step_blocking_ms is one step waited on alone), samples/s, step time, MFU = model FLOPs/s over
     the datasheet peak (H100 SXM bf16 dense 989 TFLOP/s; none on CPU) and over the measured ceiling,
   * plan: the jitted 3-step Euler sampler at batch 1 (median of `plan_runs`) as train.policy runs it,
@@ -28,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fpjax import flow, model_cost, optim, trace_summary
+from fpjax import flat, flow, model_cost, optim, trace_summary
 from fpjax import joint_attention as ja
 from fpjax import model as M
 from fpjax.mesh import data_mesh
@@ -51,6 +53,9 @@ class BenchConfig:
     plan_only: bool = False  # skip the train step (e.g. to compare XLA_FLAGS on the plan alone)
     attention: str = "auto"  # fpjax.joint_attention backend of the main rows: auto, xla, pallas
     compare: bool | None = None  # also time the other attention backend; None: on a GPU
+    compare_state_forms: bool = (
+        True  # also time the step with the state in train.loop.flat_state's other form
+    )
     vae: str = "base"  # fpjax.vae preset of the VAE rows (train.bench_vae); "": none
     vae_batch: int = 64  # clips of 9 frames, the recipe's VAE batch
     vae_runs: int = 10
@@ -126,17 +131,24 @@ def synthetic_batch(cfg: M.ModelConfig, batch: int, key) -> dict:
     }
 
 
-def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
+def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int, flat_state: bool | None = None):
     """Median step time of the real sharded Phase-2 train step at one batch size -> (rows, holder, run):
-    ``run()`` takes one more step; ``holder["state"]`` is the newest state (the step donates its input)."""
+    ``run()`` takes one more step; ``holder["state"]`` is the newest state (the step donates its input),
+    in tree form. `flat_state`: the state as fpjax.flat buffers or as trees (None: train.loop's default)."""
+    flat_state = loop.LoopConfig.flat_state if flat_state is None else flat_state
 
     def loss_fn(params, batch, key):
         return flow.loss(params, mcfg, key, batch, lam=1.0, mask_mode="full")
 
     ocfg = optim.OptimConfig(lr=1e-4, warmup_steps=10)
     mesh = data_mesh()
-    step = loop.make_train_step(loss_fn, ocfg, cfg.dtype, mesh, total_steps=1000)
-    state = loop.replicate(loop.init_state(M.init(jax.random.key(0), mcfg), ocfg, 0), mesh)
+    state = loop.init_state(M.init(jax.random.key(0), mcfg), ocfg, 0)
+    layout = flat.Layout.of(state.params) if flat_state else None
+    if layout is not None:
+        state = loop.flatten_state(jax.tree.map(np.asarray, jax.device_get(state)), layout)
+    step = loop.make_train_step(loss_fn, ocfg, cfg.dtype, mesh, total_steps=1000, layout=layout)
+    state = loop.replicate(state, mesh)
+    rows = {"state_arrays": len(jax.tree.leaves(state))}
     batches = [
         loop.shard_batch(jax.device_get(synthetic_batch(mcfg, batch_size, jax.random.key(i))), mesh)
         for i in range(3)
@@ -145,7 +157,7 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
     xla = compiled.cost_analysis()
     xla = xla[0] if isinstance(xla, list | tuple) else xla
     nan = float("nan")
-    rows = {"xla_step_gflop": float(xla.get("flops", nan)) / 1e9 if xla else nan}
+    rows["xla_step_gflop"] = float(xla.get("flops", nan)) / 1e9 if xla else nan
     # XLA's count of the bytes its own kernels read and write: the element-wise traffic of the step
     # (library matmuls and the Pallas kernels are custom calls it does not cost in FLOPs).
     rows["xla_step_gbytes"] = float(xla.get("bytes accessed", nan)) / 1e9 if xla else nan
@@ -183,6 +195,12 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int):
     def run_step():  # for the profiler: the state advances, as in training
         holder["state"], m = step(holder["state"], batches[0])
         return m["loss"]
+
+    def tree_state():
+        st = holder["state"]
+        return st if layout is None else loop.unflatten_state(st, layout)
+
+    holder["tree"] = tree_state
 
     return rows, holder, run_step
 
@@ -295,8 +313,21 @@ def main(cfg: BenchConfig) -> dict:
         if cfg.profile_dir:  # the step was traced under main_backend; the profile replays it
             profiles["train_step"] = trace_summary.profile(run_step, 5, cfg.profile_dir + "/step")
             print(trace_summary.format_table(profiles["train_step"], "train_step"), flush=True)
-        params = holder["state"].params  # trained a few steps: not the zero-init heads
+        params = holder["tree"]().params  # trained a few steps: not the zero-init heads
         del holder, run_step
+        if cfg.compare_state_forms:  # the same step with the train state in loop.flat_state's other form
+            other_flat = not loop.LoopConfig.flat_state
+            name = "flat_state" if other_flat else "tree_state"
+            with ja.use_backend(main_backend):
+                r = time_train_step(mcfg, cfg, cfg.batch_size, flat_state=other_flat)[0]
+            rows.update(
+                {
+                    f"{name}_{k}": r[k]
+                    for k in ("state_arrays", "xla_step_gbytes", "step_ms", "step_blocking_ms")
+                }
+            )
+            rows[f"step_speedup_vs_{name}"] = rows[f"{name}_step_ms"] / rows["step_ms"]
+            _progress({k: v for k, v in rows.items() if name in k})
 
     params = jax.device_put(params)  # stays on the device: a host copy would be re-sent every call
     one = synthetic_batch(mcfg, 1, jax.random.key(7))  # device arrays

@@ -36,7 +36,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from fpjax import checkpoint, optim
+from fpjax import checkpoint, flat, optim
 from fpjax.base import cli
 from fpjax.mesh import DATA_AXIS, data_mesh
 
@@ -57,6 +57,11 @@ class LoopConfig:
     overwrite: bool = False  # delete an existing run directory and start afresh
     max_minutes: float = 0.0  # > 0: checkpoint and stop at the first log step past this wall time
     fit_schedule: bool = True  # with max_minutes: the LR schedule ends where the cap will stop the run
+    # Carry params, moments and EMA as one flat buffer per dtype (fpjax.flat) inside the loop: a few
+    # step arguments instead of ~4 per parameter array, one optimizer pass, but the gradient's
+    # concatenation and the weights' slices move ~16 more bytes per parameter. Checkpoints stay trees.
+    # Off until train.bench shows it faster on a GPU (on the CPU it is within 2 %, slower).
+    flat_state: bool = False
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size <= 0:
@@ -107,6 +112,29 @@ def init_state(params, optim_cfg: optim.OptimConfig, seed: int) -> TrainState:
     )
 
 
+def flatten_state(state: TrainState, layout: flat.Layout) -> TrainState:
+    """Tree-form state -> the flat form `make_train_step(layout=...)` steps (numpy in, numpy out)."""
+    opt = state.opt
+    return state._replace(
+        params=layout.ravel(state.params),
+        opt=opt._replace(mu=layout.ravel(opt.mu, np.float32), nu=layout.ravel(opt.nu, np.float32),
+                         ema=layout.ravel(opt.ema)),
+    )  # fmt: skip
+
+
+def unflatten_state(state: TrainState, layout: flat.Layout) -> TrainState:
+    """The flat form -> tree-form state (what checkpoints hold and `run` returns)."""
+    opt = state.opt
+    return state._replace(
+        params=layout.unravel(state.params),
+        opt=opt._replace(mu=layout.unravel(opt.mu), nu=layout.unravel(opt.nu), ema=layout.unravel(opt.ema)),
+    )
+
+
+def _host(tree):
+    return jax.tree.map(np.asarray, jax.device_get(tree))
+
+
 def _cast(tree, dtype):
     return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
 
@@ -118,10 +146,12 @@ def make_train_step(
     mesh=None,
     *,
     total_steps: int,
+    layout: flat.Layout | None = None,
 ):
     """-> jitted `train_step(state, batch, schedule_steps=None) -> (state, metrics)` sharded over `mesh`
     (default: all devices); the learning-rate schedule's length is `schedule_steps` (a traced int32
-    scalar: changing it does not recompile) or, when None, `total_steps` (the run's loop.steps)."""
+    scalar: changing it does not recompile) or, when None, `total_steps` (the run's loop.steps).
+    With `layout` (fpjax.flat, of the params), the state is in `flatten_state`'s flat form."""
     mesh = mesh or data_mesh()
     dtype = jnp.dtype(compute_dtype)
     replicated = NamedSharding(mesh, P())
@@ -135,12 +165,16 @@ def make_train_step(
             loss, aux = loss_fn(_cast(params, dtype), batch, key)
             return loss.astype(jnp.float32), aux
 
-        (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
+        params = state.params if layout is None else layout.unravel(state.params)
+        (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
         grads = _cast(grads, jnp.float32)
+        decay = None
+        if layout is not None:
+            grads, decay = layout.ravel(grads, jnp.float32), layout.decay_masks()
         # One guard (loss and gradient norm finite), applied element-wise inside the update rather
         # than as a second selection over every state array.
         new_params, new_opt, opt_metrics = optim.update(
-            grads, state.opt, state.params, guarded, length, ok=jnp.isfinite(loss)
+            grads, state.opt, state.params, guarded, length, ok=jnp.isfinite(loss), decay=decay
         )
         finite = ~opt_metrics["skipped"]
         state = TrainState(
@@ -298,6 +332,7 @@ RESUME_MAY_CHANGE = frozenset(
         "loop.max_minutes", "loop.fit_schedule", "loop.resume", "loop.overwrite",  # how this invocation runs
         "loop.log_every", "loop.ckpt_every", "loop.keep_ckpts", "loop.max_nonfinite",  # bookkeeping
         "eval_batches", "sample_steps", "sample_shift",  # evaluation after training, not the training itself
+        "loop.flat_state",  # the same update in another memory layout (float rounding of the norm's sum)
         "data.cache_dir", "cache_latents",  # where latents are cached, and whether: the same numbers
     }
 )  # fmt: skip
@@ -362,8 +397,17 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
     if restored is not None:
         state, meta = restored
         print(f"{desc}: resumed from step {meta.step} in {run_dir}", file=sys.stderr)
+    layout = flat.Layout.of(state.params) if loop_cfg.flat_state else None
+    if layout is not None:
+        state = flatten_state(_host(state), layout)
     state = replicate(state, mesh)
-    step_fn = make_train_step(loss_fn, optim_cfg, loop_cfg.compute_dtype, mesh, total_steps=loop_cfg.steps)
+    step_fn = make_train_step(loss_fn, optim_cfg, loop_cfg.compute_dtype, mesh, total_steps=loop_cfg.steps,
+                              layout=layout)  # fmt: skip
+
+    def as_tree(state):  # the host copy of the state in tree form, for checkpoints and the caller
+        host = jax.device_get(state)
+        return host if layout is None else unflatten_state(_host(host), layout)
+
     start = int(state.step)
     progress = _Progress(loop_cfg.steps, start, desc)
     log_path = os.path.join(run_dir, METRICS_FILE)
@@ -407,9 +451,7 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
                         f"The last good checkpoint is in {run_dir}."
                     )
             if (done % loop_cfg.ckpt_every == 0 or last) and jax.process_index() == 0:
-                checkpoint.save(
-                    run_dir, done, jax.device_get(state), config=config_json, keep=loop_cfg.keep_ckpts
-                )
+                checkpoint.save(run_dir, done, as_tree(state), config=config_json, keep=loop_cfg.keep_ckpts)
             if at_log and deadline is not None and loop_cfg.fit_schedule and not last:
                 schedule = np.int32(fitted_schedule(progress.first, done, deadline, loop_cfg.steps))
             if out_of_time:
@@ -421,4 +463,4 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
                 )
                 break
     progress.close()
-    return state
+    return state if layout is None else replicate(as_tree(state), mesh)
