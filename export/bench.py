@@ -10,11 +10,15 @@ points, their copy to the host and the host's Bernstein completion to 8 control 
 "total" also excludes preprocessing). Backends: torch eager and onnxruntime on the CPU always; on
 CUDA torch eager, torch with CUDA graphs, and onnxruntime where it has a CUDA provider. Each cell is
 mean, std and max over ``--runs`` timed calls after ``--warmup``; CUDA calls are synchronised.
+The denoising stage is also timed on the module-by-module sampler (`reference sampler` rows: the
+baseline of export/torch_sampler.py's folded one), with both samplers' kernel counts (dispatched
+operators that compute) and ONNX node counts.
 A ``--preset`` model has random weights: latency does not depend on their values.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -91,6 +95,61 @@ class _Denoise(_Encode):
         return self.planner.denoise(cond_latent, *conditioning)[0]
 
 
+# Operators that only make a view of their input: no kernel on a GPU.
+VIEW_OPS = frozenset(
+    "view _unsafe_view reshape permute expand slice select unsqueeze squeeze t transpose split "
+    "split_with_sizes chunk unbind alias detach as_strided".split()
+)
+
+
+def count_ops(fn, *args) -> collections.Counter:
+    """Every operator `fn(*args)` dispatches, by name (no autograd)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    ops = collections.Counter()
+
+    class Count(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            ops[func.overloadpacket.__name__] += 1
+            return func(*args, **(kwargs or {}))
+
+    with torch.no_grad(), Count():
+        fn(*args)
+    return ops
+
+
+def count_kernels(fn, *args) -> int:
+    """Operators of `fn(*args)` that compute (views excluded): at batch 1 on a GPU, its kernels."""
+    return sum(n for op, n in count_ops(fn, *args).items() if op not in VIEW_OPS)
+
+
+def reference_of(planner):
+    """The same planner on the module-by-module sampler (Planner.denoise_reference): the baseline."""
+    import copy
+
+    ref = copy.deepcopy(planner)
+    ref.folded = None
+    return ref
+
+
+def sampler_counts(planner, x: dict) -> dict:
+    """Kernels of one 3-step denoising and ONNX nodes of the whole graph, folded and reference."""
+    names = export_onnx.input_names(planner.model_cfg)
+    t = [torch.from_numpy(x[k]) for k in names]
+    out = {}
+    for name, p in (("folded", planner), ("reference", reference_of(planner))):
+        with torch.no_grad():
+            z = p.encode(t[0])
+        out[f"denoise_kernels_{name}"] = count_kernels(p.denoise, z, *t[1:])
+        with tempfile.TemporaryDirectory() as d:
+            path = export_onnx.export_module(p, tuple(t), os.path.join(d, "p.onnx"), names, ["free"])
+            g = export_onnx.graph_summary(path)
+        out[f"onnx_nodes_{name}"] = g["nodes"]
+        out[f"onnx_non_constant_nodes_{name}"] = g["non_constant_nodes"]
+        out[f"onnx_layernorm_nodes_{name}"] = g["ops"].get("LayerNormalization", 0)
+    return out
+
+
 def bench_torch(planner, x: dict, device: str, runs: int, warmup: int, cuda_graph: bool = False) -> dict:
     planner = planner.to(device).eval()
     names = export_onnx.input_names(planner.model_cfg)
@@ -156,12 +215,12 @@ def cpu_name() -> str:
 
 
 def table(results: dict, header: str) -> str:
-    lines = [header, f"{'stage':<26} {'backend':<22} {'mean ms':>9} {'std ms':>9} {'max ms':>9}"]
+    lines = [header, f"{'stage':<26} {'backend':<38} {'mean ms':>9} {'std ms':>9} {'max ms':>9}"]
     for stage in STAGES:
         for backend, res in results.items():
             if stage in res:
                 r = res[stage]
-                lines.append(f"{stage:<26} {backend:<22} {r['mean']:9.3f} {r['std']:9.3f} {r['max']:9.3f}")
+                lines.append(f"{stage:<26} {backend:<38} {r['mean']:9.3f} {r['std']:9.3f} {r['max']:9.3f}")
     return "\n".join(lines)
 
 
@@ -220,6 +279,8 @@ def main(cfg: BenchConfig) -> dict:
     results["host (opencv)"] = pre
     if cfg.device in ("all", "cpu"):
         results["torch eager, cpu"] = bench_torch(planner, x, "cpu", cfg.runs, cfg.warmup)
+        ref = bench_torch(reference_of(planner), x, "cpu", cfg.runs, cfg.warmup)
+        results["torch eager, cpu, reference sampler"] = {STAGES[2]: ref[STAGES[2]]}
         results["onnxruntime, cpu"] = bench_ort(
             planner, x, cfg.runs, cfg.warmup, ["CPUExecutionProvider"], cfg.threads
         )
@@ -231,6 +292,8 @@ def main(cfg: BenchConfig) -> dict:
         results["torch+cudagraph, cuda"] = bench_torch(
             planner, x, "cuda", cfg.runs, cfg.warmup, cuda_graph=True
         )
+        ref = bench_torch(reference_of(planner), x, "cuda", cfg.runs, cfg.warmup, cuda_graph=True)
+        results["torch+cudagraph, cuda, reference sampler"] = {STAGES[2]: ref[STAGES[2]]}
         import onnxruntime as ort
 
         if "CUDAExecutionProvider" in ort.get_available_providers():
@@ -244,9 +307,17 @@ def main(cfg: BenchConfig) -> dict:
         f"{n_enc / 1e6:.3f} M params, batch 1, {cfg.runs} runs; {'; '.join(devices)}"
     )
     print(table(results, header))
+    counts = sampler_counts(planner.cpu(), x)
+    for backend, res in results.items():  # the folded sampler against the reference, same backend
+        if backend.endswith(", reference sampler"):
+            base = backend.removesuffix(", reference sampler")
+            counts[f"denoise_speedup_vs_reference, {base}"] = (
+                res[STAGES[2]]["mean"] / results[base][STAGES[2]]["mean"]
+            )
+    print("export.bench: " + json.dumps(counts))
     if cuda and "onnxruntime, cuda" not in results:
         print("(onnxruntime here has no CUDAExecutionProvider: its CUDA row is absent)")
-    out = {"header": header, "results": dict(results)}
+    out = {"header": header, "results": dict(results), "sampler": counts}
     if cfg.json:
         with open(cfg.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -20,6 +20,7 @@ The model config travels in the graph's metadata ("flowpilot_config"), for expor
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import os
@@ -112,6 +113,18 @@ def export(planner: Planner, path: str, inputs: dict, opset: int = MIN_OPSET) ->
     return path
 
 
+def graph_summary(path: str) -> dict:
+    """Node count of an exported graph and its op histogram (TensorRT builds one layer per node
+    before its own fusions, so fewer nodes is less for it to fuse, and a faster build)."""
+    graph = onnx.load(path).graph
+    ops = dict(collections.Counter(n.op_type for n in graph.node).most_common())
+    return {
+        "nodes": len(graph.node),
+        "non_constant_nodes": len(graph.node) - ops.get("Constant", 0),
+        "ops": ops,
+    }
+
+
 def check_graph(path: str) -> None:
     """Opset >= 17 and every constant finite (a -inf mask would turn an fp16 softmax into NaN)."""
     model = onnx.load(path)
@@ -196,6 +209,8 @@ def main(cfg: OnnxExportConfig) -> dict:
     inputs = example_inputs(planner.model_cfg, cfg.batch)
     export(planner, cfg.out, inputs, cfg.opset)
     report = {"onnx": cfg.out, "ort_max_abs_diff": validate(cfg.out, planner, inputs)}
+    summary = graph_summary(cfg.out)
+    report.update(nodes=summary["nodes"], non_constant_nodes=summary["non_constant_nodes"])
     if cfg.fp16:
         path16 = os.path.splitext(cfg.out)[0] + "_fp16.onnx"
         export(export_torch.build(bundle, dtype=torch.float16, **kw), path16, inputs, cfg.opset)

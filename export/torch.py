@@ -150,7 +150,7 @@ def build(bundle: dict, *, mode=None, return_future=False, dtype=torch.float32) 
         return_future=return_future,
     )
     planner.load_state_dict(bundle["state_dict"], strict=True)
-    return planner.set_compute_dtype(dtype).eval()
+    return planner.set_compute_dtype(dtype).fold().eval()
 
 
 def save(bundle: dict, path) -> None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from export import torch_sampler
 from export.torch_layers import (
     MLP,
     AdaLN,
@@ -234,12 +235,32 @@ class Planner(nn.Module):
         self.model = MoT(model_cfg)
         self.register_buffer("latent_mean", torch.zeros(model_cfg.latent_channels))
         self.register_buffer("latent_std", torch.ones(model_cfg.latent_channels))
+        self.folded: torch_sampler.FoldedSampler | None = None  # see fold()
 
     def set_compute_dtype(self, dtype: torch.dtype) -> Planner:
         """Casts the parameters only: RoPE tables, frequencies and latent statistics stay float32."""
         for p in self.parameters():
             p.data = p.data.to(dtype)
+        return self.fold() if self.folded is not None else self
+
+    def fold(self) -> Planner:
+        """Computes the sampler's grid-fixed constants from the current weights (export/torch_sampler.py);
+        `denoise` then runs on them. Call again after changing the weights (a stale fold is refused)."""
+        self.folded = None  # a submodule: its buffers follow .to(device); not in the state dict
+        self.folded = torch_sampler.FoldedSampler(self)
         return self
+
+    def _apply(self, fn, recurse=True):  # .to(device), .half(), ...: new tensors, so fold afresh
+        out = super()._apply(fn, recurse)
+        if getattr(self, "folded", None) is not None:
+            self.fold()
+        return out
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        if self.folded is not None:
+            self.fold()
+        return out
 
     def encode(self, depth_BxHxW):
         """Depth in metres -> standardised V_c latent (B, h, w, C), float32."""
@@ -249,7 +270,20 @@ class Planner(nn.Module):
     def denoise(
         self, cond_latent, state_goal, speed_cmd, prev_ctrl, prev_valid, noise_action, noise_video=None
     ):
-        """Unrolled Euler from sigma = 1 to 0 -> (normalized free points (B, 5, 3), future latent or None)."""
+        """Unrolled Euler from sigma = 1 to 0 -> (normalized free points (B, 5, 3), future latent or None),
+        on the folded constants when `fold()` was called (export.torch.build does), else the reference."""
+        if self.folded is None:
+            return self.denoise_reference(
+                cond_latent, state_goal, speed_cmd, prev_ctrl, prev_valid, noise_action, noise_video
+            )
+        conditioning = normalize_conditioning(state_goal, speed_cmd, prev_ctrl, self.model_cfg.horizon_s)
+        return torch_sampler.denoise(self, self.folded, cond_latent, conditioning, prev_valid, noise_action,
+                                     noise_video)  # fmt: skip
+
+    def denoise_reference(
+        self, cond_latent, state_goal, speed_cmd, prev_ctrl, prev_valid, noise_action, noise_video=None
+    ):
+        """`denoise` module by module through MoT.forward, every step's AdaLN computed afresh."""
         video, frozen = self.model_cfg.video, self.mode == "frozen"
         if video and noise_video is None:
             raise ValueError("the video model needs noise_video (B, F, h, w, C)")
