@@ -36,6 +36,7 @@ try:
     import torch
     from torch import nn
 
+    from export import graph_cost
     from export import onnx as export_onnx
     from export import torch as export_torch
 except ModuleNotFoundError as err:  # `python -m export.bench` without the extra: one line, no traceback
@@ -144,6 +145,9 @@ def sampler_counts(planner, x: dict) -> dict:
         with tempfile.TemporaryDirectory() as d:
             path = export_onnx.export_module(p, tuple(t), os.path.join(d, "p.onnx"), names, ["free"])
             g = export_onnx.graph_summary(path)
+            if name == "folded":  # the deployed graph's work and its Orin NX roofline (FP16)
+                cost = graph_cost.summary(path)
+                out.update({f"graph_{k}": v for k, v in cost.items() if k != "by_op"})
         out[f"onnx_nodes_{name}"] = g["nodes"]
         out[f"onnx_non_constant_nodes_{name}"] = g["non_constant_nodes"]
         out[f"onnx_layernorm_nodes_{name}"] = g["ops"].get("LayerNormalization", 0)

@@ -36,6 +36,7 @@ try:
     import torch
     from onnx import numpy_helper
 
+    from export import graph_cost
     from export import torch as export_torch
     from export.torch_model import Planner
 except ModuleNotFoundError as err:  # `python -m export.onnx` without the extra: one line, no traceback
@@ -211,6 +212,9 @@ def main(cfg: OnnxExportConfig) -> dict:
     report = {"onnx": cfg.out, "ort_max_abs_diff": validate(cfg.out, planner, inputs)}
     summary = graph_summary(cfg.out)
     report.update(nodes=summary["nodes"], non_constant_nodes=summary["non_constant_nodes"])
+    cost = graph_cost.summary(cfg.out)  # FLOPs, bytes (as FP16) and the Orin NX roofline of this graph
+    report.update(gflop=cost["gflop"], mbytes_fp16=cost["mbytes"], kernels=cost["kernels"],
+                  orin_nx_ms_estimate=cost["orin_nx_ms"])  # fmt: skip
     if cfg.fp16:
         path16 = os.path.splitext(cfg.out)[0] + "_fp16.onnx"
         export(export_torch.build(bundle, dtype=torch.float16, **kw), path16, inputs, cfg.opset)

@@ -15,9 +15,8 @@ per-layer launch overhead; the paper's 18 ms budget also pays for the distilled 
 from __future__ import annotations
 
 from fpjax import model as M
+from fpjax.base.hardware import ORIN_NX_BYTES_PER_S, ORIN_NX_FP16_FLOPS
 
-ORIN_NX_FP16_FLOPS = 32 * 1.173e9 * 256  # 9.6e12
-ORIN_NX_BYTES_PER_S = 102.4e9
 PAPER_BUDGET_MS = 18.0
 DISTILLED_ENCODER_MS = 1.5
 
@@ -74,6 +73,16 @@ def flops_per_step(cfg: M.ModelConfig, batch: int = 1) -> int:
         macs += cfg.n_future * cfg.d_video * cfg.patch_dim  # video head
     else:
         macs += cfg.n_cond * cfg.patch_dim * da
+    return 2 * macs * batch
+
+
+def time_conditioning_flops(cfg: M.ModelConfig, batch: int = 1) -> int:
+    """The part of `flops_per_step` that depends only on the flow times (time MLPs, every AdaLN): a
+    constant per step of a fixed sampler grid, which the exported planner folds away."""
+    dims = {"video": cfg.d_video, "action": cfg.d_action}
+    macs = sum(
+        cfg.n_layers * 6 * d * d + cfg.time_freq_dim * d + 3 * d * d for d in (dims[s] for s in cfg.streams)
+    )
     return 2 * macs * batch
 
 
