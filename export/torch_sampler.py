@@ -14,8 +14,9 @@ per step; attention is `F.scaled_dot_product_attention` (decomposed to MatMul/So
 that a half-precision ONNX export keeps export/torch_layers.attend's float32 softmax).
 
 Same function as `Planner.denoise_reference` (tests: the two agree, and both match fpjax). The
-folded constants are buffers of `FoldedSampler`, float32, outside the state dict; `Planner` refolds
-after a load or a dtype change and refuses to run on weights changed since (checked per call).
+folded constants are buffers of `FoldedSampler` (float32 but for the gates), outside the state
+dict; `Planner` refolds after a load, a move or a dtype change, and refuses to run on weights
+changed since (checked per call).
 
 Shape legend: S steps, L layers, B batch, N tokens (joint), H heads, K head dim, D stream width.
 """
@@ -45,7 +46,8 @@ def _swap_pairs(x):
 
 class FoldedSampler(nn.Module):
     """Buffers: ``mod_<stream>`` (S, L, 6, D), ``head_<stream>`` (S, 2, D) as (1 + scale, shift),
-    ``rope_a`` / ``rope_b`` (N, 2, 1, K) for q and k; all float32."""
+    ``rope_a`` / ``rope_b`` (L, N, 2, 1, K) for q and k, all float32; ``gate_<stream>`` (S, L, 2, D),
+    the two gates again in the compute dtype (they scale a residual branch of that dtype)."""
 
     def __init__(self, planner):
         super().__init__()
@@ -69,6 +71,8 @@ class FoldedSampler(nn.Module):
                     shift, scale = (m[0].float() for m in head.adaln(c))
                     heads.append(torch.stack([1 + scale, shift]))
                 self.register_buffer(f"mod_{s}", torch.stack(mods), persistent=False)
+                dt = model.action_in.weight.dtype
+                self.register_buffer(f"gate_{s}", torch.stack(mods)[:, :, [2, 5]].to(dt), persistent=False)
                 self.register_buffer(f"head_{s}", torch.stack(heads), persistent=False)
             self.register_buffer("rope_a", None, persistent=False)
             self.register_buffer("rope_b", None, persistent=False)
@@ -117,19 +121,25 @@ def _attention(q, k, v, half_export: bool):
     return o.reshape(B, N, H * K)
 
 
-def _modulated_norm(x, weight, bias):
-    """LayerNorm without affine, then x * (1 + scale) + shift, as one affine LayerNorm in float32."""
-    return F.layer_norm(x.float(), (x.shape[-1],), weight, bias, ms.NORM_EPS).to(x.dtype)
+def _modulated_norm(x, weight, bias, half_export: bool = False):
+    """LayerNorm without affine, then x * (1 + scale) + shift, as one affine LayerNorm in float32. A
+    half-precision input takes the float32 affine as it is (torch's mixed-type LayerNorm: float32
+    statistics and affine, one kernel); an ONNX export casts around it instead, as LayerNormalization
+    wants one type (TensorRT's strongly typed mode keeps the casts)."""
+    if x.dtype == torch.float32 or half_export:
+        return F.layer_norm(x.float(), (x.shape[-1],), weight, bias, ms.NORM_EPS).to(x.dtype)
+    return F.layer_norm(x, (x.shape[-1],), weight, bias, ms.NORM_EPS)
 
 
 def _layer(planner, folded: FoldedSampler, i: int, step: int, xs: dict, half_export: bool) -> dict:
     model, cfg = planner.model, planner.model_cfg
     B, H, K = next(iter(xs.values())).shape[0], cfg.n_heads, cfg.head_dim
     mods = {s: getattr(folded, f"mod_{s}")[step, i] for s in folded.streams}
+    gates = {s: getattr(folded, f"gate_{s}")[step, i] for s in folded.streams}
     qkv = torch.cat(
         [
             model.blocks[str(i)][s]
-            .attn.qkv(_modulated_norm(xs[s], mods[s][0], mods[s][1]))
+            .attn.qkv(_modulated_norm(xs[s], mods[s][0], mods[s][1], half_export))
             .reshape(B, xs[s].shape[1], 3, H, K)
             for s in folded.streams
         ],
@@ -142,9 +152,9 @@ def _layer(planner, folded: FoldedSampler, i: int, step: int, xs: dict, half_exp
     o = _attention(qk[:, :, 0], qk[:, :, 1], qkv[:, :, 2], half_export)
     out, start = {}, 0
     for s, n in cfg.stream_sizes().items():
-        blk, m = model.blocks[str(i)][s], mods[s]
-        x = torch.addcmul(xs[s], m[2].to(xs[s].dtype), blk.attn.proj(o[:, start : start + n]))
-        out[s] = torch.addcmul(x, m[5].to(x.dtype), blk.mlp(_modulated_norm(x, m[3], m[4])))
+        blk, m, g = model.blocks[str(i)][s], mods[s], gates[s]
+        x = torch.addcmul(xs[s], g[0], blk.attn.proj(o[:, start : start + n]))
+        out[s] = torch.addcmul(x, g[1], blk.mlp(_modulated_norm(x, m[3], m[4], half_export)))
         start += n
     return out
 
@@ -189,14 +199,18 @@ def denoise(
         for i in range(cfg.n_layers):
             xs = _layer(planner, folded, i, step, xs, half_export)
         h = folded.head_action[step]
-        v_a = model.action_out.linear(_modulated_norm(xs["action"][:, a0 : a0 + ms.N_FREE], h[0], h[1]))
+        v_a = model.action_out.linear(
+            _modulated_norm(xs["action"][:, a0 : a0 + ms.N_FREE], h[0], h[1], half_export)
+        )
         z_a = torch.add(z_a, v_a.float(), alpha=dsig)
         # The video head where its output is read: every step but the last of the full sampler, and
         # the last (frozen: the only one) where the planner returns the future latent.
         last = step == planner.steps - 1
         if video and (planner.return_future if last else not frozen):
             h = folded.head_video[step]
-            tokens = model.video_out.linear(_modulated_norm(xs["video"][:, cfg.n_cond :], h[0], h[1]))
+            tokens = model.video_out.linear(
+                _modulated_norm(xs["video"][:, cfg.n_cond :], h[0], h[1], half_export)
+            )
             v_v = model.unpatchify(tokens, cfg.future_frames).float()
             if not frozen:
                 z_v = torch.add(z_v, v_v, alpha=dsig)

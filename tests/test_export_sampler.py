@@ -63,7 +63,7 @@ def test_folded_half_precision_keeps_float32_state_and_agrees(bundle):
         z32 = ref.denoise_reference(*args32)[0]
     assert z16.dtype == torch.float32
     assert eo.cosine(z16.numpy(), z32.numpy()) >= 0.999
-    assert all(b.dtype == torch.float32 for b in p16.folded.buffers())
+    assert all(b.dtype == torch.float32 for n, b in p16.folded.named_buffers() if not n.startswith("gate_"))
 
 
 def test_a_stale_fold_is_refused_and_reloading_refolds(bundle):
@@ -97,3 +97,14 @@ def test_onnx_graph_of_the_folded_sampler(bundle, tmp_path):
     assert "LayerNormalization" not in reference["ops"]
     assert folded["nodes"] * 2 < reference["nodes"], (folded["nodes"], reference["nodes"])
     assert eo.validate(str(tmp_path / "f.onnx"), et.build(bundle), x) <= eo.ORT_ATOL
+
+
+def test_half_precision_onnx_graph_runs_and_agrees(bundle, tmp_path):
+    """The FP16 export (casts around every LayerNormalization, attend's float32 softmax) in onnxruntime
+    against the float32 torch planner."""
+    x = eo.example_inputs(CFG, 1)
+    path = eo.export(et.build(bundle, dtype=torch.float16), str(tmp_path / "h.onnx"), x)
+    graph = eo.graph_summary(path)
+    assert graph["ops"]["LayerNormalization"] > 0 and graph["ops"]["Softmax"] == 3 * CFG.n_layers
+    got = eo.run_ort(eo.ort_session(path), x)[0]
+    assert eo.cosine(got, eo.run_torch(et.build(bundle), x)[0]) >= eo.FP16_MIN_COSINE
