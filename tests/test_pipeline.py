@@ -131,6 +131,19 @@ def test_the_budget_divides_what_is_left_among_the_training_stages_ahead(tmp_pat
     # A rerun resumes with the allotments made, whatever its own clock says.
     again = budget.Budget(10.0, boxes, {"collect": 60.0, "eval": 120.0}, path, clock=lambda: 0.0)
     assert again.allot("a", order, {}) == a and json.load(open(path)) == {"a": a, "b": b}
+    # A run interrupted after a's allotment (60 s in): its rerun counts on from there, so b gets what
+    # the recipe has left, not a fresh budget. The rerun's own clock starts at 0 and reads 30 s.
+    path2 = str(tmp_path / "b2" / "budget.json")
+    os.makedirs(os.path.dirname(path2))
+    first = budget.Budget(10.0, boxes, {"collect": 60.0, "eval": 120.0}, path2, clock=lambda: 60.0)
+    first.t0 = 0.0  # started at 0, allots a at 60 s, then the process dies
+    first.allot("a", order, {"gen": {}})
+    rerun_clock = [0.0]
+    rerun = budget.Budget(10.0, boxes, {"collect": 60.0, "eval": 120.0}, path2, clock=lambda: rerun_clock[0])
+    rerun_clock[0] = 30.0
+    b2 = rerun.allot("b", order, {"gen": {}, "a": {}, "collect": {}})
+    assert rerun.spent_s() == pytest.approx(90.0)
+    assert b2["minutes"] == pytest.approx((600 - 90 - 120) / 60)
     # A budget that the reserved stages alone exceed, or a stage without a share, is refused.
     with pytest.raises(ValueError, match=r"--minutes=3 leaves nothing to train"):
         budget.Budget(3.0, boxes, {"collect": 60.0, "eval": 120.0}, path)

@@ -13,8 +13,10 @@ so a slow stage (generation, a compile) costs the later ones, and time a stage l
 them. A stage's step count is only an upper bound (its box's steps scaled by cap_k over its own
 minutes, times HEADROOM): the cap ends it, and train.loop fits the learning-rate schedule to the cap.
 Allotments are written to `budget.json` under the root when made, and a rerun reuses them, so a
-resumed stage keeps its length. Outside the budget: the ablations, which get the measured time of
-what they are compared with (`equal_minutes`, `equal_training`), and the benchmarks.
+resumed stage keeps its length; the recipe's wall time so far goes to `budget_clock.json`, so a rerun
+divides what the recipe has left, not a fresh budget. Outside the budget: the ablations, which get
+the measured time of what they are compared with (`equal_minutes`, `equal_training`), and the
+benchmarks.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 
 import numpy as np
@@ -69,6 +72,23 @@ class Budget:
                 self.allotted = json.load(f)
         except FileNotFoundError:
             self.allotted = {}
+        # The wall time earlier invocations of this recipe spent (a rerun after an interruption): the
+        # budget is the recipe's, not each invocation's, so it is counted on rather than restarted.
+        self.clock_path = os.path.splitext(path)[0] + "_clock.json"
+        try:
+            with open(self.clock_path) as f:
+                self.spent_before_s = float(json.load(f)["spent_s"])
+        except FileNotFoundError:
+            self.spent_before_s = 0.0
+
+    def spent_s(self) -> float:
+        """Wall seconds of the recipe so far, earlier invocations included (as of their last save)."""
+        return self.spent_before_s + self.clock() - self.t0
+
+    def save_clock(self) -> None:
+        """Records `spent_s` (at each allotment and after each stage): an interrupted run loses at most
+        the time since, which a rerun then does not count."""
+        common.write_json_atomic(self.clock_path, {"spent_s": round(self.spent_s(), 3)})
 
     def allot(self, name: str, order: list[str], done: dict) -> dict:
         """{"minutes", "steps", "timeout_s"} of training stage `name` (of the stage names `order`, the
@@ -77,7 +97,7 @@ class Budget:
             return self.allotted[name]
         ahead = order[order.index(name) :]
         reserve = sum(self.reserve_s.get(n, 0.0) for n in ahead if n not in done)
-        left_s = self.minutes * 60 - (self.clock() - self.t0) - reserve
+        left_s = self.minutes * 60 - self.spent_s() - reserve
         weights = [self.boxes[n].minutes for n in ahead if n in self.boxes and n not in done]
         box = self.boxes[name]
         cap_s = max(left_s * box.minutes / sum(weights), MIN_STAGE_S)
@@ -89,6 +109,7 @@ class Budget:
         }
         self.allotted[name] = out
         common.write_json_atomic(self.path, self.allotted)
+        self.save_clock()
         return out
 
 

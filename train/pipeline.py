@@ -667,6 +667,8 @@ def main(cfg: PipelineConfig) -> dict:
                 raise
             status = f"failed: {type(err).__name__}: {err}"
         done[st.name] = {"status": status, "wall_s": round(time.perf_counter() - t0, 1)}
+        if spend is not None:
+            spend.save_clock()
         if status == "ok":
             _record_finished(cfg.root, st, done[st.name]["wall_s"], chosen if st.name == "choose" else None)
         print(f"=== {st.name} {status} in {done[st.name]['wall_s']} s", file=sys.stderr)
