@@ -133,12 +133,12 @@ def reference_of(planner):
     return ref
 
 
-def sampler_counts(planner, x: dict) -> dict:
+def sampler_counts(planner, reference, x: dict) -> dict:
     """Kernels of one 3-step denoising and ONNX nodes of the whole graph, folded and reference."""
     names = export_onnx.input_names(planner.model_cfg)
     t = [torch.from_numpy(x[k]) for k in names]
     out = {}
-    for name, p in (("folded", planner), ("reference", reference_of(planner))):
+    for name, p in (("folded", planner), ("reference", reference)):
         with torch.no_grad():
             z = p.encode(t[0])
         out[f"denoise_kernels_{name}"] = count_kernels(p.denoise, z, *t[1:])
@@ -276,6 +276,7 @@ def main(cfg: BenchConfig) -> dict:
     n_mot = sum(p.numel() for p in planner.model.parameters())
     n_enc = sum(p.numel() for p in planner.encoder.parameters())
 
+    reference = reference_of(planner)  # the baseline rows and counts: one copy for all of them
     onboard = runtime.OnboardPlanner(runtime.TorchBackend(planner))
     raw = d455_frame()
     pre = {STAGES[0]: _stats(lambda: onboard.preprocess(raw), cfg.runs, cfg.warmup)}
@@ -283,7 +284,7 @@ def main(cfg: BenchConfig) -> dict:
     results["host (opencv)"] = pre
     if cfg.device in ("all", "cpu"):
         results["torch eager, cpu"] = bench_torch(planner, x, "cpu", cfg.runs, cfg.warmup)
-        ref = bench_torch(reference_of(planner), x, "cpu", cfg.runs, cfg.warmup)
+        ref = bench_torch(reference, x, "cpu", cfg.runs, cfg.warmup)
         results["torch eager, cpu, reference sampler"] = {STAGES[2]: ref[STAGES[2]]}
         results["onnxruntime, cpu"] = bench_ort(
             planner, x, cfg.runs, cfg.warmup, ["CPUExecutionProvider"], cfg.threads
@@ -296,7 +297,7 @@ def main(cfg: BenchConfig) -> dict:
         results["torch+cudagraph, cuda"] = bench_torch(
             planner, x, "cuda", cfg.runs, cfg.warmup, cuda_graph=True
         )
-        ref = bench_torch(reference_of(planner), x, "cuda", cfg.runs, cfg.warmup, cuda_graph=True)
+        ref = bench_torch(reference, x, "cuda", cfg.runs, cfg.warmup, cuda_graph=True)
         results["torch+cudagraph, cuda, reference sampler"] = {STAGES[2]: ref[STAGES[2]]}
         import onnxruntime as ort
 
@@ -311,7 +312,7 @@ def main(cfg: BenchConfig) -> dict:
         f"{n_enc / 1e6:.3f} M params, batch 1, {cfg.runs} runs; {'; '.join(devices)}"
     )
     print(table(results, header))
-    counts = sampler_counts(planner.cpu(), x)
+    counts = sampler_counts(planner.cpu(), reference.cpu(), x)
     for backend, res in results.items():  # the folded sampler against the reference, same backend
         if backend.endswith(", reference sampler"):
             base = backend.removesuffix(", reference sampler")

@@ -30,8 +30,6 @@ from torch import nn
 from export import torch_layers as tl
 from fpjax.base import model_spec as ms
 
-MOD_FIELDS = 6  # per layer and stream: 1 + scale1, shift1, gate1, 1 + scale2, shift2, gate2
-
 
 def _weights_token(module: nn.Module) -> tuple:
     """Identity of the current weights: each parameter's storage and in-place version counter."""
@@ -74,33 +72,35 @@ class FoldedSampler(nn.Module):
                 dt = model.action_in.weight.dtype
                 self.register_buffer(f"gate_{s}", torch.stack(mods)[:, :, [2, 5]].to(dt), persistent=False)
                 self.register_buffer(f"head_{s}", torch.stack(heads), persistent=False)
-            self.register_buffer("rope_a", None, persistent=False)
-            self.register_buffer("rope_b", None, persistent=False)
-            self._rope_tables(model, cfg)
+            rope_a, rope_b = self._rope_tables(model, cfg)
+            self.register_buffer("rope_a", rope_a, persistent=False)
+            self.register_buffer("rope_b", rope_b, persistent=False)
         self.token = _weights_token(planner)
 
     @staticmethod
     def _device(model):
         return next(model.parameters()).device
 
-    def _rope_tables(self, model, cfg):
+    @staticmethod
+    def _rope_tables(model, cfg):
+        """(rope_a, rope_b), each (L, N, 2, 1, K): the rotation with each stream's qk-norm gains in it."""
         K = cfg.head_dim
         cos = model.rope_cos.float().repeat_interleave(2, -1)  # (N, K): each pair's angle twice
         sign = torch.tensor([-1.0, 1.0] * (K // 2), device=cos.device)  # out[2i] = a cos - b sin
         sin = model.rope_sin.float().repeat_interleave(2, -1) * sign
+        one = torch.ones(K, device=cos.device)
         a, b = [], []
         for i in range(cfg.n_layers):
             wq, wk = [], []
             for s, n in cfg.stream_sizes().items():
                 attn = model.blocks[str(i)][s].attn
-                one = torch.ones(K, device=cos.device)
                 q = attn.q_norm.weight.float() if cfg.qk_norm else one
                 k = attn.k_norm.weight.float() if cfg.qk_norm else one
                 wq.append(q.expand(n, K)), wk.append(k.expand(n, K))
             w = torch.stack([torch.cat(wq), torch.cat(wk)], 1)  # (N, 2, K)
             a.append((w * cos[:, None]).unsqueeze(2))
             b.append((_swap_pairs(w) * sin[:, None]).unsqueeze(2))
-        self.rope_a, self.rope_b = torch.stack(a), torch.stack(b)  # (L, N, 2, 1, K)
+        return torch.stack(a), torch.stack(b)
 
     def check(self, planner) -> None:
         if _weights_token(planner) != self.token:

@@ -1,6 +1,8 @@
 """export/graph_cost.py: FLOPs and bytes of hand-built graphs in closed form, and of the exported
 planner against fpjax.model_cost's closed-form count of the same computation."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -60,8 +62,6 @@ def _encoder_flops(enc: ms.DistillConfig) -> int:
 
 @pytest.mark.parametrize("video", [True, False])
 def test_exported_planner_flops_equal_the_closed_form(tmp_path, video):
-    import dataclasses
-
     cfg = dataclasses.replace(ms.MODEL_PRESETS["tiny"], video=video)
     enc = ms.ENCODER_PRESETS["tiny"]
     bundle = et.random_bundle(cfg, enc, steps=3, shift=ms.SAMPLE_SHIFT)

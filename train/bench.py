@@ -53,9 +53,7 @@ class BenchConfig:
     plan_only: bool = False  # skip the train step (e.g. to compare XLA_FLAGS on the plan alone)
     attention: str = "auto"  # fpjax.joint_attention backend of the main rows: auto, xla, pallas
     compare: bool | None = None  # also time the other attention backend; None: on a GPU
-    compare_state_forms: bool = (
-        True  # also time the step with the state in train.loop.flat_state's other form
-    )
+    compare_state_forms: bool = True  # also time the step in loop.flat_state's other state form
     vae: str = "base"  # fpjax.vae preset of the VAE rows (train.bench_vae); "": none
     vae_batch: int = 64  # clips of 9 frames, the recipe's VAE batch
     vae_runs: int = 10
@@ -133,8 +131,9 @@ def synthetic_batch(cfg: M.ModelConfig, batch: int, key) -> dict:
 
 def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int, flat_state: bool | None = None):
     """Median step time of the real sharded Phase-2 train step at one batch size -> (rows, holder, run):
-    ``run()`` takes one more step; ``holder["state"]`` is the newest state (the step donates its input),
-    in tree form. `flat_state`: the state as fpjax.flat buffers or as trees (None: train.loop's default)."""
+    ``run()`` takes one more step; ``holder["state"]`` is the newest state (the step donates its input)
+    in the step's form, ``holder["tree"]()`` the same in tree form. `flat_state`: the state as
+    fpjax.flat buffers or as trees (None: train.loop's default)."""
     flat_state = loop.LoopConfig.flat_state if flat_state is None else flat_state
 
     def loss_fn(params, batch, key):
@@ -145,7 +144,7 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int, flat
     state = loop.init_state(M.init(jax.random.key(0), mcfg), ocfg, 0)
     layout = flat.Layout.of(state.params) if flat_state else None
     if layout is not None:
-        state = loop.flatten_state(jax.tree.map(np.asarray, jax.device_get(state)), layout)
+        state = loop.flatten_state(state, layout)
     step = loop.make_train_step(loss_fn, ocfg, cfg.dtype, mesh, total_steps=1000, layout=layout)
     state = loop.replicate(state, mesh)
     rows = {"state_arrays": len(jax.tree.leaves(state))}

@@ -60,7 +60,7 @@ class LoopConfig:
     # Carry params, moments and EMA as one flat buffer per dtype (fpjax.flat) inside the loop: a few
     # step arguments instead of ~4 per parameter array, one optimizer pass, but the gradient's
     # concatenation and the weights' slices move ~16 more bytes per parameter. Checkpoints stay trees.
-    # Off until train.bench shows it faster on a GPU (on the CPU it is within 2 %, slower).
+    # Off until train.bench (its flat_state_* rows) shows it faster on a GPU.
     flat_state: bool = False
 
     def __post_init__(self):
@@ -113,7 +113,9 @@ def init_state(params, optim_cfg: optim.OptimConfig, seed: int) -> TrainState:
 
 
 def flatten_state(state: TrainState, layout: flat.Layout) -> TrainState:
-    """Tree-form state -> the flat form `make_train_step(layout=...)` steps (numpy in, numpy out)."""
+    """Tree-form state (device or host arrays) -> the flat form `make_train_step(layout=...)` steps,
+    as numpy arrays on the host (replicate puts them on the devices)."""
+    state = jax.tree.map(np.asarray, jax.device_get(state))
     opt = state.opt
     return state._replace(
         params=layout.ravel(state.params),
@@ -129,10 +131,6 @@ def unflatten_state(state: TrainState, layout: flat.Layout) -> TrainState:
         params=layout.unravel(state.params),
         opt=opt._replace(mu=layout.unravel(opt.mu), nu=layout.unravel(opt.nu), ema=layout.unravel(opt.ema)),
     )
-
-
-def _host(tree):
-    return jax.tree.map(np.asarray, jax.device_get(tree))
 
 
 def _cast(tree, dtype):
@@ -399,14 +397,14 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
         print(f"{desc}: resumed from step {meta.step} in {run_dir}", file=sys.stderr)
     layout = flat.Layout.of(state.params) if loop_cfg.flat_state else None
     if layout is not None:
-        state = flatten_state(_host(state), layout)
+        state = flatten_state(state, layout)
     state = replicate(state, mesh)
     step_fn = make_train_step(loss_fn, optim_cfg, loop_cfg.compute_dtype, mesh, total_steps=loop_cfg.steps,
                               layout=layout)  # fmt: skip
 
     def as_tree(state):  # the host copy of the state in tree form, for checkpoints and the caller
         host = jax.device_get(state)
-        return host if layout is None else unflatten_state(_host(host), layout)
+        return host if layout is None else unflatten_state(host, layout)
 
     start = int(state.step)
     progress = _Progress(loop_cfg.steps, start, desc)
