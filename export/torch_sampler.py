@@ -1,7 +1,8 @@
 """The Planner's Euler loop with everything fixed by the sigma grid folded once, for few kernels.
 
 At batch 1 the exported planner is bound by its kernel count, not its FLOPs: the module-by-module
-MoT (export/torch_model.py) launches about 3,200 kernels for a 3-step plan of base. On the fixed
+MoT (export/torch_model.py) launches thousands of small kernels per plan (export.bench counts both
+samplers' kernels; results/export_bench*.json hold the figures). On the fixed
 grid every flow time is a constant, so `fold(planner)` computes once, from the loaded weights:
   * each step's AdaLN vectors per layer and stream (shift, 1 + scale, gate, twice) and the heads';
     a modulated LayerNorm is then one `F.layer_norm` with (1 + scale, shift) as its affine, and a
