@@ -9,7 +9,9 @@ grid every flow time is a constant, so `fold(planner)` computes once, from the l
     gated residual one `addcmul`;
   * per-token tables for the joint qk-norm and RoPE: the norm's gain w (per stream) is folded into
     the rotation, rope(x * w) = x * (w cos) + swap(x) * (swap(w) sin), so q and k of every stream
-    take one RMS normalisation and one rotation per layer.
+    take one RMS normalisation and one rotation per layer;
+  * SwiGLU's w1 and w3 joined into one (2 hidden, D) matrix per layer and stream (a copy of the two,
+    so the state dict keeps its names): one matmul where the module makes two.
 The conditioning tokens (state, speed, previous plan, registers, V_c) are computed once per plan, not
 per step; attention is `F.scaled_dot_product_attention` (decomposed to MatMul/Softmax in ONNX, except
 that a half-precision ONNX export keeps export/torch_layers.attend's float32 softmax).
@@ -46,7 +48,8 @@ def _swap_pairs(x):
 class FoldedSampler(nn.Module):
     """Buffers: ``mod_<stream>`` (S, L, 6, D), ``head_<stream>`` (S, 2, D) as (1 + scale, shift),
     ``rope_a`` / ``rope_b`` (L, N, 2, 1, K) for q and k, all float32; ``gate_<stream>`` (S, L, 2, D),
-    the two gates again in the compute dtype (they scale a residual branch of that dtype)."""
+    the two gates again in the compute dtype (they scale a residual branch of that dtype); and
+    ``w13_<layer>_<stream>`` (2 hidden, D), SwiGLU's joined input weights, in the compute dtype."""
 
     def __init__(self, planner):
         super().__init__()
@@ -73,6 +76,14 @@ class FoldedSampler(nn.Module):
                 dt = model.action_in.weight.dtype
                 self.register_buffer(f"gate_{s}", torch.stack(mods)[:, :, [2, 5]].to(dt), persistent=False)
                 self.register_buffer(f"head_{s}", torch.stack(heads), persistent=False)
+            self.w13 = {}  # (layer, stream) -> buffer name; GELU MLPs have one input matmul already
+            for i in range(cfg.n_layers):
+                for s in self.streams:
+                    mlp = model.blocks[str(i)][s].mlp
+                    if mlp.kind == "swiglu":
+                        self.w13[i, s] = f"w13_{i}_{s}"
+                        w13 = torch.cat([mlp.w1.weight, mlp.w3.weight]).detach().clone()
+                        self.register_buffer(self.w13[i, s], w13, persistent=False)
             rope_a, rope_b = self._rope_tables(model, cfg)
             self.register_buffer("rope_a", rope_a, persistent=False)
             self.register_buffer("rope_b", rope_b, persistent=False)
@@ -132,6 +143,14 @@ def _modulated_norm(x, weight, bias, half_export: bool = False):
     return F.layer_norm(x, (x.shape[-1],), weight, bias, ms.NORM_EPS)
 
 
+def _mlp(folded: FoldedSampler, mlp: tl.MLP, i: int, s: str, x):
+    """The block's MLP, SwiGLU through the joined w13."""
+    if (i, s) not in folded.w13:
+        return mlp(x)
+    a, b = F.linear(x, getattr(folded, folded.w13[i, s])).split(mlp.w2.in_features, -1)  # static sizes
+    return mlp.w2(F.silu(a) * b)
+
+
 def _layer(planner, folded: FoldedSampler, i: int, step: int, xs: dict, half_export: bool) -> dict:
     model, cfg = planner.model, planner.model_cfg
     B, H, K = next(iter(xs.values())).shape[0], cfg.n_heads, cfg.head_dim
@@ -155,7 +174,9 @@ def _layer(planner, folded: FoldedSampler, i: int, step: int, xs: dict, half_exp
     for s, n in cfg.stream_sizes().items():
         blk, m, g = model.blocks[str(i)][s], mods[s], gates[s]
         x = torch.addcmul(xs[s], g[0], blk.attn.proj(o[:, start : start + n]))
-        out[s] = torch.addcmul(x, g[1], blk.mlp(_modulated_norm(x, m[3], m[4], half_export)))
+        out[s] = torch.addcmul(
+            x, g[1], _mlp(folded, blk.mlp, i, s, _modulated_norm(x, m[3], m[4], half_export))
+        )
         start += n
     return out
 

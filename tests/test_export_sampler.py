@@ -63,7 +63,8 @@ def test_folded_half_precision_keeps_float32_state_and_agrees(bundle):
         z32 = ref.denoise_reference(*args32)[0]
     assert z16.dtype == torch.float32
     assert eo.cosine(z16.numpy(), z32.numpy()) >= 0.999
-    assert all(b.dtype == torch.float32 for n, b in p16.folded.named_buffers() if not n.startswith("gate_"))
+    for n, b in p16.folded.named_buffers():  # constants in float32; gates and w13 scale or map fp16
+        assert b.dtype == (torch.float16 if n.startswith(("gate_", "w13_")) else torch.float32), n
 
 
 def test_a_stale_fold_is_refused_and_reloading_refolds(bundle):
