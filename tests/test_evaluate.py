@@ -178,6 +178,15 @@ def test_evaluate_reports_progress_skips_figures_and_writes_flights(tmp_path, mo
     )
     both = json.load(open(tmp_path / "eval" / "sim_to_real.json"))
     assert set(both["ideal"]["planners"]) == set(both["realistic"]["planners"]) == {"yopo"}
+    # Per-episode outcomes of both profiles, paired: the points lost are those of the rates above.
+    for section, profile in ((results, "ideal"), (real, "realistic")):
+        ep = section["episodes"]["grid"]["15"]
+        assert ep["speed_cmd"] == "5,5" and len(ep["success"]["yopo"]) == 2
+        assert ep["success"]["yopo"].count("1") == round(
+            both[profile]["planners"]["yopo"]["pooled_success"] * 2
+        )
+    lost = both["degradation_paired"]["yopo"]
+    assert 100 * lost["difference"] == pytest.approx(both["degradation_points"]["yopo"])
     out, err = capsys.readouterr()
     # Progress: which closed loop compiles and how long it took, as plain lines (stderr is no terminal).
     assert "evaluate: compiling yopo grid (5 steps, recorded) (traced in" in err

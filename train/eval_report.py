@@ -1,5 +1,6 @@
 """Tables and figures of train.evaluate: Markdown like the paper's Table I, a plain-text table of success
-rates with 95 % Wilson intervals for the terminal, Fig. 4, 5 and 6 as PNG."""
+rates with 95 % Wilson intervals for the terminal, paired comparisons of planners on the same episodes
+(train.stats), Fig. 4, 5 and 6 as PNG."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ import numpy as np
 
 from envs import closed_loop, forest
 from envs import env as envlib
+from train import stats
+from train.stats import wilson
 
 _ROWS = [
     ("success_rate", "Success rate", "{:.0%}"),
@@ -29,17 +32,6 @@ _ROWS = [
 
 
 _OUTCOMES = ("success", "collision", "timeout", "out_of_bounds", "diverged")
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a binomial rate k / n (95 % for z = 1.96): unlike p +- z se it stays in
-    [0, 1] and is not empty at k = 0 or k = n, the usual cells of a 20-trial grid."""
-    if n <= 0:
-        return float("nan"), float("nan")
-    p, z2 = k / n, z * z
-    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
-    half = z / (1 + z2 / n) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def counts(pooled: dict) -> dict:
@@ -100,6 +92,17 @@ def console_table(results: dict) -> str:
 
     lines = ["Success rate with 95 % Wilson intervals; failures by kind (other: left the world or diverged)",
              fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)]  # fmt: skip
+    episodes = results.get("episodes", {})
+    pairs = [("grid", paired(episodes)), ("generalisation", paired(episodes, "generalisation"))]
+    if any(p for _, p in pairs):
+        lines += [
+            "",
+            "Paired on the same episodes: success difference [95 % Newcombe interval], McNemar's exact p",
+        ]
+    for group, comparisons in pairs:
+        for key, r in comparisons.items():
+            x, y = key.split(" vs ")
+            lines.append(f"{group}: " + stats.describe(x, y, r["pooled"]))
     return "\n".join(lines) + "\n"
 
 
@@ -118,6 +121,38 @@ def _planner_entry(by_forest: dict) -> dict:
             "cells": _cell_rates(by_forest)}  # fmt: skip
 
 
+REFERENCE = "flowpilot"  # the planner every other is compared with, where the run flew it
+
+
+def _outcomes(section: dict, name: str) -> np.ndarray:
+    return np.concatenate([stats.decode(e["success"][name]) for e in section.values()])
+
+
+def paired(episodes: dict, group: str = "grid", reference: str = REFERENCE) -> dict:
+    """{"<reference> vs <other>": stats.compare_cells} for every other planner of an "episodes"
+    section's group (train.evaluate.record_outcomes), cells keyed "<forest>/<speed>"; {} without the
+    reference planner or the per-episode outcomes (results older than them)."""
+    section = episodes.get(group, {})
+    if not section or any(reference not in e["success"] for e in section.values()):
+        return {}
+    cells = np.concatenate(
+        [[f"{label}/{v}" for v in e["speed_cmd"].split(",")] for label, e in section.items()]
+    )
+    others = [n for n in next(iter(section.values()))["success"] if n != reference]
+    x = _outcomes(section, reference)
+    return {f"{reference} vs {o}": stats.compare_cells(x, _outcomes(section, o), cells) for o in others}
+
+
+def degradation_paired(ideal: dict, realistic: dict, group: str = "grid") -> dict:
+    """Each onboard planner on ideal against realistic sensing, same episodes: the difference is the
+    points realistic sensing costs it, with its paired interval."""
+    a, b = ideal.get(group, {}), realistic.get(group, {})
+    if not a or not b or a.keys() != b.keys():
+        return {}
+    names = [n for n in next(iter(b.values()))["success"] if all(n in e["success"] for e in a.values())]
+    return {n: stats.compare(_outcomes(a, n), _outcomes(b, n)) for n in names}
+
+
 def flight_json(results: dict, stages=(), done=None) -> dict:
     """The flight-quality summary (results/flight.json's layout) of one train.evaluate result, with
     the training runs' validation figures and wall times when a train.pipeline run gives them."""
@@ -128,12 +163,15 @@ def flight_json(results: dict, stages=(), done=None) -> dict:
         pooled = _pooled_over_sparsity(results, n)
         means = {k: pooled[k][0] for k in ("mean_speed", "v_cmd_ratio", "norm_jerk")}
         grid[n].update({k: v if math.isfinite(v) else None for k, v in means.items()})  # JSON has no NaN
+    episodes = results.get("episodes", {})
     out = {
         "device": results.get("device"),
-        "test_grid": {"trials_per_cell": cfg.get("trials"), "seeds": seeds, "planners": grid},
+        "test_grid": {"trials_per_cell": cfg.get("trials"), "seeds": seeds, "planners": grid,
+                      "paired": paired(episodes)},
         "generalization": {"forests": cfg.get("generalisation_forests", {}),
                            "planners": {n: _planner_entry(by)
-                                        for n, by in results.get("generalisation", {}).items()}},
+                                        for n, by in results.get("generalisation", {}).items()},
+                           "paired": paired(episodes, "generalisation")},
         "evaluate_wall_s": results.get("wall_s"),
     }  # fmt: skip
     done = done or {}
@@ -160,6 +198,7 @@ def flight_json(results: dict, stages=(), done=None) -> dict:
             "bc": grid["flowpilot_bc"]["pooled_success"], "bc_ci95": grid["flowpilot_bc"]["pooled_ci95"],
             "rounds_wall_s": sum(done[n]["wall_s"] for n in rounds),
             "bc_wall_s": done.get("phase2_bc", {}).get("wall_s"),
+            "paired": out["test_grid"]["paired"].get("flowpilot vs flowpilot_bc", {}).get("pooled"),
         }  # fmt: skip
     if done:
         out["stages_wall_s"] = {n: d["wall_s"] for n, d in done.items()}
@@ -183,6 +222,9 @@ def sensing_json(results: dict) -> dict:
     out["degradation_points"] = {
         n: round(100 * (ideal[n]["pooled_success"] - r["pooled_success"]), 2) for n, r in realistic.items()
     }
+    out["degradation_paired"] = degradation_paired(results.get("episodes", {}), real.get("episodes", {}))
+    out["ideal"]["paired"] = paired(results.get("episodes", {}))
+    out["realistic"]["paired"] = paired(real.get("episodes", {}))
     return out
 
 

@@ -29,7 +29,10 @@ Outputs in out_dir: results.json, table.md (like the paper's Table I), and figur
 cell first) and N indoor ones, in standard ROS 2 types for Foxglove (train.flight_mcap).
 
 Progress goes to stderr while the closed loops compile and fly (a live status line on a terminal, plain
-lines otherwise); the result table, success rates with 95 % Wilson intervals, goes to stdout at the end.
+lines otherwise); the result table, success rates with 95 % Wilson intervals, goes to stdout at the end,
+with FlowPilot's paired comparison against every other planner on the same episodes (train.stats:
+difference in success with Newcombe's paired interval, McNemar's exact p). results.json keeps every
+planner's per-episode success ("episodes") for such comparisons.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ import numpy as np
 from envs import closed_loop, forest, scenery, scenes
 from envs import env as envlib
 from envs import expert as expertlib
-from train import common, flight_mcap
+from train import common, flight_mcap, stats
 from train.bench import call_seconds
 
 ALL_PLANNERS = ("flowpilot", "flowpilot_bc", "depth_frozen", "action_only", "expert", "yopo", "ego")
@@ -451,6 +454,17 @@ def by_forest(cfg: EvalConfig, final, speeds):
     return out
 
 
+def record_outcomes(episodes: dict, f: Forest, name: str, ep: dict) -> None:
+    """Keeps `name`'s per-episode success on forest `f` in a results "episodes" section, beside the
+    episodes' commanded speeds: {group: {label: {"speed_cmd": "3,4,...", "success": {name: "0110..."}}}}
+    (train.stats: every planner flies the same episodes, so two planners' strings pair up)."""
+    speeds = ",".join(f"{v:g}" for v in ep["speed_cmd"])
+    entry = episodes.setdefault(f.group, {}).setdefault(f.label, {"speed_cmd": speeds, "success": {}})
+    if entry["speed_cmd"] != speeds:
+        raise ValueError(f"{name} flew other episodes than the planners before it on the {f.label} forest")
+    entry["success"][name] = stats.encode(ep["success"])
+
+
 def onboard_latency_ms(cfg: EvalConfig, measured_ms: dict) -> tuple[dict, float]:
     """Each planner's onboard latency: its plan latency measured here, scaled by FlowPilot's onboard
     figure over FlowPilot's measured one (one factor for every planner, so their ratios are kept), or
@@ -488,8 +502,9 @@ def fly_realistic(cfg: EvalConfig, fly: Flyer, jobs: list, info: dict, speeds, p
         progress.status(f"{name}: flying {len(speeds)} episodes on realistic sensing")
         final, _ = fly(job, planner, lagged, False)
         sections = by_forest(cfg, final, speeds)
-        for f, _, _, entry in sections:
+        for f, _, ep, entry in sections:
             out.setdefault(f.group, {}).setdefault(name, {})[f.label] = entry
+            record_outcomes(out.setdefault("episodes", {}), f, name, ep)
         pooled = np.mean(np.concatenate([ep["success"] for _, _, ep, _ in sections]))
         late_ms = info["applied_latency_s"][name] * 1e3
         progress.line(f"{name} realistic ({late_ms:.0f} ms late): success {pooled:.2f}")
@@ -549,6 +564,7 @@ def main(cfg: EvalConfig) -> dict:
         final, trace = fly(name, planner, state, flights or name == fig_planner)
         for f, sl, ep, entry in by_forest(cfg, final, speeds):
             results.setdefault(f.group, {}).setdefault(name, {})[f.label] = entry
+            record_outcomes(results.setdefault("episodes", {}), f, name, ep)
             if f.group == "grid" and name == fig_planner and trace is not None:
                 tr = jax.tree.map(lambda a, sl=sl: a[:, sl], jax.device_get(trace))
                 traces[(name, f.world.sparsity)] = (jax.device_get(_rows(final.world, sl)), tr, ep)
