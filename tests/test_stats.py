@@ -98,8 +98,9 @@ def test_eval_report_pairs_flowpilot_with_every_planner_and_each_planner_with_it
     lost = eval_report.degradation_paired(ep, real)
     assert set(lost) == {"flowpilot", "yopo"} and lost["yopo"]["difference"] == 0.25
     # The terminal table ends with the paired lines.
-    results = {"grid": {}, "episodes": ep}
-    tail = eval_report.console_table(results).splitlines()[-3:]
+    results = {"grid": {}, "episodes": ep, "realistic": {"episodes": real}}
+    tail = eval_report.console_table(results).splitlines()[-5:]
     assert tail[0].startswith("grid: flowpilot - yopo: +50.0 points [")
     assert re.search(r"over 4 paired episodes, 2 vs 0 discordant, McNemar p 0\.5: not separated", tail[0])
+    assert tail[-1].startswith("realistic sensing: yopo ideal - realistic: +25.0 points [")
     json.dumps(out, allow_nan=False)  # a valid JSON section of flight.json

@@ -93,16 +93,16 @@ def console_table(results: dict) -> str:
     lines = ["Success rate with 95 % Wilson intervals; failures by kind (other: left the world or diverged)",
              fmt(header), fmt(["-" * w for w in widths]), *map(fmt, rows)]  # fmt: skip
     episodes = results.get("episodes", {})
-    pairs = [("grid", paired(episodes)), ("generalisation", paired(episodes, "generalisation"))]
-    if any(p for _, p in pairs):
+    pairs = [(f"{g}: ", key.split(" vs "), r["pooled"]) for g in ("grid", "generalisation")
+             for key, r in paired(episodes, g).items()]  # fmt: skip
+    real = degradation_paired(episodes, results.get("realistic", {}).get("episodes", {}))
+    pairs += [("realistic sensing: ", (f"{n} ideal", "realistic"), r) for n, r in real.items()]
+    if pairs:
         lines += [
             "",
             "Paired on the same episodes: success difference [95 % Newcombe interval], McNemar's exact p",
         ]
-    for group, comparisons in pairs:
-        for key, r in comparisons.items():
-            x, y = key.split(" vs ")
-            lines.append(f"{group}: " + stats.describe(x, y, r["pooled"]))
+    lines += [where + stats.describe(x, y, r) for where, (x, y), r in pairs]
     return "\n".join(lines) + "\n"
 
 
