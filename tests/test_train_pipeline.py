@@ -179,6 +179,8 @@ def test_evaluate_grid_compiles_each_planner_once_and_writes_results(runs, tmp_p
     for s in ("10", "15"):
         pooled = saved["grid"]["flowpilot"][s]["pooled"]
         assert 0.0 <= pooled["success_rate"] <= 1.0 and pooled["episodes"] == 2
+        outcomes = saved["episodes"]["grid"][s]["success"]["flowpilot"]  # per episode, for paired tests
+        assert len(outcomes) == 2 and outcomes.count("1") == round(2 * pooled["success_rate"])
     assert set(results["latency_ms"]) == {"flowpilot"} and results["latency_ms"]["flowpilot"] > 0
     assert "| Success rate |" in open(tmp_path / "eval" / "table.md").read()
 
