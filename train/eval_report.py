@@ -14,7 +14,7 @@ import numpy as np
 
 from envs import closed_loop, forest
 from envs import env as envlib
-from train import stats
+from train import stats, targets
 from train.stats import wilson
 
 _ROWS = [
@@ -204,6 +204,7 @@ def flight_json(results: dict, stages=(), done=None) -> dict:
         out["stages_wall_s"] = {n: d["wall_s"] for n, d in done.items()}
         outside = ("phase2_bc", "action_only", "evaluate_rich", "envs.bench", "train.bench", "export.bench")
         out["recipe_minutes"] = sum(d["wall_s"] for n, d in done.items() if n not in outside) / 60
+    out["targets"] = targets.check(out)
     return out
 
 

@@ -688,6 +688,10 @@ def main(cfg: PipelineConfig) -> dict:
         if spend is not None:  # what --minutes gave each training stage
             flight.update(budget_minutes=cfg.minutes, allotted=spend.allotted)
         common.write_json_atomic(os.path.join(cfg.root, "flight.json"), flight)
+        from train import targets
+
+        for row in flight["targets"]:
+            print("target:", targets.describe(row))
     print("pipeline:", ", ".join(f"{k} {v['status']} ({v['wall_s']} s)" for k, v in done.items()))
     evaluated = chosen["chosen"] if chosen else ev.flowpilot_run
     p2 = next(st.cfg for st in stages if getattr(st.cfg, "run_dir", None) == evaluated)

@@ -1,0 +1,104 @@
+"""The flight-quality targets (issue 20) checked against a flight.json (eval_report.flight_json).
+
+Each target is one row: its value, the threshold, whether it is met and, where it is missed, by how
+much (`short_by`, in the value's unit, always >= 0). A planner the run did not fly leaves its rows
+unchecked (`met` None, with why). Rates are fractions; the paired verdicts (train.stats) are given
+beside the point estimates where they exist, since "at or above" on 50 trials a cell is a point
+estimate, not a separation.
+"""
+
+from __future__ import annotations
+
+import math
+
+POOLED_SUCCESS = 0.97
+CELL_SUCCESS = 0.90
+CELLS_AT_OR_ABOVE = 10 / 12  # of the grid's cells, FlowPilot at or above both classical baselines
+SPEED_MARGIN = 0.10  # mean speed and v_cmd ratio at or above the expert's minus 10 %
+RECIPE_MINUTES = 25.0
+BASELINES = ("yopo", "ego")
+
+
+def _row(name: str, value, threshold, at_least: bool = True, **extra) -> dict:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return {"target": name, "value": None, "threshold": threshold, "met": None, **extra}
+    met = value >= threshold if at_least else value <= threshold
+    short = 0.0 if met else abs(threshold - value)
+    return {
+        "target": name,
+        "value": value,
+        "threshold": threshold,
+        "met": bool(met),
+        "short_by": short,
+        **extra,
+    }
+
+
+def _missing(name: str, why: str) -> dict:
+    return {"target": name, "value": None, "threshold": None, "met": None, "why": why}
+
+
+def check(flight: dict) -> list[dict]:
+    """Rows of every flight-quality target that `flight` (flight.json's layout) can answer."""
+    planners = flight.get("test_grid", {}).get("planners", {})
+    paired = flight.get("test_grid", {}).get("paired", {})
+    fp = planners.get("flowpilot")
+    if fp is None:
+        return [_missing("FlowPilot targets", "the grid did not fly flowpilot")]
+    rows = [
+        _row("FlowPilot pooled success", fp["pooled_success"], POOLED_SUCCESS, ci95=fp.get("pooled_ci95")),
+        _row(
+            "FlowPilot's worst cell",
+            min(fp["cells"].values()),
+            CELL_SUCCESS,
+            cell=min(fp["cells"], key=fp["cells"].get),
+        ),  # fmt: skip
+    ]
+    for b in BASELINES:
+        name = f"FlowPilot pooled success at or above {b}'s"
+        if b not in planners:
+            rows.append(_missing(name, f"the grid did not fly {b}"))
+            continue
+        verdict = paired.get(f"flowpilot vs {b}", {}).get("pooled", {}).get("verdict")
+        rows.append(_row(name, fp["pooled_success"] - planners[b]["pooled_success"], 0.0, paired=verdict))
+    flown = [b for b in BASELINES if b in planners]
+    if flown:
+        cells = fp["cells"]
+        above = sum(all(cells[c] >= planners[b]["cells"].get(c, 0.0) for b in flown) for c in cells)
+        need = math.ceil(CELLS_AT_OR_ABOVE * len(cells) - 1e-9)
+        rows.append(_row(f"cells where FlowPilot is at or above {' and '.join(flown)}", above, need,
+                         of=len(cells)))  # fmt: skip
+    for variant in ("depth_frozen", "action_only"):
+        name = f"{variant} below full FlowPilot (pooled success)"
+        if variant not in planners:
+            rows.append(_missing(name, f"the grid did not fly {variant}"))
+            continue
+        gap = fp["pooled_success"] - planners[variant]["pooled_success"]
+        verdict = paired.get(f"flowpilot vs {variant}", {}).get("pooled", {}).get("verdict")
+        rows.append(_row(name, gap, 0.0, paired=verdict) | {"met": gap > 0, "short_by": max(-gap, 0.0)})
+    expert = planners.get("expert")
+    if expert is None:
+        rows.append(_missing("speed and smoothness against the expert", "the grid did not fly expert"))
+    else:
+        for key in ("mean_speed", "v_cmd_ratio"):
+            if fp.get(key) is not None and expert.get(key) is not None:
+                rows.append(
+                    _row(f"FlowPilot {key} (expert's minus 10 %)", fp[key], expert[key] * (1 - SPEED_MARGIN))
+                )
+        if fp.get("norm_jerk") is not None and expert.get("norm_jerk") is not None:
+            jerk = (fp["norm_jerk"], expert["norm_jerk"])
+            rows.append(_row("FlowPilot norm_jerk (at most the expert's)", *jerk, at_least=False))
+    if "recipe_minutes" in flight:
+        rows.append(_row("recipe wall minutes", flight["recipe_minutes"], RECIPE_MINUTES, at_least=False,
+                         device=flight.get("device")))  # fmt: skip
+    return rows
+
+
+def describe(row: dict) -> str:
+    """One line: 'met', 'MISSED by x' or 'not checked (why)'."""
+    if row["met"] is None:
+        return f"{row['target']}: not checked ({row.get('why', 'no value')})"
+    v, t = row["value"], row["threshold"]
+    state = "met" if row["met"] else f"MISSED by {row['short_by']:.4g}"
+    extra = f", paired: {row['paired']}" if row.get("paired") else ""
+    return f"{row['target']}: {v:.4g} against {t:.4g}: {state}{extra}"
