@@ -1,4 +1,5 @@
-"""train.targets: issue 20's flight-quality targets read from a flight.json, met or missed by how much."""
+"""train.targets: issue 20's flight-quality targets read from a flight.json and issue 22's sensing targets
+from a sim_to_real.json, met or missed by how much."""
 
 import json
 
@@ -64,3 +65,28 @@ def test_planners_not_flown_leave_their_targets_unchecked():
         rows["speed and smoothness against the expert"]
     )
     assert targets.check({"test_grid": {"planners": {}}})[0]["met"] is None
+
+
+def test_sensing_targets_read_the_loss_and_the_lead_on_realistic_sensing():
+    def p(x):
+        return {"pooled_success": x}
+
+    both = {
+        "ideal": {"planners": {"flowpilot": p(0.95), "yopo": p(0.95), "ego": p(1.0)}},
+        "realistic": {"planners": {"flowpilot": p(0.88), "yopo": p(0.80), "ego": p(0.99)},
+                      "paired": {"flowpilot vs ego": {"pooled": {"verdict": "lower"}}}},
+        "degradation_paired": {"flowpilot": {"difference_ci95": [0.03, 0.11]}},
+    }  # fmt: skip
+    rows = {r["target"]: r for r in targets.check_sensing(both)}
+    loss = rows["FlowPilot's loss on realistic sensing (pooled success)"]
+    assert loss["met"] is False and loss["short_by"] == pytest.approx(0.02) and loss["ci95"] == [0.03, 0.11]
+    yopo = rows["FlowPilot's lead over yopo on realistic sensing"]
+    assert (
+        yopo["met"] is False
+        and yopo["value"] == pytest.approx(0.08)
+        and yopo["short_by"] == pytest.approx(0.02)
+    )
+    ego = rows["FlowPilot's lead over ego on realistic sensing"]
+    assert ego["short_by"] == pytest.approx(0.21) and ego["paired"] == "lower"
+    del both["realistic"]["planners"]["flowpilot"]
+    assert targets.check_sensing(both)[0]["met"] is None  # the classical planners' run: nothing to check

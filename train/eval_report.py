@@ -226,6 +226,7 @@ def sensing_json(results: dict) -> dict:
     out["degradation_paired"] = degradation_paired(results.get("episodes", {}), real.get("episodes", {}))
     out["ideal"]["paired"] = paired(results.get("episodes", {}))
     out["realistic"]["paired"] = paired(real.get("episodes", {}))
+    out["targets"] = targets.check_sensing(out)
     return out
 
 

@@ -1,4 +1,5 @@
-"""The flight-quality targets (issue 20) checked against a flight.json (eval_report.flight_json).
+"""The flight-quality targets (issue 20) checked against a flight.json (eval_report.flight_json), and
+the onboard-sensing ones (issue 22) against a sim_to_real.json (eval_report.sensing_json).
 
 Each target is one row: its value, the threshold, whether it is met and, where it is missed, by how
 much (`short_by`, in the value's unit, always >= 0). A planner the run did not fly leaves its rows
@@ -17,6 +18,8 @@ CELLS_AT_OR_ABOVE = 10 / 12  # of the grid's cells, FlowPilot at or above both c
 SPEED_MARGIN = 0.10  # mean speed and v_cmd ratio at or above the expert's minus 10 %
 RECIPE_MINUTES = 25.0
 BASELINES = ("yopo", "ego")
+SENSING_LOSS = 0.05  # FlowPilot loses at most 5 points of pooled success on realistic sensing
+SENSING_LEAD = 0.10  # and leads both classical baselines there by at least 10 points
 
 
 def _row(name: str, value, threshold, at_least: bool = True, **extra) -> dict:
@@ -91,6 +94,30 @@ def check(flight: dict) -> list[dict]:
     if "recipe_minutes" in flight:
         rows.append(_row("recipe wall minutes", flight["recipe_minutes"], RECIPE_MINUTES, at_least=False,
                          device=flight.get("device")))  # fmt: skip
+    return rows
+
+
+def check_sensing(sim_to_real: dict) -> list[dict]:
+    """Rows of the realistic-sensing targets that `sim_to_real` (sim_to_real.json's layout) can answer."""
+    real = sim_to_real.get("realistic", {}).get("planners", {})
+    lost = sim_to_real.get("degradation_paired", {})
+    if "flowpilot" not in real:
+        return [_missing("FlowPilot on realistic sensing", "the realistic grid did not fly flowpilot")]
+    fp = lost.get("flowpilot", {})
+    loss = (
+        sim_to_real["ideal"]["planners"]["flowpilot"]["pooled_success"] - real["flowpilot"]["pooled_success"]
+    )
+    rows = [_row("FlowPilot's loss on realistic sensing (pooled success)", loss, SENSING_LOSS, at_least=False,
+                 ci95=fp.get("difference_ci95"))]  # fmt: skip
+    paired = sim_to_real.get("realistic", {}).get("paired", {})
+    for b in BASELINES:
+        name = f"FlowPilot's lead over {b} on realistic sensing"
+        if b not in real:
+            rows.append(_missing(name, f"the realistic grid did not fly {b}"))
+            continue
+        verdict = paired.get(f"flowpilot vs {b}", {}).get("pooled", {}).get("verdict")
+        lead = real["flowpilot"]["pooled_success"] - real[b]["pooled_success"]
+        rows.append(_row(name, lead, SENSING_LEAD, paired=verdict))
     return rows
 
 
