@@ -124,7 +124,7 @@ def _planner_entry(by_forest: dict) -> dict:
 REFERENCE = "flowpilot"  # the planner every other is compared with, where the run flew it
 
 
-def _outcomes(section: dict, name: str) -> np.ndarray:
+def outcomes_of(section: dict, name: str) -> np.ndarray:
     return np.concatenate([stats.decode(e["success"][name]) for e in section.values()])
 
 
@@ -139,8 +139,8 @@ def paired(episodes: dict, group: str = "grid", reference: str = REFERENCE) -> d
         [[f"{label}/{v}" for v in e["speed_cmd"].split(",")] for label, e in section.items()]
     )
     others = [n for n in next(iter(section.values()))["success"] if n != reference]
-    x = _outcomes(section, reference)
-    return {f"{reference} vs {o}": stats.compare_cells(x, _outcomes(section, o), cells) for o in others}
+    x = outcomes_of(section, reference)
+    return {f"{reference} vs {o}": stats.compare_cells(x, outcomes_of(section, o), cells) for o in others}
 
 
 def degradation_paired(ideal: dict, realistic: dict, group: str = "grid") -> dict:
@@ -150,7 +150,7 @@ def degradation_paired(ideal: dict, realistic: dict, group: str = "grid") -> dic
     if not a or not b or a.keys() != b.keys():
         return {}
     names = [n for n in next(iter(b.values()))["success"] if all(n in e["success"] for e in a.values())]
-    return {n: stats.compare(_outcomes(a, n), _outcomes(b, n)) for n in names}
+    return {n: stats.compare(outcomes_of(a, n), outcomes_of(b, n)) for n in names}
 
 
 def flight_json(results: dict, stages=(), done=None) -> dict:
