@@ -6,6 +6,9 @@ with temporal stride 2): 1 + 4n frames -> 1 + n latent frames, so the 9 x 96 x 1
 frames <= 4j; ``encode_frame`` of the conditioning frame is therefore exactly latent frame 0 of the
 clip, and V_c / V of the model are ``mean[:, :1]`` / ``mean[:, 1:]``.
 
+Precision: the convolutions run in the weights' dtype (`compute_dtype`: bfloat16 under a bf16 train
+loop), the two output heads in float32.
+
 Input encoding: two channels, depth / max_range (0 where invalid) and the validity mask, because an
 invalid pixel (0 m) is "no return", not "very near". The decoder outputs depth in metres,
 max_range * (1 + y) / 2, unclipped. The loss is L1 in metres on valid pixels (depth > 0) plus a KL
@@ -103,6 +106,14 @@ def init(key, cfg: VAEConfig):
     return {"encoder": enc, "decoder": dec}
 
 
+def compute_dtype(part):
+    """The dtype the convolutions of `part` (the encoder's or the decoder's params) run in: its
+    weights' (train.loop casts them to its compute dtype).
+    Inputs are cast to it; the two output heads (mean / log-variance, decoded depth) run in float32
+    on the same weights, so latents and metres keep float32 resolution."""
+    return part["conv_in"]["weight"].dtype
+
+
 def depth_to_input(cfg: VAEConfig, depth_x):
     """(..., H, W) metres -> (..., H, W, 2): depth / max_range (0 if invalid) and the valid mask."""
     valid = (depth_x > 0).astype(jnp.float32)
@@ -114,13 +125,13 @@ def encode(params, cfg: VAEConfig, depth_BxTxHxW):
     latent_frames(cfg, depth_BxTxHxW.shape[1])
     p, impl = params["encoder"], cfg.conv3d
     conv3 = functools.partial(conv.causal_conv3d, impl=impl)
-    x = conv3(p["conv_in"], depth_to_input(cfg, depth_BxTxHxW))
+    x = conv3(p["conv_in"], depth_to_input(cfg, depth_BxTxHxW).astype(compute_dtype(p)))
     for i, td in enumerate(cfg.temporal_down):
         stage = p["down"][str(i)]
         x = conv.resblock(stage["res"], x, impl)
         x = conv3(stage["conv"], x, stride=(2 if td else 1, 2, 2))
     x = conv.resblock(p["mid"], x, impl)
-    x = conv3(p["conv_out"], jax.nn.silu(nn.rmsnorm(p["norm_out"], x)))
+    x = conv3(p["conv_out"], jax.nn.silu(nn.rmsnorm(p["norm_out"], x)).astype(jnp.float32))  # head: f32
     mean, logvar = jnp.split(x, 2, axis=-1)
     return mean, jnp.clip(logvar, *LOGVAR_RANGE)
 
@@ -134,14 +145,14 @@ def decode(params, cfg: VAEConfig, z_BxTzxhxwxC):
     """Latent clip -> depth in metres (B, 1 + 4 (Tz - 1), H, W)."""
     p, impl = params["decoder"], cfg.conv3d
     conv3 = functools.partial(conv.causal_conv3d, impl=impl)
-    x = conv.resblock(p["mid"], conv3(p["conv_in"], z_BxTzxhxwxC), impl)
+    x = conv.resblock(p["mid"], conv3(p["conv_in"], z_BxTzxhxwxC.astype(compute_dtype(p))), impl)
     for i in reversed(range(len(cfg.widths))):
         stage = p["up"][str(i)]
         x = conv.resblock(stage["res"], x, impl)
         if "time_conv" in stage:
             x = conv.upsample_time(stage["time_conv"], x, impl)
         x = conv3(stage["conv"], conv.upsample_space(x))
-    y = conv3(p["conv_out"], jax.nn.silu(nn.rmsnorm(p["norm_out"], x)))[..., 0]
+    y = conv3(p["conv_out"], jax.nn.silu(nn.rmsnorm(p["norm_out"], x)).astype(jnp.float32))[..., 0]
     return cfg.max_range * 0.5 * (1.0 + y)
 
 

@@ -208,3 +208,25 @@ def test_edge_mask_and_edge_l1_match_a_numpy_reference():
     hat = d + rng.normal(0, 0.3, d.shape).astype(np.float32)
     ref = np.abs(hat - d)[want].mean()
     np.testing.assert_allclose(float(vae.edge_l1(jnp.asarray(hat), jnp.asarray(d))), ref, rtol=1e-5)
+
+
+def test_bf16_weights_run_bf16_convolutions_with_float32_heads():
+    """Under a bf16 train loop (weights cast to bf16) the convolutions are bf16, not float32 convs of
+    bf16-rounded weights; the mean / log-variance head and the decoded depth stay float32; the loss
+    is the float32 loss to bf16's resolution."""
+    import re
+
+    params = vae.init(jax.random.PRNGKey(0), CFG)
+    p16 = jax.tree.map(lambda a: a.astype(jnp.bfloat16), params)
+    depth = jnp.asarray(np.random.default_rng(0).uniform(0.0, 6.0, (2, 9, 96, 160)), jnp.float32)
+    depth = jnp.where(depth < 0.3, 0.0, depth)  # some invalid pixels
+    txt = jax.jit(lambda p, d: vae.loss(p, CFG, jax.random.PRNGKey(1), d)[0]).lower(p16, depth).as_text()
+    outs = re.findall(r"stablehlo\.convolution\(.*?\) -> tensor<[0-9x]+x(\w+)>", txt)
+    assert len(outs) > 20 and outs.count("f32") == 2 and set(outs) == {"bf16", "f32"}, outs
+    mean, logvar = vae.encode(p16, CFG, depth)
+    assert mean.dtype == logvar.dtype == vae.decode(p16, CFG, mean).dtype == jnp.float32
+    l16 = float(vae.loss(p16, CFG, jax.random.PRNGKey(1), depth)[0])
+    l32 = float(
+        vae.loss(jax.tree.map(lambda a: a.astype(jnp.float32), p16), CFG, jax.random.PRNGKey(1), depth)[0]
+    )
+    assert l16 == pytest.approx(l32, rel=2e-2) and l16 > 0.1
