@@ -42,12 +42,15 @@ def init(key, cfg: DistillConfig):
 
 
 def apply(params, cfg: DistillConfig, depth_BxHxW):
+    """Depth (B, H, W) m -> latent (B, h, w, C) float32; the convolutions run in the weights' dtype
+    (bf16 under a bf16 train loop), the output head in float32."""
     valid = (depth_BxHxW > 0).astype(jnp.float32)
     x = jnp.stack([depth_BxHxW * valid / cfg.max_range, valid], axis=-1)
+    x = x.astype(params["stages"]["0"]["down"]["weight"].dtype)
     for i in range(len(cfg.widths)):
         stage = params["stages"][str(i)]
         x = conv.resblock(stage["res"], jax.nn.silu(conv.conv2d(stage["down"], x, stride=2)))
-    return conv.conv2d(params["conv_out"], jax.nn.silu(nn.rmsnorm(params["norm_out"], x)))
+    return conv.conv2d(params["conv_out"], jax.nn.silu(nn.rmsnorm(params["norm_out"], x)).astype(jnp.float32))
 
 
 def loss(params, cfg: DistillConfig, depth_BxHxW, target_BxhxwxC):

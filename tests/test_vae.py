@@ -230,3 +230,18 @@ def test_bf16_weights_run_bf16_convolutions_with_float32_heads():
         vae.loss(jax.tree.map(lambda a: a.astype(jnp.float32), p16), CFG, jax.random.PRNGKey(1), depth)[0]
     )
     assert l16 == pytest.approx(l32, rel=2e-2) and l16 > 0.1
+
+
+def test_distilled_encoder_runs_bf16_convolutions_under_bf16_weights():
+    dcfg = distill.PRESETS["tiny"]
+    p16 = jax.tree.map(lambda a: a.astype(jnp.bfloat16), distill.init(jax.random.PRNGKey(0), dcfg))
+    depth = jnp.asarray(np.random.default_rng(1).uniform(0.5, 6.0, (2, 96, 160)), jnp.float32)
+    import re
+
+    txt = jax.jit(lambda p, d: distill.apply(p, dcfg, d)).lower(p16, depth).as_text()
+    outs = re.findall(r"stablehlo\.convolution\(.*?\) -> tensor<[0-9x]+x(\w+)>", txt)
+    assert outs[-1] == "f32" and outs[:-1] and set(outs[:-1]) == {"bf16"}, outs
+    p32 = jax.tree.map(lambda a: a.astype(jnp.float32), p16)
+    got, want = distill.apply(p16, dcfg, depth), distill.apply(p32, dcfg, depth)
+    assert got.dtype == jnp.float32
+    assert float(jnp.linalg.norm(got - want) / jnp.linalg.norm(want)) < 3e-2
