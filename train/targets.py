@@ -41,6 +41,20 @@ def _missing(name: str, why: str) -> dict:
     return {"target": name, "value": None, "threshold": None, "met": None, "why": why}
 
 
+def _lead_rows(template: str, planners: dict, paired: dict, threshold: float, grid: str) -> list[dict]:
+    """FlowPilot's pooled success minus each classical baseline's, against `threshold`."""
+    rows = []
+    for b in BASELINES:
+        name = template.format(b)
+        if b not in planners:
+            rows.append(_missing(name, f"the {grid} did not fly {b}"))
+            continue
+        verdict = paired.get(f"flowpilot vs {b}", {}).get("pooled", {}).get("verdict")
+        lead = planners["flowpilot"]["pooled_success"] - planners[b]["pooled_success"]
+        rows.append(_row(name, lead, threshold, paired=verdict))
+    return rows
+
+
 def check(flight: dict) -> list[dict]:
     """Rows of every flight-quality target that `flight` (flight.json's layout) can answer."""
     planners = flight.get("test_grid", {}).get("planners", {})
@@ -57,13 +71,7 @@ def check(flight: dict) -> list[dict]:
             cell=min(fp["cells"], key=fp["cells"].get),
         ),  # fmt: skip
     ]
-    for b in BASELINES:
-        name = f"FlowPilot pooled success at or above {b}'s"
-        if b not in planners:
-            rows.append(_missing(name, f"the grid did not fly {b}"))
-            continue
-        verdict = paired.get(f"flowpilot vs {b}", {}).get("pooled", {}).get("verdict")
-        rows.append(_row(name, fp["pooled_success"] - planners[b]["pooled_success"], 0.0, paired=verdict))
+    rows += _lead_rows("FlowPilot pooled success at or above {}'s", planners, paired, 0.0, "grid")
     flown = [b for b in BASELINES if b in planners]
     if flown:
         cells = fp["cells"]
@@ -110,14 +118,9 @@ def check_sensing(sim_to_real: dict) -> list[dict]:
     rows = [_row("FlowPilot's loss on realistic sensing (pooled success)", loss, SENSING_LOSS, at_least=False,
                  ci95=fp.get("difference_ci95"))]  # fmt: skip
     paired = sim_to_real.get("realistic", {}).get("paired", {})
-    for b in BASELINES:
-        name = f"FlowPilot's lead over {b} on realistic sensing"
-        if b not in real:
-            rows.append(_missing(name, f"the realistic grid did not fly {b}"))
-            continue
-        verdict = paired.get(f"flowpilot vs {b}", {}).get("pooled", {}).get("verdict")
-        lead = real["flowpilot"]["pooled_success"] - real[b]["pooled_success"]
-        rows.append(_row(name, lead, SENSING_LEAD, paired=verdict))
+    rows += _lead_rows(
+        "FlowPilot's lead over {} on realistic sensing", real, paired, SENSING_LEAD, "realistic grid"
+    )
     return rows
 
 
