@@ -68,6 +68,9 @@ def test_compare_cells_counts_discordant_pairs_per_cell_and_gives_a_verdict():
     assert list(r["cells"]) == ["10/3", "10/8", "15/3", "15/8"] and p["cells_at_or_above"] == 4
     assert r["cells"]["10/8"]["episodes"] == 150 and p["cells_lower"] == 0
     assert stats.compare(y, y)["verdict"] == "not separated"
+    # 4 of 4 discordant pairs one way: the score interval excludes 0, the exact test cannot (p 0.125).
+    few = stats.compare(np.zeros(4, bool), np.ones(4, bool))
+    assert few["difference_ci95"][1] < 0 and few["mcnemar_p"] == 0.125 and few["verdict"] == "not separated"
     assert stats.compare(y, x)["verdict"] == "lower"
     with pytest.raises(ValueError, match="same episodes"):
         stats.compare(x, y[:10])

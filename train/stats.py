@@ -36,6 +36,9 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+ALPHA = 0.05  # the two-sided level of the verdicts (the 95 % intervals')
+
+
 def encode(success_B) -> str:
     return "".join("1" if s else "0" for s in np.asarray(success_B, bool).ravel())
 
@@ -81,12 +84,17 @@ def newcombe_interval(a: int, b: int, c: int, d: int, z: float = 1.96) -> tuple[
 
 def compare(x_B, y_B, z: float = 1.96) -> dict:
     """X against Y on the same episodes: rates, difference with its paired 95 % interval, the
-    discordant pairs, McNemar's p, and a verdict ("higher", "lower" or "not separated": whether the
-    interval excludes 0)."""
+    discordant pairs, McNemar's p, and a verdict: "higher" or "lower" where the interval excludes 0
+    and McNemar's exact p is below ALPHA, else "not separated". Both, because at a few discordant
+    pairs the score interval can exclude 0 while the exact test cannot reject (4 of 4 discordant pairs
+    one way: p = 0.125)."""
     a, b, c, d = table(x_B, y_B)
     n = a + b + c + d
     lo, hi = newcombe_interval(a, b, c, d, z)
-    verdict = "higher" if lo > 0 else "lower" if hi < 0 else "not separated"
+    p = mcnemar_exact_p(b, c)
+    verdict = (
+        "not separated" if p >= ALPHA else "higher" if lo > 0 else "lower" if hi < 0 else "not separated"
+    )
     return {
         "episodes": n,
         "x_success": (a + b) / n if n else float("nan"),
@@ -95,7 +103,7 @@ def compare(x_B, y_B, z: float = 1.96) -> dict:
         "difference_ci95": [lo, hi],
         "only_x": b,
         "only_y": c,
-        "mcnemar_p": mcnemar_exact_p(b, c),
+        "mcnemar_p": p,
         "verdict": verdict,
     }
 
