@@ -89,11 +89,11 @@ def time_impl(vcfg: vae.VAEConfig, dtype: str, batch: int, runs: int, hw=(96, 16
 
     def grads(params, depth):  # what the step differentiates, for the counts
         p = jax.tree.map(lambda x: x.astype(cast), params)
-        return jax.grad(lambda q: vae.loss(q, vcfg, jax.random.key(1), depth.astype(cast))[0])(p)
+        return jax.grad(lambda q: vae.loss(q, vcfg, jax.random.key(1), depth)[0])(p)  # as the step: f32 depth
 
     def encode(params, depth):
         p = jax.tree.map(lambda x: x.astype(cast), params)
-        return vae.encode(p, vcfg, depth.astype(cast))[0]
+        return vae.encode(p, vcfg, depth)[0]  # the VAE casts its input to the weights' dtype
 
     step_gflop, step_gb = _costs(grads, state.params, batches[0]["depth"])
     enc_gflop, enc_gb = _costs(encode, state.params, batches[0]["depth"])

@@ -63,15 +63,13 @@ def check_same_grid(a: dict, b: dict, path_a: str, path_b: str) -> None:
             )
 
 
-def _section(episodes: dict, group: str, planner: str, path: str) -> dict:
-    section = episodes.get(group, {})
-    missing = [label for label, e in section.items() if planner not in e["success"]]
-    if missing:
-        flown = sorted({n for e in section.values() for n in e["success"]})
-        raise cli.ConfigError(
-            f"{path}: planner {planner!r} did not fly the {group} (flown: {', '.join(flown)})"
-        )
-    return section
+def _flew(section: dict, planner: str) -> bool:
+    return all(planner in e["success"] for e in section.values())
+
+
+def _not_flown(section: dict, group: str, planner: str, path: str) -> cli.ConfigError:
+    flown = sorted({n for e in section.values() for n in e["success"]})
+    return cli.ConfigError(f"{path}: planner {planner!r} did not fly the {group} (flown: {', '.join(flown)})")
 
 
 def pair(a: dict, b: dict, planner_a: str, planner_b: str, path_a: str = "a", path_b: str = "b") -> dict:
@@ -86,19 +84,18 @@ def pair(a: dict, b: dict, planner_a: str, planner_b: str, path_a: str = "a", pa
     for name, (ea, eb, group) in sources.items():
         if not ea.get(group) or not eb.get(group):
             continue
-        flew = all(planner_a in e["success"] for e in ea[group].values()) and all(
-            planner_b in e["success"] for e in eb[group].values()
-        )
-        if name != "grid" and not flew:  # the test grid is required; the other sections where both flew
+        sa, sb = ea[group], eb[group]
+        missing = [(sec, pl, path) for sec, pl, path in ((sa, planner_a, path_a), (sb, planner_b, path_b))
+                   if not _flew(sec, pl)]  # fmt: skip
+        if missing and name == "grid":  # the test grid is required; the other sections where both flew
+            sec, pl, path = missing[0]
+            raise _not_flown(sec, group, pl, path)
+        if missing:
             continue
-        sa = _section(ea, group, planner_a, path_a)
-        sb = _section(eb, group, planner_b, path_b)
         if {k: e["speed_cmd"] for k, e in sa.items()} != {k: e["speed_cmd"] for k, e in sb.items()}:
             raise cli.ConfigError(f"{path_a} and {path_b}: the {name} episodes differ (forests or speeds)")
-        cells = [f"{label}/{v}" for label, e in sa.items() for v in e["speed_cmd"].split(",")]
-        out[name] = stats.compare_cells(
-            eval_report.outcomes_of(sa, planner_a), eval_report.outcomes_of(sb, planner_b), cells
-        )
+        x, y = eval_report.outcomes_of(sa, planner_a), eval_report.outcomes_of(sb, planner_b)
+        out[name] = stats.compare_cells(x, y, eval_report.cells_of(sa))
     if "grid" not in out:
         raise cli.ConfigError(f"{path_a} and {path_b}: no grid flown by both")
     return out

@@ -125,7 +125,13 @@ REFERENCE = "flowpilot"  # the planner every other is compared with, where the r
 
 
 def outcomes_of(section: dict, name: str) -> np.ndarray:
+    """One planner's per-episode success over an "episodes" group's forests, in their order."""
     return np.concatenate([stats.decode(e["success"][name]) for e in section.values()])
+
+
+def cells_of(section: dict) -> list[str]:
+    """Each episode's cell, "<forest>/<speed>", in `outcomes_of`'s order."""
+    return [f"{label}/{v}" for label, e in section.items() for v in e["speed_cmd"].split(",")]
 
 
 def paired(episodes: dict, group: str = "grid", reference: str = REFERENCE) -> dict:
@@ -135,9 +141,7 @@ def paired(episodes: dict, group: str = "grid", reference: str = REFERENCE) -> d
     section = episodes.get(group, {})
     if not section or any(reference not in e["success"] for e in section.values()):
         return {}
-    cells = np.concatenate(
-        [[f"{label}/{v}" for v in e["speed_cmd"].split(",")] for label, e in section.items()]
-    )
+    cells = cells_of(section)
     others = [n for n in next(iter(section.values()))["success"] if n != reference]
     x = outcomes_of(section, reference)
     return {f"{reference} vs {o}": stats.compare_cells(x, outcomes_of(section, o), cells) for o in others}

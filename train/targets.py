@@ -22,10 +22,13 @@ SENSING_LOSS = 0.05  # FlowPilot loses at most 5 points of pooled success on rea
 SENSING_LEAD = 0.10  # and leads both classical baselines there by at least 10 points
 
 
-def _row(name: str, value, threshold, at_least: bool = True, **extra) -> dict:
+def _row(name: str, value, threshold, at_least: bool = True, strictly: bool = False, **extra) -> dict:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return {"target": name, "value": None, "threshold": threshold, "met": None, **extra}
-    met = value >= threshold if at_least else value <= threshold
+    if strictly:
+        met = value > threshold if at_least else value < threshold
+    else:
+        met = value >= threshold if at_least else value <= threshold
     short = 0.0 if met else abs(threshold - value)
     return {
         "target": name,
@@ -86,7 +89,7 @@ def check(flight: dict) -> list[dict]:
             continue
         gap = fp["pooled_success"] - planners[variant]["pooled_success"]
         verdict = paired.get(f"flowpilot vs {variant}", {}).get("pooled", {}).get("verdict")
-        rows.append(_row(name, gap, 0.0, paired=verdict) | {"met": gap > 0, "short_by": max(-gap, 0.0)})
+        rows.append(_row(name, gap, 0.0, strictly=True, paired=verdict))
     expert = planners.get("expert")
     if expert is None:
         rows.append(_missing("speed and smoothness against the expert", "the grid did not fly expert"))
