@@ -97,6 +97,26 @@ def test_skip_bad_warns_counts_and_keeps_the_rest(tmp_path):
         assert ds.batch_at(step)["depth"].shape == (2, 9, 96, 160)
 
 
+def test_a_shard_with_a_nan_pixel_is_refused_or_skipped_by_name(tmp_path, monkeypatch):
+    rng = np.random.default_rng(3)
+    write_level(tmp_path / "sim", 0, 4, rng)
+    bad = episode_batch(rng, 4, world=1, episode=12)
+    bad["depth"][3, 8, 0, 0] = np.nan
+    monkeypatch.setattr(ms, "value_problem", lambda *a, **k: None)  # as an older writer wrote it
+    with ms.ShardWriter(str(tmp_path / "sim"), 4, {**META, "level": 0}, process_index=1) as w:
+        w.add(bad)
+    monkeypatch.undo()
+    bad_path = ms.list_complete_shards(str(tmp_path / "sim"), 1)[0]
+    src = (td.Source((str(tmp_path / "sim"),), 0),)
+    cfg = td.PyramidConfig(sources=src, level_weights=(1, 0, 0), cache_dir=str(tmp_path / "c"))
+    with pytest.raises(ms.ShardError, match=rf"{os.path.basename(bad_path)}: topic /flowpilot/depth"):
+        td.PyramidDataset(cfg, 2)
+    with pytest.warns(UserWarning, match="non-finite"):
+        ds = td.PyramidDataset(dataclasses.replace(cfg, skip_bad=True), 2)
+    assert [p for p, _ in ds.bad_files] == [bad_path] and len(ds) == 4
+    assert all(np.isfinite(ds.batch_at(s)["depth"]).all() for s in range(8))
+
+
 def sim_config(tmp_path, n=12):
     write_level(tmp_path / "sim", 0, n, np.random.default_rng(4))
     src = (td.Source((str(tmp_path / "sim"),), 0),)

@@ -264,6 +264,52 @@ def fleet_samples(frames, episode, lo, hi):
     return batch, i * STEP_NS, np.stack([i, b], -1)
 
 
+def test_non_finite_values_are_refused_by_the_writer(tmp_path):
+    rng = np.random.default_rng(5)
+    w = ms.ShardWriter(str(tmp_path), 8, META)
+    batch = episode_batch(rng, 4)
+    cases = [("depth", (2, 3, 10, 20), np.nan), ("depth", (1, 0, 0, 0), -0.5),
+             ("state_goal", (3, 7), np.inf), ("label_free", (0, 4, 2), np.nan)]  # fmt: skip
+    for key, where, value in cases:
+        bad = {k: v.copy() for k, v in batch.items()}
+        bad[key][where] = value
+        want = np.isfinite(bad[key]) & ((bad[key] >= 0) if key == "depth" else True)
+        first = int(np.flatnonzero(~want.reshape(4, -1).all(1))[0])
+        assert first == where[0]
+        with pytest.raises(
+            ValueError, match=rf"'{key}': 1 row\(s\) .* the first row {first} \(value {value}\)"
+        ):
+            w.add(bad)
+    w.add(batch)  # nothing of the refused batches was taken
+    assert w.close() and len(ms.read_shard(ms.list_complete_shards(str(tmp_path))[0])["depth"]) == 4
+
+
+def test_a_shard_holding_non_finite_values_is_refused_by_the_reader(tmp_path, monkeypatch):
+    rng = np.random.default_rng(6)
+    batch = episode_batch(rng, 3)
+    batch["depth"][1, 4, 50, 60] = np.nan  # future frame 4 of sample 1 is frame 1 + 8 = 9
+    batch["prev_ctrl"][2, 1, 0] = np.inf
+    monkeypatch.setattr(ms, "value_problem", lambda *a, **k: None)  # a writer without the check
+    with ms.ShardWriter(str(tmp_path), 8, META) as w:
+        w.add(batch)
+    monkeypatch.undo()
+    (path,) = ms.list_complete_shards(str(tmp_path))
+    with pytest.raises(
+        ms.ShardError, match=rf"{os.path.basename(path)}: topic /flowpilot/depth: 'depth'.*frame"
+    ):
+        ms.read_shard_frames(path)
+    batch["depth"][1, 4, 50, 60] = 1.0
+    with ms.ShardWriter(str(tmp_path / "b"), 8, META) as w:
+        monkeypatch.setattr(ms, "value_problem", lambda *a, **k: None)
+        w.add(batch)
+    monkeypatch.undo()
+    (path,) = ms.list_complete_shards(str(tmp_path / "b"))
+    with pytest.raises(
+        ms.ShardError, match=r"topic /flowpilot/sample: 'prev_ctrl': 1 sample\(s\) .* sample 2 \(value inf\)"
+    ):
+        ms.read_shard_frames(path)
+
+
 def test_stamps_are_simulation_time_and_monotonic_per_topic(tmp_path):
     """Two add() calls like two of envs.generate's chunks: the second brings world 1's new episode,
     whose first frames (from 1.2 s) are older than frames the first call already needed (to 1.9 s)."""

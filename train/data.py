@@ -16,10 +16,10 @@ Validation split: whole worlds (`world_id`; a world's episodes with it) are held
 hash falls below `val_frac`, so training and validation share no world, episode or frame. Training
 batches never draw a validation row; `val_batch(i)` walks the validation rows in a fixed order.
 
-Bad files (truncated/corrupt MCAP, missing topic, wrong encoding or size, implausible depth) raise a
-DataError naming the file and topic while the index is built, before training starts; with `skip_bad`
-they are skipped with a warning and listed in `bad_files` (`skipped_files` for a run's summary.json), so
-nothing can fail in the middle of an epoch.
+Bad files (truncated/corrupt MCAP, missing topic, wrong encoding or size, a non-finite value or a
+negative depth: mcap_shards.value_problem) raise a DataError naming the file and topic while the index
+is built, before training starts; with `skip_bad` they are skipped with a warning and listed in
+`bad_files` (`skipped_files` for a run's summary.json), so nothing can fail in the middle of an epoch.
 
 A cache entry's fault is never its file's: `complete.json` records each array's digest (`npy_digest`:
 header, size and a hash of strided blocks), checked on every load; an entry that fails it is rebuilt
@@ -48,12 +48,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fpjax.base.mcap_shards import SAMPLE_SPEC, ShardError, read_shard_frames
+from fpjax.base.mcap_shards import SAMPLE_SPEC, ShardError, read_shard_frames, value_problem
 from train.rosbag import BagConfig, DataError, read_bag
 
 __all__ = ["BagConfig", "CacheError", "DataError", "PyramidConfig", "PyramidDataset", "Prefetcher", "Source"]
 
-CACHE_VERSION = "1"
+CACHE_VERSION = "2"  # 2: entries are built only from files whose values value_problem passes
 NUM_LEVELS = 3
 _FIELDS = [k for k in SAMPLE_SPEC if k != "depth"]
 _ARRAYS = ["frames", "depth_idx", *_FIELDS]  # the .npy files of a cache entry
@@ -250,7 +250,11 @@ def _build_entry(path: str, source: Source, out_dir: str):
         if np.any(fields["level"] != source.level):
             raise DataError(f"{path}: holds level {np.unique(fields['level'])}, source says {source.level}")
     elif source.kind == "bag":
-        _, depth_idx, fields = read_bag(path, source.bag, source.level, frames_path)
+        frames, depth_idx, fields = read_bag(path, source.bag, source.level, frames_path)
+        for arrays, row in [({"depth": frames}, "frame"), (fields, "sample")]:
+            problem = value_problem(arrays, row)  # odometry with NaN poisons every batch that draws it
+            if problem:
+                raise DataError(f"{path}: {problem}")
     else:
         raise ValueError(f"source kind must be 'shard' or 'bag', got {source.kind!r}")
     np.save(os.path.join(out_dir, "depth_idx.npy"), depth_idx)

@@ -138,7 +138,45 @@ def validate_batch(batch: dict) -> tuple[dict, int]:
         if not np.can_cast(arr.dtype, dtype, "safe"):
             raise TypeError(f"batch[{key!r}] dtype {arr.dtype} does not cast safely to {dtype}")
         out[key], size = np.ascontiguousarray(arr, dtype), arr.shape[0]
+    problem = value_problem(out)
+    if problem:
+        raise ValueError(f"batch {problem}")
     return out, size
+
+
+def value_problem(arrays: dict, row: str = "row") -> str | None:
+    """The first implausible value of DESIGN arrays (leading dim = rows), or None: a non-finite float
+    anywhere, or a negative depth (0 is the invalid pixel). One NaN pixel would turn every training
+    step that draws its clip into a skipped, non-finite step, so it is refused where it enters."""
+    for key, arr in arrays.items():
+        if arr is None or np.asarray(arr[:0]).dtype.kind != "f":
+            continue
+        nonneg = key.endswith("depth")  # depth, true_depth
+        bad_rows = _bad_rows(arr, nonneg)
+        if bad_rows.size:
+            r = int(bad_rows[0])
+            values = np.asarray(arr[r], np.float64).ravel()
+            v = values[~(np.isfinite(values) & ((values >= 0) | (not nonneg)))][0]
+            what = "non-finite or negative" if nonneg else "non-finite"
+            return f"{key!r}: {bad_rows.size} {row}(s) with {what} values, the first {row} {r} (value {v})"
+    return None
+
+
+def _bad_rows(arr, nonneg: bool, chunk: int = 4096) -> np.ndarray:
+    """Rows of `arr` holding a non-finite (or, with nonneg, a negative) value. Chunked so that a
+    memory-mapped frame file is checked without loading it whole; a chunk whose min and max pass (NaN
+    fails both comparisons) costs two reductions, about 10 GB/s, so the writer's check is ~1 % of it."""
+    out = []
+    for start in range(0, len(arr), chunk):
+        a = np.asarray(arr[start : start + chunk])
+        if not a.size:
+            continue
+        lo, hi = a.min(), a.max()
+        if (lo >= 0 if nonneg else lo > -np.inf) and hi < np.inf:
+            continue
+        ok = np.isfinite(a) & (a >= 0) if nonneg else np.isfinite(a)
+        out.append(start + np.flatnonzero(~ok.reshape(len(a), -1).all(axis=1)))
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
 
 
 def _digests(frames_FxHxW: np.ndarray) -> list[bytes]:
@@ -326,6 +364,9 @@ class ShardWriter:
             true_depth = np.ascontiguousarray(true_depth, np.float32)
             if true_depth.shape != arrays["depth"].shape:
                 raise ValueError(f"true_depth has shape {true_depth.shape}, want {arrays['depth'].shape}")
+            problem = value_problem({"true_depth": true_depth})
+            if problem:
+                raise ValueError(f"batch {problem}")
         arrays["_true_depth"] = true_depth
         if np.any(arrays["level"] != self.level):
             raise ValueError(f"batch levels {np.unique(arrays['level'])} != shard level {self.level}")
@@ -459,6 +500,10 @@ def read_shard_frames(path: str, true_depth: bool = False) -> tuple[np.ndarray, 
             values = np.asarray([getattr(r, key) for r in rows])
             fields[key] = values.reshape((n_samples, *shape)).astype(dtype)
     depth_idx = np.asarray([r.depth_seq for r in rows], np.int64).reshape(n_samples, 9)
+    for topic, arrays, row in [(image_topic, {"depth": frames}, "frame"), (TOPIC_SAMPLE, fields, "sample")]:
+        problem = value_problem(arrays, row)
+        if problem:
+            raise ShardError(f"{path}: topic {topic}: {problem}")
     return frames, depth_idx, fields
 
 
