@@ -102,7 +102,7 @@ def test_a_shard_with_a_nan_pixel_is_refused_or_skipped_by_name(tmp_path, monkey
     write_level(tmp_path / "sim", 0, 4, rng)
     bad = episode_batch(rng, 4, world=1, episode=12)
     bad["depth"][3, 8, 0, 0] = np.nan
-    monkeypatch.setattr(ms, "value_problem", lambda *a, **k: None)  # as an older writer wrote it
+    monkeypatch.setattr(ms, "_check_frames", lambda *a, **k: None)  # as an older writer wrote it
     with ms.ShardWriter(str(tmp_path / "sim"), 4, {**META, "level": 0}, process_index=1) as w:
         w.add(bad)
     monkeypatch.undo()

@@ -273,12 +273,11 @@ def test_non_finite_values_are_refused_by_the_writer(tmp_path):
     for key, where, value in cases:
         bad = {k: v.copy() for k, v in batch.items()}
         bad[key][where] = value
-        want = np.isfinite(bad[key]) & ((bad[key] >= 0) if key == "depth" else True)
-        first = int(np.flatnonzero(~want.reshape(4, -1).all(1))[0])
-        assert first == where[0]
-        with pytest.raises(
-            ValueError, match=rf"'{key}': 1 row\(s\) .* the first row {first} \(value {value}\)"
-        ):
+        if key == "depth":
+            want = rf"'depth': sample {where[0]} frame {where[1]} holds 1 non-finite or negative pixels"
+        else:
+            want = rf"'{key}': 1 row\(s\) with non-finite values, the first row {where[0]} \(value {value}\)"
+        with pytest.raises(ValueError, match=want):
             w.add(bad)
     w.add(batch)  # nothing of the refused batches was taken
     assert w.close() and len(ms.read_shard(ms.list_complete_shards(str(tmp_path))[0])["depth"]) == 4
@@ -289,7 +288,8 @@ def test_a_shard_holding_non_finite_values_is_refused_by_the_reader(tmp_path, mo
     batch = episode_batch(rng, 3)
     batch["depth"][1, 4, 50, 60] = np.nan  # future frame 4 of sample 1 is frame 1 + 8 = 9
     batch["prev_ctrl"][2, 1, 0] = np.inf
-    monkeypatch.setattr(ms, "value_problem", lambda *a, **k: None)  # a writer without the check
+    monkeypatch.setattr(ms, "value_problem", lambda *a, **k: None)  # a writer without the checks
+    monkeypatch.setattr(ms, "_check_frames", lambda *a, **k: None)
     with ms.ShardWriter(str(tmp_path), 8, META) as w:
         w.add(batch)
     monkeypatch.undo()
@@ -301,6 +301,7 @@ def test_a_shard_holding_non_finite_values_is_refused_by_the_reader(tmp_path, mo
     batch["depth"][1, 4, 50, 60] = 1.0
     with ms.ShardWriter(str(tmp_path / "b"), 8, META) as w:
         monkeypatch.setattr(ms, "value_problem", lambda *a, **k: None)
+        monkeypatch.setattr(ms, "_check_frames", lambda *a, **k: None)
         w.add(batch)
     monkeypatch.undo()
     (path,) = ms.list_complete_shards(str(tmp_path / "b"))

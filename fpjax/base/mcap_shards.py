@@ -138,7 +138,7 @@ def validate_batch(batch: dict) -> tuple[dict, int]:
         if not np.can_cast(arr.dtype, dtype, "safe"):
             raise TypeError(f"batch[{key!r}] dtype {arr.dtype} does not cast safely to {dtype}")
         out[key], size = np.ascontiguousarray(arr, dtype), arr.shape[0]
-    problem = value_problem(out)
+    problem = value_problem({k: v for k, v in out.items() if k != "depth"})  # depth: _check_frames
     if problem:
         raise ValueError(f"batch {problem}")
     return out, size
@@ -177,6 +177,25 @@ def _bad_rows(arr, nonneg: bool, chunk: int = 4096) -> np.ndarray:
         ok = np.isfinite(a) & (a >= 0) if nonneg else np.isfinite(a)
         out.append(start + np.flatnonzero(~ok.reshape(len(a), -1).all(axis=1)))
     return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+def _check_frames(known: dict, arrays: dict, digests, frame_ns):
+    """Refuse (ValueError) a batch before any of it is written if a frame not in `known` (the open
+    shard's frames, checked when they came) holds a non-finite value or a negative depth. Each new
+    frame costs one min and one max (~5 us, a few % of the writer's work per frame; NaN fails both)."""
+    seen = set()
+    for i in range(len(frame_ns)):
+        for j in range(9):
+            key = (digests[i * 9 + j], int(frame_ns[i, j]))
+            if key in known or key in seen:
+                continue
+            seen.add(key)
+            for name in ("depth", "_true_depth"):
+                d = arrays[name]
+                if d is not None and not (d[i, j].min() >= 0 and d[i, j].max() < np.inf):
+                    bad = d[i, j][~(np.isfinite(d[i, j]) & (d[i, j] >= 0))]
+                    raise ValueError(f"batch {name.lstrip('_')!r}: sample {i} frame {j} holds {bad.size} "
+                                     f"non-finite or negative pixels (value {bad[0]})")  # fmt: skip
 
 
 def _digests(frames_FxHxW: np.ndarray) -> list[bytes]:
@@ -364,9 +383,6 @@ class ShardWriter:
             true_depth = np.ascontiguousarray(true_depth, np.float32)
             if true_depth.shape != arrays["depth"].shape:
                 raise ValueError(f"true_depth has shape {true_depth.shape}, want {arrays['depth'].shape}")
-            problem = value_problem({"true_depth": true_depth})
-            if problem:
-                raise ValueError(f"batch {problem}")
         arrays["_true_depth"] = true_depth
         if np.any(arrays["level"] != self.level):
             raise ValueError(f"batch levels {np.unique(arrays['level'])} != shard level {self.level}")
@@ -390,6 +406,7 @@ class ShardWriter:
             # so the pool hashes on several cores.
             parts = np.array_split(arrays["depth"].reshape(-1, 96, 160), self._workers)
             digests = [d for part in self._pool.map(_digests, parts) for d in part]
+        _check_frames(self._shard.frame_of_key if self._shard else {}, arrays, digests, frame_ns)
         start = 0
         while start < size:  # one run of samples per shard they land in
             if self._shard is None:
