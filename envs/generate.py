@@ -66,11 +66,16 @@ class GenerateConfig:
     d455: d455lib.StereoConfig = d455lib.StereoConfig()  # the stereo model, with --stereo=true
     write: bool = True  # False: roll out and count only (benchmark)
     write_threads: int = 4  # segments' shards written side by side while the next segments fly
+    # >1: each segment becomes write_procs shards, world slot b's samples in shard b % write_procs,
+    # each written by a process of its own (fpjax.base.shard_procs): one process writes ~12 flight-h/min
+    write_procs: int = 1
     env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
     expert: expertlib.ExpertConfig = expertlib.ExpertConfig()
 
     def __post_init__(self):
-        for name in ("worlds", "segments", "segment_steps", "chunk_steps", "sample_every", "write_threads"):
+        names = ("worlds", "segments", "segment_steps", "chunk_steps", "sample_every", "write_threads",
+                 "write_procs")  # fmt: skip
+        for name in names:
             if getattr(self, name) < 1:
                 raise ValueError(f"GenerateConfig.{name}={getattr(self, name)!r} must be >= 1")
         if not self.env.auto_reset:
@@ -199,14 +204,17 @@ def select_samples(episode_SxB: np.ndarray, first_step: int, cfg: GenerateConfig
     return np.stack([rows[r], b], -1).astype(np.int64)
 
 
-def assemble(recs: dict, pairs_Nx2: np.ndarray, cfg: GenerateConfig, id_base: int, n_worlds: int) -> dict:
-    """DESIGN.md sample rows from buffered step records (numpy fancy indexing, no per-sample loop)."""
+def assemble(recs: dict, pairs_Nx2: np.ndarray, cfg: GenerateConfig, id_base: int, n_worlds: int,
+             depth: bool = True) -> dict:  # fmt: skip
+    """DESIGN.md sample rows from buffered step records (numpy fancy indexing, no per-sample loop);
+    depth=False leaves the (N, 9, 96, 160) clips out (the writer processes take distinct frames)."""
     i, b = pairs_Nx2[:, 0], pairs_Nx2[:, 1]
     frames = i[:, None] + cfg.frame_stride * np.arange(FUTURE + 1)
     episode = recs["episode"][i, b].astype(np.int64)
     ids = id_base + episode * n_worlds + b
+    clips = {"depth": recs["depth"][frames, b[:, None]].astype(np.float32)} if depth else {}
     return {
-        "depth": recs["depth"][frames, b[:, None]].astype(np.float32),
+        **clips,
         "state_goal": recs["state_goal"][i, b].astype(np.float32),
         "speed_cmd": recs["speed_cmd"][i, b].astype(np.float32),
         "prev_ctrl": recs["prev_ctrl"][i, b].astype(np.float32),
@@ -223,11 +231,12 @@ def _shard_worlds(tree, mesh):
     return jax.device_put(tree, sharding)
 
 
-def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress):
+def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress, on_buffer=None):
     """Fly one segment; `on_samples(rows, stamp_ns, frame_keys, true_depth)` receives sample batches,
     each sample's simulation time in ns, its frames' keys (the frame's step in the segment and its
     world slot: equal keys, the same render) and (level 1) their true depth, else None; None: only
-    count them. Returns episode counts."""
+    count them. `on_buffer(buf, buf_start, pairs, id_base)`, if given, gets the step records instead
+    (`ProcessSink`). Returns episode counts."""
     key = scenes.stream_key(cfg.seed, cfg.scene_set, GENERATOR_STREAM, jax.process_index(), segment)
     k_reset, k_run = jax.random.split(key)
     state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
@@ -258,7 +267,9 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
         pairs = select_samples(buf["episode"], buf_start, cfg)
         if len(pairs):
             counts["samples"] += len(pairs)
-            if on_samples is not None:  # None: count only (write=False); assembly is the writer's cost
+            if on_buffer is not None:
+                on_buffer(buf, buf_start, pairs, id_base)
+            elif on_samples is not None:  # None: count only (write=False); assembly is the writer's cost
                 stamp_ns = (buf_start + pairs[:, 0]) * cfg.step_ns  # pairs are sorted by step
                 steps = buf_start + pairs[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
                 keys = steps * cfg.worlds + pairs[:, 1:]
@@ -304,12 +315,47 @@ class Background:
             self._pool.shutdown(wait=True)
 
 
-def segments_written(out_dir: str, process_index: int) -> list[int]:
-    """Segments of this process with a complete shard (shard j holds segment j): a rerun does the rest,
-    also where a later segment finished before an earlier one was interrupted."""
-    return [
+def segments_written(out_dir: str, process_index: int, per_segment: int = 1) -> list[int]:
+    """Segments of this process whose shards are all complete (shards j * per_segment + p, p <
+    per_segment, hold segment j): a rerun does the rest, also where a later segment finished before an
+    earlier one was interrupted."""
+    done = {
         int(mcap_shards.shard_index_of(p)) for p in mcap_shards.list_complete_shards(out_dir, process_index)
-    ]
+    }
+    segments = sorted({i // per_segment for i in done})
+    return [j for j in segments if all(j * per_segment + p in done for p in range(per_segment))]
+
+
+class ProcessSink:
+    """run_segment's on_buffer for write_procs > 1: world slot b's samples go to writer process
+    b % n, each distinct frame once, gathered straight into the RAM-disk buffer it travels in."""
+
+    def __init__(self, cfg: GenerateConfig, writers):
+        self.cfg, self.writers = cfg, writers
+
+    def __call__(self, buf: dict, buf_start: int, pairs_Nx2: np.ndarray, id_base: int):
+        cfg, n = self.cfg, len(self.writers)
+        rows = assemble(buf, pairs_Nx2, cfg, id_base, cfg.worlds, depth=False)
+        stamp_ns = (buf_start + pairs_Nx2[:, 0]) * cfg.step_ns
+        steps = buf_start + pairs_Nx2[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
+        keys = steps * cfg.worlds + pairs_Nx2[:, 1:]  # as in run_segment: (step, world slot)
+        flat = {k: buf[k].reshape(-1, *buf[k].shape[2:]) for k in ("depth", "depth_true") if k in buf}
+        for p in range(n):
+            sel = np.flatnonzero(pairs_Nx2[:, 1] % n == p)
+            if not len(sel):
+                continue
+            uniq, inv = np.unique(keys[sel], return_inverse=True)
+            at = (uniq // cfg.worlds - buf_start) * cfg.worlds + uniq % cfg.worlds  # rows of `flat`
+            frames = {}
+            for k, a in flat.items():
+                frames[k] = self.writers.frames_buffer(len(uniq))
+                if a.dtype == np.float32:
+                    np.take(a, at, axis=0, out=frames[k])  # straight into the buffer: one copy
+                else:
+                    frames[k][...] = a[at]
+            fields = {k: v[sel] for k, v in rows.items()}
+            self.writers.add(p, fields, frames["depth"], inv.reshape(-1, FUTURE + 1), stamp_ns[sel], uniq,
+                             frames.get("depth_true"))  # fmt: skip
 
 
 def _steady(marks: dict, steps: int, dt: float) -> float:
@@ -365,6 +411,8 @@ def check_out_dir(cfg):
     if not shards:
         return
     old = json.loads(mcap_shards.read_shard_metadata(shards[0])["config"])
+    if hasattr(cfg, "write_procs"):
+        old.setdefault("write_procs", 1)  # shards from before the field: one shard per segment
     changes = config_changes(old, json.loads(config_json(cfg)))
     if changes:
         raise OutDirMismatch(
@@ -381,7 +429,7 @@ def main(cfg: GenerateConfig) -> dict:
     pid = jax.process_index()
     if cfg.write:
         check_out_dir(cfg)
-    written = set(segments_written(cfg.out_dir, pid)) if cfg.write else set()
+    written = set(segments_written(cfg.out_dir, pid, cfg.write_procs)) if cfg.write else set()
     todo = [j for j in range(cfg.segments) if j not in written]
     if not todo:
         print(f"generate: {cfg.out_dir} already holds all {cfg.segments} shards of process {pid}; done")
@@ -414,11 +462,22 @@ def main(cfg: GenerateConfig) -> dict:
                 background.join(raise_errors=False)
                 writer.abort()
 
+    procs = None
+    if cfg.write and cfg.write_procs > 1 and todo:
+        from fpjax.base.shard_procs import WriterProcesses
+
+        procs = WriterProcesses(cfg.write_procs)
     try:
         for n_done, segment in enumerate(todo):
             writer = background = None
-            if cfg.write:
-                seg_meta = {**meta, "segment": segment}
+            seg_meta = {**meta, "segment": segment}
+            if procs is not None:  # write_procs shards per segment, one per writer process
+                for p in range(cfg.write_procs):
+                    index = segment * cfg.write_procs + p
+                    procs.open(p, out_dir=cfg.out_dir, shard_size=1 << 40, metadata=seg_meta,
+                               process_index=pid, frame_dt_ns=cfg.frame_dt_ns, shard_index=index,
+                               with_true_depth=cfg.stereo)  # fmt: skip
+            elif cfg.write:
                 writer = mcap_shards.ShardWriter(
                     cfg.out_dir,
                     1 << 40,
@@ -442,23 +501,32 @@ def main(cfg: GenerateConfig) -> dict:
                     f"{rate * cfg.env.replan_dt * 60 / 3600:.2f} flight-h/min"
                 )
 
+            sink = ProcessSink(cfg, procs) if procs is not None else None
             try:
-                counts = run_segment(cfg, segment, chunk_fn, mesh, background, progress)
+                counts = run_segment(cfg, segment, chunk_fn, mesh, background, progress, on_buffer=sink)
             except BaseException:
                 if writer:
                     finish(writer, background, ok=False)
                 raise
             for k in total:
                 total[k] += counts[k]
+            if procs is not None:
+                for p in range(cfg.write_procs):
+                    procs.close(p)  # the shards appear as each process finishes; the next segment flies
             if writer:
                 open_writers.append((writer, background))
                 while len(open_writers) >= cfg.write_threads:
                     finish(*open_writers.pop(0))
         while open_writers:
             finish(*open_writers.pop(0))
+        if procs is not None:
+            procs.join()
+            procs.shutdown()
     except BaseException:
         for w, b in open_writers:  # shards still being written stay invisible; a rerun redoes them
             finish(w, b, ok=False)
+        if procs is not None:
+            procs.abort()
         raise
     cli.progress_close()
     wall = time.perf_counter() - t0

@@ -208,3 +208,38 @@ def test_expert_flies_closed_loop():
         trees = world.trees_Nx3[b][world.tree_valid_N[b]]
         d = np.hypot(pos[:, b, None, 0] - trees[:, 0], pos[:, b, None, 1] - trees[:, 1]) - trees[:, 2]
         assert d.min() > cfg.drone_radius
+
+
+def _rows_by_episode(out):
+    """Every sample of out_dir's shards, stably sorted by episode (each shard is in time order)."""
+    parts = [mcap_shards.read_shard(p) for p in mcap_shards.list_complete_shards(out, 0)]
+    rows = {k: np.concatenate([r[k] for r in parts]) for k in parts[0]}
+    order = np.argsort(rows["episode_id"], kind="stable")
+    return {k: v[order] for k, v in rows.items()}
+
+
+def test_writer_processes_write_the_same_samples_split_by_world_and_resume(tmp_path):
+    one = dataclasses.replace(CFG, out_dir=str(tmp_path / "one"))
+    two = dataclasses.replace(CFG, out_dir=str(tmp_path / "two"), write_procs=2)
+    s1, s2 = generate.main(one), generate.main(two)
+    assert s1["samples"] == s2["samples"] > 0
+    shards = mcap_shards.list_complete_shards(two.out_dir, 0)
+    assert [mcap_shards.shard_index_of(p) for p in shards] == [0, 1, 2, 3]
+    for i, path in enumerate(shards):  # shard 2j + p: segment j's world slot p (2 slots, 2 processes)
+        got = mcap_shards.read_shard(path)
+        assert len(got["level"]) and np.all((got["world_id"] % CFG.worlds) == i % 2)
+    a, b = _rows_by_episode(one.out_dir), _rows_by_episode(two.out_dir)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # A segment with one of its two shards missing is flown again, both shards identical.
+    before = mcap_shards.read_shard(shards[3])
+    segment_1 = len(mcap_shards.read_shard(shards[2])["level"]) + len(before["level"])
+    os.remove(shards[3])
+    assert generate.segments_written(two.out_dir, 0, 2) == [0]
+    assert generate.main(two)["samples"] == segment_1
+    assert mcap_shards.list_complete_shards(two.out_dir, 0) == shards
+    again = mcap_shards.read_shard(shards[3])
+    for k in before:
+        np.testing.assert_array_equal(again[k], before[k], err_msg=k)
+    with pytest.raises(generate.OutDirMismatch, match="write_procs: 2 -> 1"):
+        generate.main(dataclasses.replace(two, write_procs=1, segments=3))

@@ -348,3 +348,38 @@ def test_default_stamps_are_one_step_per_sample(tmp_path):
         w.add(episode_batch(rng, 3))
         w.add(episode_batch(rng, 2, episode=12))
     np.testing.assert_array_equal(check_sim_time(w.written[0], ms.FRAME_DT_NS), np.arange(5) * STEP_NS)
+
+
+def test_writer_processes_write_what_the_writer_writes_and_name_a_failure(tmp_path):
+    from fpjax.base.shard_procs import WriterProcessError, WriterProcesses
+
+    rng = np.random.default_rng(8)
+    batch = episode_batch(rng, 6)
+    fields = {k: v for k, v in batch.items() if k != "depth"}
+    frames, index = batch["depth"].reshape(-1, 96, 160), np.arange(54).reshape(6, 9)
+    with ms.ShardWriter(str(tmp_path / "ref"), 1 << 40, META, shard_index=0) as w:
+        w.add(batch)
+    with WriterProcesses(2) as wp:
+        for p in range(2):
+            wp.open(p, out_dir=str(tmp_path / "procs"), shard_size=1 << 40, metadata=META, shard_index=p)
+        buf = wp.frames_buffer(len(frames))
+        buf[...] = frames
+        wp.add(0, fields, buf, index)  # a RAM-disk buffer goes over as it is
+        wp.add(1, fields, frames, index)  # a plain array is copied into one first
+        for p in range(2):
+            wp.close(p)
+        written = wp.join()
+        assert os.listdir(wp._dir) == []  # each process deleted the buffers it wrote
+    assert not os.path.isdir(wp._dir)
+    ref = ms.read_shard(ms.list_complete_shards(str(tmp_path / "ref"))[0])
+    assert [os.path.basename(p) for p in written] == ["shard-p00000-000000.mcap", "shard-p00000-000001.mcap"]
+    for path in written:
+        assert_rows_identical(ms.read_shard(path), ref)
+    bad = frames.copy()
+    bad[7, 3, 4] = np.nan  # sample 0's frame 7
+    with pytest.raises(WriterProcessError, match=r"process 0: shard-p00000-000005.mcap: .*non-finite"):
+        with WriterProcesses(1) as wp:
+            wp.open(0, out_dir=str(tmp_path / "bad"), shard_size=1 << 40, metadata=META, shard_index=5)
+            wp.add(0, fields, bad, index)
+            wp.close(0)
+    assert ms.list_complete_shards(str(tmp_path / "bad")) == [] and not os.path.isdir(wp._dir)

@@ -39,6 +39,7 @@ import json
 import os
 import re
 from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
 
 import numpy as np
 from mcap.reader import make_reader
@@ -126,12 +127,14 @@ def last_complete_shard(out_dir: str, process_index: int = 0) -> tuple[int, str]
     return (int(_SHARD_RE.match(os.path.basename(done[-1]))[2]), done[-1]) if done else None
 
 
-def validate_batch(batch: dict) -> tuple[dict, int]:
-    """Batch of DESIGN rows -> (arrays at DESIGN dtypes, B). Only lossless casts are accepted."""
-    if set(batch) != set(SAMPLE_SPEC):
-        raise KeyError(f"batch keys {sorted(batch)} != DESIGN keys {sorted(SAMPLE_SPEC)}")
+def validate_batch(batch: dict, with_depth: bool = True) -> tuple[dict, int]:
+    """Batch of DESIGN rows -> (arrays at DESIGN dtypes, B). Only lossless casts are accepted.
+    with_depth=False: every DESIGN key but "depth" (ShardWriter.add_frames)."""
+    spec = {k: v for k, v in SAMPLE_SPEC.items() if with_depth or k != "depth"}
+    if set(batch) != set(spec):
+        raise KeyError(f"batch keys {sorted(batch)} != DESIGN keys {sorted(spec)}")
     out, size = {}, None
-    for key, (shape, dtype) in SAMPLE_SPEC.items():
+    for key, (shape, dtype) in spec.items():
         arr = np.asarray(batch[key])
         if arr.shape[1:] != shape or (size is not None and arr.shape[0] != size):
             raise ValueError(f"batch[{key!r}] has shape {arr.shape}, want (B, *{shape})")
@@ -179,23 +182,43 @@ def _bad_rows(arr, nonneg: bool, chunk: int = 4096) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros(0, np.int64)
 
 
-def _check_frames(known: dict, arrays: dict, digests, frame_ns):
+class _Frames(NamedTuple):
+    """A batch's depth: distinct frames (F, 96, 160), their truth or None, sample i's frame k is
+    frames[index[i, k]], one digest per frame, frame_ns (B, 9) the stamps."""
+
+    frames: np.ndarray
+    true: np.ndarray | None
+    index: np.ndarray
+    digests: list
+    frame_ns: np.ndarray
+
+    def at(self, i: int, j: int):
+        """_OpenShard.frame's arguments for sample i's frame j."""
+        f = self.index[i, j]
+        return (
+            self.frames[f],
+            self.digests[f],
+            int(self.frame_ns[i, j]),
+            None if self.true is None else self.true[f],
+        )
+
+
+def _check_frames(known: dict, pics: _Frames):
     """Refuse (ValueError) a batch before any of it is written if a frame not in `known` (the open
     shard's frames, checked when they came) holds a non-finite value or a negative depth. Each new
     frame costs one min and one max (~5 us, a few % of the writer's work per frame; NaN fails both)."""
     seen = set()
-    for i in range(len(frame_ns)):
-        for j in range(9):
-            key = (digests[i * 9 + j], int(frame_ns[i, j]))
-            if key in known or key in seen:
-                continue
-            seen.add(key)
-            for name in ("depth", "_true_depth"):
-                d = arrays[name]
-                if d is not None and not (d[i, j].min() >= 0 and d[i, j].max() < np.inf):
-                    bad = d[i, j][~(np.isfinite(d[i, j]) & (d[i, j] >= 0))]
-                    raise ValueError(f"batch {name.lstrip('_')!r}: sample {i} frame {j} holds {bad.size} "
-                                     f"non-finite or negative pixels (value {bad[0]})")  # fmt: skip
+    for i, j in np.ndindex(*pics.index.shape):
+        f = pics.index[i, j]
+        key = (pics.digests[f], int(pics.frame_ns[i, j]))
+        if key in known or key in seen:
+            continue
+        seen.add(key)
+        for name, d in (("depth", pics.frames), ("true_depth", pics.true)):
+            if d is not None and not (d[f].min() >= 0 and d[f].max() < np.inf):
+                bad = d[f][~(np.isfinite(d[f]) & (d[f] >= 0))]
+                raise ValueError(f"batch {name!r}: sample {i} frame {j} holds {bad.size} "
+                                 f"non-finite or negative pixels (value {bad[0]})")  # fmt: skip
 
 
 def _digests(frames_FxHxW: np.ndarray) -> list[bytes]:
@@ -376,14 +399,51 @@ class ShardWriter:
         true_depth: (B, 9, 96, 160) float32, the true depth of each frame; required exactly when the
         writer was made with_true_depth."""
         arrays, size = validate_batch(batch)
-        if (true_depth is None) == self.with_true_depth:
-            raise ValueError(f"true_depth is {'missing' if true_depth is None else 'given'} but this writer "
-                             f"was made with_true_depth={self.with_true_depth}")  # fmt: skip
+        depth = arrays.pop("depth")
+        index = np.arange(size * 9).reshape(size, 9)
+        if frame_keys is not None:
+            keys = np.asarray(frame_keys)
+            if keys.shape != (size, 9) or keys.dtype.kind not in "iu":
+                raise ValueError(f"frame_keys must be ({size}, 9) integers, got {keys.shape} {keys.dtype}")
+            frame_keys = keys.reshape(-1)
         if true_depth is not None:
-            true_depth = np.ascontiguousarray(true_depth, np.float32)
-            if true_depth.shape != arrays["depth"].shape:
-                raise ValueError(f"true_depth has shape {true_depth.shape}, want {arrays['depth'].shape}")
-        arrays["_true_depth"] = true_depth
+            true_depth = np.asarray(true_depth)
+            if true_depth.shape != depth.shape:
+                raise ValueError(f"true_depth has shape {true_depth.shape}, want {depth.shape}")
+            true_depth = true_depth.reshape(-1, 96, 160)
+        self._add(arrays, size, depth.reshape(-1, 96, 160), index, stamp_ns, frame_keys, true_depth)
+
+    def add_frames(self, fields: dict, frames_Fx96x160, index_Bx9, stamp_ns=None, frame_keys=None,
+                   true_frames=None):  # fmt: skip
+        """`add` with the depth given once per distinct frame: sample i's frame k is
+        frames_Fx96x160[index_Bx9[i, k]] (fields: the DESIGN keys but "depth"). frame_keys: optional
+        (F,) integers naming the frames as in `add`; true_frames: (F, 96, 160), with_true_depth only.
+        A generator whose samples share frames sends each frame once (envs.shard_procs)."""
+        arrays, size = validate_batch(fields, with_depth=False)
+        frames = np.asarray(frames_Fx96x160)
+        index = np.asarray(index_Bx9)
+        if frames.ndim != 3 or frames.shape[1:] != (96, 160) or not np.can_cast(frames.dtype, np.float32):
+            raise ValueError(f"frames must be (F, 96, 160) float32, got {frames.shape} {frames.dtype}")
+        if index.shape != (size, 9) or index.dtype.kind not in "iu":
+            raise ValueError(f"index must be ({size}, 9) integers, got {index.shape} {index.dtype}")
+        if index.size and (index.min() < 0 or index.max() >= len(frames)):
+            raise ValueError(f"index holds {index.min()}..{index.max()}, outside the {len(frames)} frames")
+        if frame_keys is not None:
+            frame_keys = np.asarray(frame_keys)
+            if frame_keys.shape != (len(frames),) or frame_keys.dtype.kind not in "iu":
+                raise ValueError(f"frame_keys must be ({len(frames)},) integers, got {frame_keys.shape}")
+        if true_frames is not None and np.shape(true_frames) != frames.shape:
+            raise ValueError(f"true_frames has shape {np.shape(true_frames)}, want {frames.shape}")
+        self._add(arrays, size, frames, index, stamp_ns, frame_keys, true_frames)
+
+    def _add(self, arrays, size, frames, index, stamp_ns, frame_keys, true_frames):
+        """Both forms of add: fields without depth, frames (F, 96, 160), index (B, 9) into them."""
+        if (true_frames is None) == self.with_true_depth:
+            raise ValueError(f"true_depth is {'missing' if true_frames is None else 'given'} but this writer "
+                             f"was made with_true_depth={self.with_true_depth}")  # fmt: skip
+        frames = np.ascontiguousarray(frames, np.float32)
+        if true_frames is not None:
+            true_frames = np.ascontiguousarray(true_frames, np.float32)
         if np.any(arrays["level"] != self.level):
             raise ValueError(f"batch levels {np.unique(arrays['level'])} != shard level {self.level}")
         stamps_ns = self._stamps(stamp_ns, size)
@@ -397,36 +457,32 @@ class ShardWriter:
             "v_body": np.einsum("bji,bj->bi", geo.quat_to_rot(q), v0),
         }
         if frame_keys is not None:
-            keys = np.asarray(frame_keys)
-            if keys.shape != (size, 9) or keys.dtype.kind not in "iu":
-                raise ValueError(f"frame_keys must be ({size}, 9) integers, got {keys.shape} {keys.dtype}")
-            digests = [k.to_bytes(8, "little", signed=True) for k in keys.astype(np.int64).ravel().tolist()]
+            digests = [k.to_bytes(8, "little", signed=True) for k in frame_keys.astype(np.int64).tolist()]
         else:
             # Content digests find frames shared between samples; hashlib drops the GIL on big buffers,
             # so the pool hashes on several cores.
-            parts = np.array_split(arrays["depth"].reshape(-1, 96, 160), self._workers)
+            parts = np.array_split(frames, self._workers)
             digests = [d for part in self._pool.map(_digests, parts) for d in part]
-        _check_frames(self._shard.frame_of_key if self._shard else {}, arrays, digests, frame_ns)
+        pics = _Frames(frames, true_frames, index, digests, frame_ns)
+        _check_frames(self._shard.frame_of_key if self._shard else {}, pics)
         start = 0
         while start < size:  # one run of samples per shard they land in
             if self._shard is None:
                 self._shard = self._open()
             stop = min(size, start + self.shard_size - self._shard.num_samples)
-            self._write_run(range(start, stop), arrays, derived, digests, stamps_ns, frame_ns)
+            self._write_run(range(start, stop), arrays, derived, pics, stamps_ns)
             start = stop
             if self._shard.num_samples == self.shard_size:
                 self._finish_shard()
 
-    def _write_run(self, idx: range, arrays, derived, digests, stamps_ns, frame_ns):
+    def _write_run(self, idx: range, arrays, derived, pics: _Frames, stamps_ns):
         """Samples `idx` of a batch into the open shard, written in time order; sequence numbers
         follow the batch order."""
         sh, out = self._shard, []
         for i in idx:  # per sample: a handful of message encodes, no per-pixel work
             t_ns, n = int(stamps_ns[i]), sh.num_samples + (i - idx.start)
-            d, true = arrays["depth"][i], arrays["_true_depth"]
-            truth = [None] * 9 if true is None else true[i]
-            seq = [sh.frame(d[j], digests[i * 9 + j], int(frame_ns[i, j]), truth[j]) for j in range(9)]
-            row = {k: v[i] for k, v in arrays.items() if k != "_true_depth"}
+            seq = [sh.frame(*pics.at(i, j)) for j in range(9)]
+            row = {k: v[i] for k, v in arrays.items()}
             out += [(t_ns, topic, n, data) for topic, data in _encode_row(t_ns, seq, row, derived, i)]
         out.sort(key=lambda m: m[0])  # stable: equal times keep the batch order
         for t_ns, topic, n, data in out:
