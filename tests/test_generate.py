@@ -162,6 +162,19 @@ def test_level_one_writes_stereo_depth_with_the_truth_alongside(tmp_path, matche
     assert both.sum() > 0.6 * (truth > 0).sum()  # the stereo image fills most of the truth
     rel = np.abs(frames[both] - truth[both]) / truth[both]
     assert np.median(rel) < 0.03 and not np.array_equal(frames, truth)  # measured, not copied
+    if matcher == "sgbm":  # writer processes carry both images: the same clips, split by world slot
+        split = dataclasses.replace(cfg, out_dir=str(tmp_path / "l1p"), write_procs=2)
+        generate.main(split)
+
+        def clips(out, true_depth):
+            parts = [
+                mcap_shards.read_shard_frames(q, true_depth) for q in mcap_shards.list_complete_shards(out, 0)
+            ]
+            ep = np.concatenate([f["episode_id"] for _, _, f in parts])
+            return np.concatenate([fr[ix] for fr, ix, _ in parts])[np.argsort(ep, kind="stable")]
+
+        for true_depth in (False, True):
+            np.testing.assert_array_equal(clips(split.out_dir, true_depth), clips(cfg.out_dir, true_depth))
     # The truth is the stereo camera's geometry resized as real bags are, not the sim camera's render.
     sim = dataclasses.replace(CFG, out_dir=str(tmp_path / "l0"), segments=1)
     generate.main(sim)

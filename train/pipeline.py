@@ -188,6 +188,7 @@ class PipelineConfig:
     segments: int = 2  # shards per process: 2 x 1024 worlds x 300 replans = 17 flight-hours
     segment_steps: int = 300  # replans per world per shard (0.1 s each)
     sample_every: int = 3  # keep every n-th replan as a training sample
+    write_procs: int = 4  # envs.generate: shard-writer processes (one writes ~12 flight-h/min)
     generate_timeout_s: float = 420.0
     # Level-1 data: envs.generate --level=1 --stereo=true (D455 stereo depth, matched on the host's
     # cores), mixed in by the pyramid's weights. The paper's 8 flight-hours: 1024 worlds x 3 segments.
@@ -254,6 +255,7 @@ PRESETS = {
         segments=1,
         segment_steps=150,
         sample_every=1,
+        write_procs=1,
         dagger_rounds=1,
         dagger_worlds=4,
         dagger_samples=8,
@@ -326,7 +328,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     model = M.PRESETS[cfg.model]
     gen = dataclasses.replace(
         generate.PRESETS[p], out_dir=path("data"), worlds=cfg.worlds, segments=cfg.segments,
-        segment_steps=cfg.segment_steps, sample_every=cfg.sample_every,
+        segment_steps=cfg.segment_steps, sample_every=cfg.sample_every, write_procs=cfg.write_procs,
     )  # fmt: skip
     gen_l1 = None if not cfg.level1_segments else dataclasses.replace(
         gen, out_dir=path("data_l1"), level=1, stereo=True, worlds=cfg.level1_worlds,
