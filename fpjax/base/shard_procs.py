@@ -66,9 +66,10 @@ def _serve(conn):
                     writer.abort()
                 writer = None
                 conn.send(("done", []))
-            elif op == "exit":
+            elif op in ("sync", "exit"):
                 conn.send(("done", []))
-                return
+                if op == "exit":
+                    return
         except Exception as e:  # reported now; this shard is dropped, later commands still served
             failed = True
             if writer is not None:
@@ -115,7 +116,7 @@ class WriterProcesses:
         return len(self._procs)
 
     def _note(self, p: int, reply) -> bool:
-        """Record a reply of process p; True if it ends a close / abort / exit."""
+        """Record a reply of process p; True if it ends a close / abort / sync / exit."""
         kind, value = reply
         with self._lock:
             if kind == "error":
@@ -136,7 +137,7 @@ class WriterProcesses:
                 while conn.poll():
                     self._note(p, conn.recv())
                 conn.send(item)
-                if item[0] in ("close", "abort", "exit"):
+                if item[0] in ("close", "abort", "sync", "exit"):
                     while not self._note(p, conn.recv()):
                         pass
             except (EOFError, OSError) as e:
@@ -192,6 +193,13 @@ class WriterProcesses:
     def close(self, p: int):
         """Process p finishes its shard (its path joins `written` when done)."""
         self._put(p, ("close",))
+
+    def sync(self):
+        """Wait until every process has done every command so far (and is up: a spawned process
+        imports for seconds before its first)."""
+        for p in range(len(self)):
+            self._put(p, ("sync",))
+        self.join()
 
     def join(self) -> list[str]:
         """Wait until every command is done; raise the first errors; -> every shard written."""
