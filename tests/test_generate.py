@@ -256,3 +256,16 @@ def test_writer_processes_write_the_same_samples_split_by_world_and_resume(tmp_p
         np.testing.assert_array_equal(again[k], before[k], err_msg=k)
     with pytest.raises(generate.OutDirMismatch, match="write_procs: 2 -> 1"):
         generate.main(dataclasses.replace(two, write_procs=1, segments=3))
+
+
+def test_bench_writer_rows_write_the_same_samples(tmp_path):
+    from envs import bench_writer
+
+    cfg = dataclasses.replace(bench_writer.PRESETS["quick"], procs=(2,), out_dir=str(tmp_path))
+    rows = bench_writer.main(cfg)
+    assert [r["writer"] for r in rows] == ["in process", "2 processes"]
+    assert all(r["wall_s"] > 0 and r["flight_h_per_min"] > 0 for r in rows)
+    a, b = _rows_by_episode(str(tmp_path / "in_process")), _rows_by_episode(str(tmp_path / "procs2"))
+    assert len(mcap_shards.list_complete_shards(str(tmp_path / "procs2"), 0)) == 2
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
