@@ -383,3 +383,23 @@ def test_writer_processes_write_what_the_writer_writes_and_name_a_failure(tmp_pa
             wp.add(0, fields, bad, index)
             wp.close(0)
     assert ms.list_complete_shards(str(tmp_path / "bad")) == [] and not os.path.isdir(wp._dir)
+
+
+def test_writer_processes_fall_back_to_disk_when_the_ram_disk_is_short(tmp_path, monkeypatch):
+    from fpjax.base import shard_procs
+
+    rng = np.random.default_rng(9)
+    batch = episode_batch(rng, 2)
+    fields = {k: v for k, v in batch.items() if k != "depth"}
+    small = os.statvfs_result((4096, 4096, 1000, 10, 10, 1000, 10, 10, 0, 255))  # 40 kB free
+    with shard_procs.WriterProcesses(1) as wp:
+        monkeypatch.setattr(shard_procs.os, "statvfs", lambda path: small)
+        buf = wp.frames_buffer(18)
+        assert os.path.dirname(buf.filename) == wp._disk_dir != wp._dir
+        buf[...] = batch["depth"].reshape(-1, 96, 160)
+        wp.open(0, out_dir=str(tmp_path), shard_size=1 << 40, metadata=META, shard_index=0)
+        wp.add(0, fields, buf, np.arange(18).reshape(2, 9))
+        wp.close(0)
+        (path,) = wp.join()
+    assert_rows_identical(ms.read_shard(path), batch)
+    assert not os.path.isdir(wp._disk_dir) and not os.path.isdir(wp._dir)

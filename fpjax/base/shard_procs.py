@@ -94,6 +94,7 @@ class WriterProcesses:
         ctx = multiprocessing.get_context("spawn")  # JAX in this process: forking it is unsafe
         ram = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
         self._dir = tempfile.mkdtemp(prefix="fp-frames-", dir=ram)
+        self._disk_dir = None  # where buffers go when the RAM disk is short (a container's 64 MB /dev/shm)
         self._names = itertools.count()
         self.written: list[str] = []
         self._errors: list[str] = []
@@ -167,14 +168,24 @@ class WriterProcesses:
         self._put(p, ("open", writer_kwargs))
 
     def frames_buffer(self, n_frames: int) -> np.memmap:
-        """A (n_frames, 96, 160) float32 array on the RAM disk for `add` to hand over without a copy."""
-        path = os.path.join(self._dir, f"{next(self._names)}.npy")
+        """A (n_frames, 96, 160) float32 array on the RAM disk for `add` to hand over without a copy;
+        in the temp directory instead where the RAM disk has less than twice its size free (writing
+        past a full tmpfs through a memory map kills the process with SIGBUS)."""
+        need = n_frames * 96 * 160 * 4
+        st = os.statvfs(self._dir)
+        where = self._dir
+        if st.f_bavail * st.f_frsize < 2 * need + (64 << 20):
+            if self._disk_dir is None:
+                self._disk_dir = tempfile.mkdtemp(prefix="fp-frames-")
+            where = self._disk_dir
+        path = os.path.join(where, f"{next(self._names)}.npy")
         return np.lib.format.open_memmap(path, "w+", np.float32, (n_frames, 96, 160))
 
     def _handover(self, frames):
         if frames is None:
             return None
-        if not (isinstance(frames, np.memmap) and os.path.dirname(str(frames.filename)) == self._dir):
+        ours = (self._dir, self._disk_dir)
+        if not (isinstance(frames, np.memmap) and os.path.dirname(str(frames.filename)) in ours):
             buf = self.frames_buffer(len(frames))
             buf[...] = frames
             frames = buf
@@ -228,7 +239,9 @@ class WriterProcesses:
                 proc.terminate()
         for c in self._conns:
             c.close()
-        shutil.rmtree(self._dir, ignore_errors=True)  # buffers of batches never written
+        for d in (self._dir, self._disk_dir):  # buffers of batches never written
+            if d is not None:
+                shutil.rmtree(d, ignore_errors=True)
 
     def __enter__(self):
         return self
