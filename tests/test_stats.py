@@ -107,3 +107,31 @@ def test_eval_report_pairs_flowpilot_with_every_planner_and_each_planner_with_it
     assert re.search(r"over 4 paired episodes, 2 vs 0 discordant, McNemar p 0\.5: not separated", tail[0])
     assert tail[-1].startswith("realistic sensing: yopo ideal - realistic: +25.0 points [")
     json.dumps(out, allow_nan=False)  # a valid JSON section of flight.json
+
+
+def test_holm_adjustment_by_hand_and_family_wise_error_under_the_null():
+    # By hand: sorted 0.005 x 4, 0.01 x 3, 0.03 x 2, 0.04 x 1 -> 0.02, 0.03, 0.06, max(0.04, 0.06).
+    np.testing.assert_allclose(stats.holm([0.01, 0.04, 0.03, 0.005]), [0.03, 0.06, 0.06, 0.02])
+    assert stats.holm([0.5, 0.9]) == [1.0, 1.0] and stats.holm([]) == []
+    rng = np.random.default_rng(0)
+    p = rng.random((20000, 12))  # 12 cells of equal planners: uniform p-values
+    any_raw = np.mean((p < 0.05).any(axis=1))
+    any_holm = np.mean([min(stats.holm(row)) < 0.05 for row in p])
+    assert 0.44 < any_raw < 0.48 and 0.04 < any_holm < 0.056  # 1 - 0.95^12 = 0.46; Holm <= 0.05
+
+
+def test_per_cell_verdicts_are_holm_adjusted():
+    rng = np.random.default_rng(3)
+    cells = np.repeat([f"10/{v}" for v in range(3, 9)] + [f"15/{v}" for v in range(3, 9)], 50)
+    y = rng.random(len(cells)) < 0.8
+    x = y.copy()
+    x[:8] = True  # cell 10/3: 8 episodes only X finishes
+    y[:8] = False
+    r = stats.compare_cells(x, y, cells)
+    c = r["cells"]["10/3"]
+    assert c["only_x"] == 8 and c["only_y"] == 0 and c["mcnemar_p"] == 2 * 0.5**8  # 0.0078
+    assert c["mcnemar_p_holm"] == min(1.0, 12 * c["mcnemar_p"]) and c["verdict"] == "not separated"
+    x[50:60], y[50:60] = True, False  # and 10/4: 10 of 0 -> 0.002 x 12 = 0.023 < 0.05
+    r = stats.compare_cells(x, y, cells)
+    assert r["cells"]["10/4"]["verdict"] == "higher" and r["cells"]["10/4"]["mcnemar_p_holm"] < 0.05
+    assert r["cells"]["10/3"]["mcnemar_p_holm"] == 11 * r["cells"]["10/3"]["mcnemar_p"]

@@ -12,6 +12,11 @@ planners; the paired figures here do not.
     interval, combined with the phi correlation of the 2x2 table);
   * McNemar's exact test: two-sided binomial p-value of min(b, c) among b + c discordant pairs at 1/2.
 
+`compare_cells` adds per-cell comparisons; their verdicts use Holm's step-down adjustment of the
+McNemar p-values over the comparison's cells (Holm 1979), so that the chance of any cell being
+called separated when none differs stays below ALPHA (12 cells at 0.05 each would otherwise call one
+in about 46 % of comparisons of equal planners). The pooled verdict is one test and stays unadjusted.
+
 `compare(x, y)` takes two boolean arrays over the same episodes; `encode` / `decode` keep a planner's
 per-episode outcomes in results.json as a string of '0' and '1', in the episodes' order.
 
@@ -108,12 +113,28 @@ def compare(x_B, y_B, z: float = 1.96) -> dict:
     }
 
 
+def holm(p_values) -> list[float]:
+    """Holm's step-down adjusted p-values, in the input's order: the i-th smallest p times (m - i),
+    i from 0, made non-decreasing in that order and capped at 1."""
+    p = np.asarray(p_values, np.float64)
+    order = np.argsort(p, kind="stable")
+    adjusted = np.minimum(1.0, np.maximum.accumulate(p[order] * (len(p) - np.arange(len(p)))))
+    out = np.empty_like(p)
+    out[order] = adjusted
+    return out.tolist()
+
+
 def compare_cells(x_B, y_B, cells_B, z: float = 1.96) -> dict:
     """`compare` pooled and per cell: {"pooled": ..., "cells": {cell: ...}} with cells_B naming each
-    episode's cell (for example "10/8"), in first-seen order."""
+    episode's cell (for example "10/8"), in first-seen order. Each cell's verdict is decided on its
+    Holm-adjusted p-value over the cells (`mcnemar_p_holm`; module doc)."""
     x, y, cells = np.asarray(x_B, bool), np.asarray(y_B, bool), np.asarray(cells_B)
     names = list(dict.fromkeys(cells.tolist()))
     by_cell = {k: compare(x[cells == k], y[cells == k], z) for k in names}
+    for r, p_holm in zip(by_cell.values(), holm([r["mcnemar_p"] for r in by_cell.values()]), strict=True):
+        r["mcnemar_p_holm"] = p_holm
+        if p_holm >= ALPHA:
+            r["verdict"] = "not separated"
     pooled = compare(x, y, z)
     pooled["cells_at_or_above"] = sum(r["difference"] >= 0 for r in by_cell.values())
     pooled["cells_lower"] = sum(r["verdict"] == "lower" for r in by_cell.values())
