@@ -3,7 +3,9 @@
 Flies the privileged expert for `steps` replans in `worlds` worlds (envs.generate's rollout, the
 frames it really renders: their compressibility sets zstd's cost), keeps the step records, then
 writes the same samples to MCAP shards, timed:
-- baseline: one ShardWriter in this process (envs.generate --write_procs=1), rows assembled as there;
+- baseline: one ShardWriter in this process fed whole rows (each sample's 9 frames, as envs.generate
+  wrote them before it handed over distinct frames);
+- one ShardWriter in this process fed distinct frames (envs.generate --write_procs=1);
 - for each N of `procs`: N writer processes (fpjax.base.shard_procs) fed by envs.generate.ProcessSink.
 Rates are flight-hours per wall minute of writing alone (the simulator excluded), with each row's
 ratio to the baseline; the work per flight-hour is the same on every row (the same frames and rows
@@ -72,6 +74,17 @@ def _in_process(cfg, batches, out_dir) -> float:
     return time.perf_counter() - t
 
 
+def _in_process_frames(cfg, batches, out_dir) -> float:
+    t = time.perf_counter()
+    with mcap_shards.ShardWriter(
+        out_dir, 1 << 40, _meta(cfg), shard_index=0, frame_dt_ns=cfg.frame_dt_ns
+    ) as w:
+        sink = generate.ProcessSink(cfg, generate.InProcessWriter(w.add_frames))
+        for batch in batches:
+            sink(*batch)
+    return time.perf_counter() - t
+
+
 def _processes(cfg, batches, out_dir, n) -> float:
     with WriterProcesses(n) as procs:
         for p in range(n):  # started and opened before the clock: generate starts them once
@@ -105,7 +118,8 @@ def main(cfg: BenchWriterConfig) -> list[dict]:
           f"{'vs baseline':>12}")  # fmt: skip
     rows = []
     base = _in_process(gen, batches, os.path.join(root, "in_process"))
-    for name, wall in [("in process", base)] + [
+    frames = _in_process_frames(gen, batches, os.path.join(root, "in_process_frames"))
+    for name, wall in [("in process", base), ("in process, frames", frames)] + [
         (f"{n} processes", _processes(gen, batches, os.path.join(root, f"procs{n}"), n)) for n in cfg.procs
     ]:
         rate = flight_h / (wall / 60)

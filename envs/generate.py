@@ -329,9 +329,26 @@ def segments_written(out_dir: str, process_index: int, per_segment: int = 1) -> 
     return [j for j in segments if all(j * per_segment + p in done for p in range(per_segment))]
 
 
+class InProcessWriter:
+    """ProcessSink's writer set for write_procs=1: one ShardWriter.add_frames behind a Background."""
+
+    def __init__(self, background):
+        self.background = background
+
+    def __len__(self) -> int:
+        return 1
+
+    def frames_buffer(self, n_frames: int) -> np.ndarray:
+        return np.empty((n_frames, 96, 160), np.float32)
+
+    def add(self, p: int, *args):
+        self.background(*args)
+
+
 class ProcessSink:
-    """run_segment's on_buffer for write_procs > 1: world slot b's samples go to writer process
-    b % n, each distinct frame once, gathered straight into the RAM-disk buffer it travels in."""
+    """run_segment's on_buffer when writing: world slot b's samples go to writer b % n (n =
+    write_procs processes, or this process's one writer), each distinct frame once, gathered straight
+    into the buffer it travels in (not the 9 frames of every sample: most are shared)."""
 
     def __init__(self, cfg: GenerateConfig, writers):
         self.cfg, self.writers = cfg, writers
@@ -490,7 +507,7 @@ def main(cfg: GenerateConfig) -> dict:
                     shard_index=segment,
                     with_true_depth=cfg.stereo,
                 )
-                background = Background(writer.add)
+                background = Background(writer.add_frames)
 
             def progress(c, n_done=n_done, segment=segment):
                 steps = total["steps"] + c["steps"]
@@ -504,9 +521,11 @@ def main(cfg: GenerateConfig) -> dict:
                     f"{rate * cfg.env.replan_dt * 60 / 3600:.2f} flight-h/min"
                 )
 
-            sink = ProcessSink(cfg, procs) if procs is not None else None
+            sink = None  # write=False: count only
+            if cfg.write:  # distinct frames once, to the processes or to this process's writer
+                sink = ProcessSink(cfg, procs if procs is not None else InProcessWriter(background))
             try:
-                counts = run_segment(cfg, segment, chunk_fn, mesh, background, progress, on_buffer=sink)
+                counts = run_segment(cfg, segment, chunk_fn, mesh, None, progress, on_buffer=sink)
             except BaseException:
                 if writer:
                     finish(writer, background, ok=False)

@@ -263,9 +263,11 @@ def test_bench_writer_rows_write_the_same_samples(tmp_path):
 
     cfg = dataclasses.replace(bench_writer.PRESETS["quick"], procs=(2,), out_dir=str(tmp_path))
     rows = bench_writer.main(cfg)
-    assert [r["writer"] for r in rows] == ["in process", "2 processes"]
+    assert [r["writer"] for r in rows] == ["in process", "in process, frames", "2 processes"]
     assert all(r["wall_s"] > 0 and r["flight_h_per_min"] > 0 for r in rows)
-    a, b = _rows_by_episode(str(tmp_path / "in_process")), _rows_by_episode(str(tmp_path / "procs2"))
+    a = _rows_by_episode(str(tmp_path / "in_process"))
     assert len(mcap_shards.list_complete_shards(str(tmp_path / "procs2"), 0)) == 2
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    for other in ("in_process_frames", "procs2"):
+        b = _rows_by_episode(str(tmp_path / other))
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{other}: {k}")
