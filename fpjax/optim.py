@@ -20,6 +20,7 @@ it has one home and cannot disagree with it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -110,11 +111,21 @@ def ema_decay_at(step, cfg: OptimConfig) -> jax.Array:
 
 
 def global_norm(tree: PyTree) -> jax.Array:
-    """L2 norm of all leaves together, accumulated in float32."""
-    leaves = jax.tree.leaves(tree)
+    """L2 norm of all leaves together, accumulated in float32. Finite gradients whose squares
+    overflow float32 (entries past ~1.8e19, or many past 1e17) still get their finite norm, from the
+    leaves scaled by their largest entry (computed only then): the spike is clipped, not skipped as
+    non-finite. Only a NaN or infinite entry gives a non-finite norm."""
+    leaves = [x.astype(jnp.float32) for x in jax.tree.leaves(tree)]
     if not leaves:
         return jnp.zeros((), jnp.float32)
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in leaves))
+    sq = sum(jnp.sum(jnp.square(x)) for x in leaves)
+
+    def rescaled():
+        big = functools.reduce(jnp.maximum, [jnp.max(jnp.abs(x)) for x in leaves])
+        scale = jnp.where((big > 0) & jnp.isfinite(big), big, 1.0)
+        return big * jnp.sqrt(sum(jnp.sum(jnp.square(x / scale)) for x in leaves))
+
+    return jax.lax.cond(jnp.isfinite(sq), lambda: jnp.sqrt(sq), rescaled)
 
 
 def clip_by_global_norm(grads: PyTree, max_norm: float | None) -> tuple[PyTree, jax.Array]:

@@ -245,6 +245,34 @@ def test_nonfinite_gradient_is_skipped():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_a_finite_gradient_whose_square_overflows_is_clipped_not_skipped():
+    params = make_params()
+    grads = make_grads(params, 2)
+    p1, s1, _ = run_jax(params, grads[:1], CFG)
+    spike = jax.tree.map(lambda g: np.asarray(g, np.float32) * np.float32(3e19), grads[1])  # sum g^2 > 3.4e38
+    want = math.sqrt(sum(float(np.sum(np.square(np.asarray(g, np.float64)))) for g in jax.tree.leaves(spike)))
+    assert not np.isfinite(sum(np.sum(np.square(np.asarray(g))) for g in jax.tree.leaves(spike)))
+    norm = float(jax.jit(optim.global_norm)(spike))
+    assert math.isclose(norm, want, rel_tol=1e-5)
+    p2, s2, m = optim.update(spike, s1, p1, CFG, TOTAL)
+    assert (
+        not bool(m["skipped"])
+        and int(s2.step) == 2
+        and math.isclose(float(m["grad_norm"]), want, rel_tol=1e-5)
+    )
+    # Clipped to clip_norm, the spike's update is the update of the same direction at that norm.
+    unit = jax.tree.map(lambda g: np.asarray(g, np.float64) * (CFG.clip_norm / want), spike)
+    p3, s3, _ = optim.update(jax.tree.map(lambda g: g.astype(np.float32), unit), s1, p1, CFG, TOTAL)
+    for a, b in zip(jax.tree.leaves((p2, s2)), jax.tree.leaves((p3, s3)), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-7)
+    # One infinite entry is still a non-finite gradient, skipped.
+    leaves, tree = jax.tree.flatten(spike)
+    leaves[0] = np.asarray(leaves[0]).copy()
+    leaves[0].flat[0] = np.inf
+    _, s4, m4 = optim.update(jax.tree.unflatten(tree, leaves), s1, p1, CFG, TOTAL)
+    assert bool(m4["skipped"]) and int(s4.step) == 1
+
+
 def test_low_precision_params_keep_dtype():
     params = jax.tree.map(lambda x: jnp.asarray(x, jnp.bfloat16), make_params())
     grads = make_grads(make_params(), 3)
