@@ -169,6 +169,24 @@ def test_a_skipped_step_between_log_lines_is_logged(tmp_path):
     assert len(open(tmp_path / "a" / "metrics.jsonl").readlines()) == 4
 
 
+def test_a_skipped_step_names_its_first_non_finite_gradient(tmp_path, capsys):
+    def loss(params, batch, key):  # only w's gradient goes NaN with s (b's is 2b)
+        return jnp.sum(params["w"]) * jnp.mean(batch["s"]) + jnp.sum(params["b"] ** 2), {}
+
+    def batch_at(step):
+        return {"s": np.full(8, np.nan if step == 1 else 1.0, np.float32)}
+
+    cfg = loop.LoopConfig(steps=3, batch_size=8, log_every=3, ckpt_every=100)
+    state = loop.run(str(tmp_path / "a"), cfg, OPT, loss, _init, batch_at, {"test": True})
+    assert int(state.skipped) == 1
+    logs = [json.loads(x) for x in open(tmp_path / "a" / "metrics.jsonl")]
+    assert [(r["step"], r["finite"]) for r in logs] == [(2, False), (3, True)]
+    assert logs[0]["nonfinite_grad"] == "['w']" and "nonfinite_grad" not in logs[1]
+    assert "nonfinite_grad_leaf" not in logs[0] and "nonfinite_grad_leaf" not in logs[1]
+    err = capsys.readouterr().err
+    assert "step 2 skipped" in err and "first non-finite gradient ['w']" in err
+
+
 SHARDED_SCRIPT = textwrap.dedent(
     """
     import jax, numpy as np

@@ -154,6 +154,7 @@ def make_train_step(
     dtype = jnp.dtype(compute_dtype)
     replicated = NamedSharding(mesh, P())
     guarded = dataclasses.replace(optim_cfg, skip_nonfinite=True)  # the loop always guards
+    names: list[str] = []  # the gradient's leaves, in the order of metrics["nonfinite_grad_leaf"]
 
     def step_fn(state: TrainState, batch, schedule_steps=None):
         length = total_steps if schedule_steps is None else schedule_steps
@@ -165,7 +166,9 @@ def make_train_step(
 
         params = state.params if layout is None else layout.unravel(state.params)
         (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
-        grads = _cast(grads, jnp.float32)
+        grads = tree_grads = _cast(grads, jnp.float32)
+        paths = jax.tree_util.tree_flatten_with_path(tree_grads)[0]
+        names[:] = [jax.tree_util.keystr(path) for path, _ in paths]  # at trace time
         decay = None
         if layout is not None:
             grads, decay = layout.ravel(grads, jnp.float32), layout.decay_masks()
@@ -175,6 +178,8 @@ def make_train_step(
             grads, state.opt, state.params, guarded, length, ok=jnp.isfinite(loss), decay=decay
         )
         finite = ~opt_metrics["skipped"]
+        # Which gradient went bad, for the record of a skipped step; computed only then.
+        bad_leaf = jax.lax.cond(finite, lambda: jnp.int32(-1), lambda: _first_nonfinite(tree_grads))
         state = TrainState(
             step=state.step + 1,
             params=new_params,
@@ -183,10 +188,30 @@ def make_train_step(
             nonfinite_streak=jnp.where(finite, 0, state.nonfinite_streak + 1),
             skipped=state.skipped + (~finite).astype(jnp.int32),
         )
-        metrics = {"loss": loss, **aux, **opt_metrics, "finite": finite}
+        metrics = {"loss": loss, **aux, **opt_metrics, "finite": finite, "nonfinite_grad_leaf": bad_leaf}
         return state, metrics
 
-    return jax.jit(step_fn, out_shardings=(replicated, replicated), donate_argnums=(0,))
+    return _NamedStep(jax.jit(step_fn, out_shardings=(replicated, replicated), donate_argnums=(0,)), names)
+
+
+class _NamedStep:
+    """The jitted step, with the names of its gradient's leaves (known once it is traced) for the
+    record of a skipped step."""
+
+    def __init__(self, fn, names: list[str]):
+        self.fn, self.grad_leaf_names = fn, names
+
+    def __call__(self, *args, **kwargs):
+        return self.fn(*args, **kwargs)
+
+    def __getattr__(self, name):  # lower(), trace(), ... of the jitted function
+        return getattr(self.fn, name)
+
+
+def _first_nonfinite(tree) -> jax.Array:
+    """Index of the first leaf holding a NaN or inf (int32; -1: none, the loss alone was not finite)."""
+    flags = jnp.stack([~jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(tree)])
+    return jnp.where(jnp.any(flags), jnp.argmax(flags), -1).astype(jnp.int32)
 
 
 def shard_batch(batch, mesh=None):
@@ -306,17 +331,26 @@ def _nl() -> str:
     return "\n" if sys.stderr.isatty() else ""
 
 
-def _log_skipped(log, pending, desc: str) -> None:
+def _bad_leaf(host: dict, names: list[str]) -> None:
+    """metrics' nonfinite_grad_leaf (an index) -> the leaf's name, on a skipped step's record only."""
+    i = int(host.pop("nonfinite_grad_leaf", -1))
+    if not host["finite"]:
+        host["nonfinite_grad"] = names[i] if 0 <= i < len(names) else "none (the loss alone)"
+
+
+def _log_skipped(log, pending, desc: str, names: list[str]) -> None:
     """Writes the metrics of every non-finite step among `pending` (step, device metrics), so the first
-    NaN's step, loss and gradient norm are on record even between log lines; each also gets a stderr line."""
+    NaN's step, loss, gradient norm and first non-finite gradient leaf are on record even between log
+    lines; each also gets a stderr line."""
     for done, m in pending:
         host = _to_host(m)
         if host["finite"]:
             continue
+        _bad_leaf(host, names)
         host["step"] = done
         log.write(json.dumps(host) + "\n")
-        print(f"{_nl()}{desc}: step {done} skipped: loss {host['loss']}, gradient norm {host['grad_norm']}",
-              file=sys.stderr)  # fmt: skip
+        print(f"{_nl()}{desc}: step {done} skipped: loss {host['loss']}, gradient norm {host['grad_norm']}, "
+              f"first non-finite gradient {host['nonfinite_grad']}", file=sys.stderr)  # fmt: skip
 
 
 # Config fields (dotted paths in the callers' configs: train.vae, train.distill, train.wam) that a
@@ -431,9 +465,10 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
             if at_log or last:
                 skipped_now = int(state.skipped)
                 if skipped_now > skipped_seen:  # a step between log lines was skipped: put it on record
-                    _log_skipped(log, pending[:-1], desc)
+                    _log_skipped(log, pending[:-1], desc, getattr(step_fn, "grad_leaf_names", []))
                 pending, skipped_seen = [], skipped_now
                 host = _to_host(metrics)
+                _bad_leaf(host, getattr(step_fn, "grad_leaf_names", []))
                 host["step"] = done
                 host["skipped_total"] = skipped_now
                 host["wall_s"] = round(time.perf_counter() - t_start, 3)  # since this invocation's start
