@@ -48,7 +48,8 @@ def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     assert not any(s.timeout_s for s in st.values())  # no wall limits on a CPU of unknown speed
 
     more = _stages(dataclasses.replace(cfg, with_action_only=True, bench=True))
-    assert list(more)[11:] == ["action_only", "evaluate", "envs.bench", "train.bench", "export.bench"]
+    assert list(more)[11:] == ["action_only", "evaluate", "envs.bench", "envs.bench_writer", "train.bench",
+                               "export.bench"]  # fmt: skip
     ao, ev = more["action_only"].cfg, more["evaluate"].cfg
     assert not ao.model.video and not ao.init_from and not more["action_only"].required
     # Equal budget: the full model's data (base and the round) and its training steps (60 + 150 + 40).

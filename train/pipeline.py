@@ -230,7 +230,7 @@ class PipelineConfig:
     eval_rich: bool = False
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     evaluate_timeout_s: float = 600.0
-    bench: bool = False  # also run envs.bench, train.bench and export.bench, results under root/bench
+    bench: bool = False  # also run envs.bench, envs.bench_writer, train.bench and export.bench (root/bench)
     bench_timeout_s: float = 300.0
 
 
@@ -539,6 +539,12 @@ def _bench_stages(cfg: PipelineConfig) -> list[Stage]:
     from envs import bench as envs_bench
 
     env_cfg = envs_bench.BenchConfig(quick=quick)
+    from envs import bench_writer
+
+    writer_cfg = dataclasses.replace(
+        bench_writer.PRESETS["quick" if quick else "default"],
+        procs=(1, 2) if quick else (1, 2, 4, 8), json=os.path.join(out, "bench_writer.json"),
+    )  # fmt: skip
     # export sits above training (JAX-free, torch): its benchmark runs as its own command.
     exp_argv = [sys.executable, "-m", "export.bench", f"--preset={'tiny' if quick else 'base'}",
                 f"--runs={20 if quick else 1000}", f"--device={'cpu' if quick else 'cuda'}",
@@ -550,6 +556,14 @@ def _bench_stages(cfg: PipelineConfig) -> list[Stage]:
     t = cfg.bench_timeout_s
     return [
         Stage("envs.bench", "envs.bench", envs_bench.main, env_cfg, t, required=False),
+        Stage(
+            "envs.bench_writer",
+            f"envs.bench_writer -> {writer_cfg.json}",
+            bench_writer.main,
+            writer_cfg,
+            t,
+            required=False,
+        ),  # fmt: skip
         Stage("train.bench", f"train.bench -> {tb.out}", bench.main, tb, t, required=False),
         Stage("export.bench", "export.bench", command, exp_argv, t, required=False),
     ]
