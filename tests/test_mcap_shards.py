@@ -403,3 +403,23 @@ def test_writer_processes_fall_back_to_disk_when_the_ram_disk_is_short(tmp_path,
         (path,) = wp.join()
     assert_rows_identical(ms.read_shard(path), batch)
     assert not os.path.isdir(wp._disk_dir) and not os.path.isdir(wp._dir)
+
+
+def test_writer_processes_remove_buffers_of_dead_runs_only(tmp_path):
+    import subprocess
+    import tempfile
+
+    from fpjax.base import shard_procs
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()  # its pid is gone now
+    where = "/dev/shm" if os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
+    orphan = tempfile.mkdtemp(prefix=f"fp-frames-{dead.pid}-", dir=where)
+    alive = tempfile.mkdtemp(prefix=f"fp-frames-{os.getpid()}-", dir=where)
+    try:
+        with shard_procs.WriterProcesses(1):
+            pass
+        assert not os.path.exists(orphan) and os.path.isdir(alive)
+    finally:
+        shutil.rmtree(alive, ignore_errors=True)
+        shutil.rmtree(orphan, ignore_errors=True)

@@ -43,7 +43,12 @@ def _serve(conn):
 
     writer, failed, name = None, False, "no shard"
     while True:
-        op, *args = conn.recv()
+        try:
+            op, *args = conn.recv()
+        except (EOFError, OSError):  # the parent is gone: drop the open shard (its temp file) and end
+            if writer is not None:
+                writer.abort()
+            return
         try:
             if op == "open":
                 writer, failed = mcap_shards.ShardWriter(**args[0]), False
@@ -80,6 +85,30 @@ def _serve(conn):
                 conn.send(("done", []))
 
 
+_PREFIX = "fp-frames-"  # buffer folders: fp-frames-<pid of their WriterProcesses>-<random>
+
+
+def _remove_orphans(where: str):
+    """Buffer folders whose process is gone (killed before its shutdown) hold RAM on a RAM disk until
+    reboot: remove them (only this host's, by pid)."""
+    for name in os.listdir(where):
+        if not name.startswith(_PREFIX):
+            continue
+        pid = name[len(_PREFIX) :].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(os.path.join(where, name), ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's, alive
+        return True
+    return True
+
+
 def _load(path):
     return None if path is None else np.load(path, mmap_mode="r")
 
@@ -93,7 +122,8 @@ class WriterProcesses:
             raise ValueError(f"WriterProcesses needs n >= 1, got {n}")
         ctx = multiprocessing.get_context("spawn")  # JAX in this process: forking it is unsafe
         ram = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
-        self._dir = tempfile.mkdtemp(prefix="fp-frames-", dir=ram)
+        _remove_orphans(ram or tempfile.gettempdir())
+        self._dir = tempfile.mkdtemp(prefix=f"{_PREFIX}{os.getpid()}-", dir=ram)
         self._disk_dir = None  # where buffers go when the RAM disk is short (a container's 64 MB /dev/shm)
         self._names = itertools.count()
         self.written: list[str] = []
@@ -176,7 +206,8 @@ class WriterProcesses:
         where = self._dir
         if st.f_bavail * st.f_frsize < 2 * need + (64 << 20):
             if self._disk_dir is None:
-                self._disk_dir = tempfile.mkdtemp(prefix="fp-frames-")
+                _remove_orphans(tempfile.gettempdir())
+                self._disk_dir = tempfile.mkdtemp(prefix=f"{_PREFIX}{os.getpid()}-")
             where = self._disk_dir
         path = os.path.join(where, f"{next(self._names)}.npy")
         return np.lib.format.open_memmap(path, "w+", np.float32, (n_frames, 96, 160))
