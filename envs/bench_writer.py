@@ -38,6 +38,7 @@ class BenchWriterConfig:
     worlds: int = 64
     steps: int = 120  # replans flown (0.1 s each); samples every `sample_every`
     sample_every: int = 3
+    chunk_steps: int = 40  # replans per jitted scan of the rollout
     out_dir: str = ""  # where the shards go (empty: a temp directory, removed after)
     json: str = ""  # also write the rows there, with commit, device, date and command
 
@@ -106,8 +107,9 @@ def _meta(cfg):
 
 
 def main(cfg: BenchWriterConfig) -> list[dict]:
+    chunk = min(cfg.steps, cfg.chunk_steps)
     gen = dataclasses.replace(generate.GenerateConfig(), worlds=cfg.worlds, segment_steps=cfg.steps,
-                              chunk_steps=min(cfg.steps, 40), sample_every=cfg.sample_every)  # fmt: skip
+                              chunk_steps=chunk, sample_every=cfg.sample_every)  # fmt: skip
     print(f"device: {jax.devices()[0].device_kind}; host cores: {os.cpu_count()}; flying {cfg.worlds} worlds "
           f"x {cfg.steps} replans ...", flush=True)  # fmt: skip
     batches = record(gen)

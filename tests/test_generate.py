@@ -261,7 +261,10 @@ def test_writer_processes_write_the_same_samples_split_by_world_and_resume(tmp_p
 def test_bench_writer_rows_write_the_same_samples(tmp_path):
     from envs import bench_writer
 
-    cfg = dataclasses.replace(bench_writer.PRESETS["quick"], procs=(2,), out_dir=str(tmp_path))
+    # CFG's rollout (2 worlds, 13-step chunks): its compilation is cached by the tests above.
+    cfg = bench_writer.BenchWriterConfig(procs=(2,), worlds=CFG.worlds, steps=CFG.segment_steps,
+                                         chunk_steps=CFG.chunk_steps, sample_every=CFG.sample_every,
+                                         out_dir=str(tmp_path))  # fmt: skip
     rows = bench_writer.main(cfg)
     assert [r["writer"] for r in rows] == ["in process", "in process, frames", "2 processes"]
     assert all(r["wall_s"] > 0 and r["flight_h_per_min"] > 0 for r in rows)

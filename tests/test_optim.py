@@ -251,7 +251,8 @@ def test_a_finite_gradient_whose_square_overflows_is_clipped_not_skipped():
     p1, s1, _ = run_jax(params, grads[:1], CFG)
     spike = jax.tree.map(lambda g: np.asarray(g, np.float32) * np.float32(3e19), grads[1])  # sum g^2 > 3.4e38
     want = math.sqrt(sum(float(np.sum(np.square(np.asarray(g, np.float64)))) for g in jax.tree.leaves(spike)))
-    assert not np.isfinite(sum(np.sum(np.square(np.asarray(g))) for g in jax.tree.leaves(spike)))
+    with np.errstate(over="ignore"):  # the overflow this test is about
+        assert not np.isfinite(sum(np.sum(np.square(np.asarray(g))) for g in jax.tree.leaves(spike)))
     norm = float(jax.jit(optim.global_norm)(spike))
     assert math.isclose(norm, want, rel_tol=1e-5)
     p2, s2, m = optim.update(spike, s1, p1, CFG, TOTAL)
