@@ -414,8 +414,8 @@ def test_writer_processes_remove_buffers_of_dead_runs_only(tmp_path):
     dead = subprocess.Popen(["true"])
     dead.wait()  # its pid is gone now
     where = "/dev/shm" if os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()
-    orphan = tempfile.mkdtemp(prefix=f"fp-frames-{dead.pid}-", dir=where)
-    alive = tempfile.mkdtemp(prefix=f"fp-frames-{os.getpid()}-", dir=where)
+    orphan = tempfile.mkdtemp(prefix=shard_procs.buffer_prefix(dead.pid), dir=where)
+    alive = tempfile.mkdtemp(prefix=shard_procs.buffer_prefix(os.getpid()), dir=where)
     try:
         with shard_procs.WriterProcesses(1):
             pass

@@ -39,7 +39,6 @@ import queue
 import re
 import resource
 import shutil
-import socket
 import sys
 import threading
 import warnings
@@ -49,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fpjax.base.mcap_shards import SAMPLE_SPEC, ShardError, read_shard_frames, value_problem
+from fpjax.base.stale import HOST, remove_stale_temps
 from train.rosbag import BagConfig, DataError, read_bag
 
 __all__ = ["BagConfig", "CacheError", "DataError", "PyramidConfig", "PyramidDataset", "Prefetcher", "Source"]
@@ -59,7 +59,6 @@ _FIELDS = [k for k in SAMPLE_SPEC if k != "depth"]
 _ARRAYS = ["frames", "depth_idx", *_FIELDS]  # the .npy files of a cache entry
 # Temp names carry host and pid so that a later start can tell a dead writer's leftovers apart
 # from a live one's, also where several hosts share the cache directory.
-HOST = re.sub(r"[^A-Za-z0-9_.-]", "_", socket.gethostname()) or "host"
 _ENTRY_TMP = re.compile(r"^[0-9a-f]{24}\.tmp-(?:(?P<host>.+)-)?(?P<pid>\d+)-\d+$")
 _HASH_BLOCK, _HASH_BLOCKS = 1 << 16, 32  # at most 2 MiB read per array, however large
 _FULL_DISK = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
@@ -188,43 +187,6 @@ def npy_problem(path: str, want: dict | None = None) -> str | None:
             keys = [k for k in sorted(set(got) | set(want)) if got.get(k) != want.get(k)]
             return f"{path}: {', '.join(keys)} differ from the digest recorded when it was written"
     return None
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True  # another user's live process
-    except (OverflowError, ValueError):
-        return False  # no such pid can exist
-    return True
-
-
-def remove_stale_temps(directory: str, pattern: re.Pattern) -> list[str]:
-    """Delete the temporaries in `directory` (names matching `pattern`, with groups host and pid)
-    whose writer is dead: a pid of this host (or of an unnamed one) that no longer runs."""
-    try:
-        names = sorted(os.listdir(directory))
-    except FileNotFoundError:
-        return []
-    removed = []
-    for name in names:
-        m = pattern.match(name)
-        if m is None or m["host"] not in (None, HOST) or pid_alive(int(m["pid"])):
-            continue
-        path = os.path.join(directory, name)
-        print(f"removing stale temporary {path} (its writer, pid {m['pid']}, is gone)", file=sys.stderr)
-        if os.path.isdir(path) and not os.path.islink(path):
-            shutil.rmtree(path, ignore_errors=True)
-        else:
-            try:
-                os.remove(path)
-            except FileNotFoundError:
-                pass  # another process cleaned it first
-        removed.append(path)
-    return removed
 
 
 def _tmp_name(final: str) -> str:

@@ -24,11 +24,14 @@ import itertools
 import multiprocessing
 import os
 import queue
+import re
 import shutil
 import tempfile
 import threading
 
 import numpy as np
+
+from fpjax.base import stale
 
 __all__ = ["WriterProcessError", "WriterProcesses"]
 
@@ -85,28 +88,13 @@ def _serve(conn):
                 conn.send(("done", []))
 
 
-_PREFIX = "fp-frames-"  # buffer folders: fp-frames-<pid of their WriterProcesses>-<random>
+_BUFFERS = re.compile(r"^fp-frames-(?P<host>.+)-(?P<pid>\d+)-[a-z0-9_]+$")  # mkdtemp's suffix has no "-"
 
 
-def _remove_orphans(where: str):
-    """Buffer folders whose process is gone (killed before its shutdown) hold RAM on a RAM disk until
-    reboot: remove them (only this host's, by pid)."""
-    for name in os.listdir(where):
-        if not name.startswith(_PREFIX):
-            continue
-        pid = name[len(_PREFIX) :].split("-", 1)[0]
-        if pid.isdigit() and not _alive(int(pid)):
-            shutil.rmtree(os.path.join(where, name), ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's, alive
-        return True
-    return True
+def buffer_prefix(pid: int) -> str:
+    """The name a WriterProcesses' buffer folder starts with: host and pid, so that a later start
+    removes the folders of killed runs (fpjax.base.stale), which would hold RAM on a RAM disk."""
+    return f"fp-frames-{stale.HOST}-{pid}-"
 
 
 def _load(path):
@@ -122,8 +110,8 @@ class WriterProcesses:
             raise ValueError(f"WriterProcesses needs n >= 1, got {n}")
         ctx = multiprocessing.get_context("spawn")  # JAX in this process: forking it is unsafe
         ram = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
-        _remove_orphans(ram or tempfile.gettempdir())
-        self._dir = tempfile.mkdtemp(prefix=f"{_PREFIX}{os.getpid()}-", dir=ram)
+        stale.remove_stale_temps(ram or tempfile.gettempdir(), _BUFFERS)
+        self._dir = tempfile.mkdtemp(prefix=buffer_prefix(os.getpid()), dir=ram)
         self._disk_dir = None  # where buffers go when the RAM disk is short (a container's 64 MB /dev/shm)
         self._names = itertools.count()
         self.written: list[str] = []
@@ -161,9 +149,9 @@ class WriterProcesses:
         while True:
             item = q.get()
             try:
-                if item is None or dead:
-                    if item is None:
-                        return
+                if item is None:
+                    return
+                if dead:  # its commands are consumed so that join() returns; the error is on record
                     continue
                 while conn.poll():
                     self._note(p, conn.recv())
@@ -206,8 +194,8 @@ class WriterProcesses:
         where = self._dir
         if st.f_bavail * st.f_frsize < 2 * need + (64 << 20):
             if self._disk_dir is None:
-                _remove_orphans(tempfile.gettempdir())
-                self._disk_dir = tempfile.mkdtemp(prefix=f"{_PREFIX}{os.getpid()}-")
+                stale.remove_stale_temps(tempfile.gettempdir(), _BUFFERS)
+                self._disk_dir = tempfile.mkdtemp(prefix=buffer_prefix(os.getpid()))
             where = self._disk_dir
         path = os.path.join(where, f"{next(self._names)}.npy")
         return np.lib.format.open_memmap(path, "w+", np.float32, (n_frames, 96, 160))
