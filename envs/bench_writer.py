@@ -24,7 +24,6 @@ import tempfile
 import time
 
 import jax
-import numpy as np
 
 from envs import generate
 from fpjax.base import cli, mcap_shards
@@ -59,7 +58,7 @@ def record(cfg: generate.GenerateConfig) -> list[tuple]:
     def keep(buf, buf_start, pairs, id_base):
         batches.append(({k: v.copy() for k, v in buf.items()}, buf_start, pairs.copy(), id_base))
 
-    generate.run_segment(cfg, 0, lambda n: fn, mesh, None, lambda c: None, on_buffer=keep)
+    generate.run_segment(cfg, 0, lambda n: fn, mesh, keep, lambda c: None)
     return batches
 
 
@@ -68,10 +67,9 @@ def _in_process(cfg, batches, out_dir) -> float:
     with mcap_shards.ShardWriter(
         out_dir, 1 << 40, _meta(cfg), shard_index=0, frame_dt_ns=cfg.frame_dt_ns
     ) as w:
-        for buf, start, pairs, id_base in batches:
-            steps = start + pairs[:, :1] + cfg.frame_stride * np.arange(generate.FUTURE + 1)
-            rows = generate.assemble(buf, pairs, cfg, id_base, cfg.worlds)
-            w.add(rows, (start + pairs[:, 0]) * cfg.step_ns, steps * cfg.worlds + pairs[:, 1:])
+        sink = generate.RowsSink(cfg, w.add)
+        for batch in batches:
+            sink(*batch)
     return time.perf_counter() - t
 
 

@@ -234,12 +234,11 @@ def _shard_worlds(tree, mesh):
     return jax.device_put(tree, sharding)
 
 
-def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress, on_buffer=None):
-    """Fly one segment; `on_samples(rows, stamp_ns, frame_keys, true_depth)` receives sample batches,
-    each sample's simulation time in ns, its frames' keys (the frame's step in the segment and its
-    world slot: equal keys, the same render) and (level 1) their true depth, else None; None: only
-    count them. `on_buffer(buf, buf_start, pairs, id_base)`, if given, gets the step records instead
-    (`ProcessSink`). Returns episode counts."""
+def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, on_progress):
+    """Fly one segment; `on_samples(buf, buf_start, pairs, id_base)` receives each chunk's buffered
+    step records (row r is step buf_start + r) with the (row, world) pairs that make samples
+    (`select_samples`) and the segment's episode-id base: `ProcessSink` writes them, `RowsSink`
+    assembles them into DESIGN rows; None: only count them. Returns episode counts."""
     key = scenes.stream_key(cfg.seed, cfg.scene_set, GENERATOR_STREAM, jax.process_index(), segment)
     k_reset, k_run = jax.random.split(key)
     state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
@@ -270,14 +269,8 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
         pairs = select_samples(buf["episode"], buf_start, cfg)
         if len(pairs):
             counts["samples"] += len(pairs)
-            if on_buffer is not None:
-                on_buffer(buf, buf_start, pairs, id_base)
-            elif on_samples is not None:  # None: count only (write=False); assembly is the writer's cost
-                stamp_ns = (buf_start + pairs[:, 0]) * cfg.step_ns  # pairs are sorted by step
-                steps = buf_start + pairs[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
-                keys = steps * cfg.worlds + pairs[:, 1:]
-                true = buf["depth_true"][steps - buf_start, pairs[:, 1:]] if cfg.stereo else None
-                on_samples(assemble(buf, pairs, cfg, id_base, cfg.worlds), stamp_ns, keys, true)
+            if on_samples is not None:  # None: count only (write=False); assembly is the writer's cost
+                on_samples(buf, buf_start, pairs, id_base)
         # Steps whose future window is not complete yet carry over to the next chunk.
         cut = max(buf["episode"].shape[0] - cfg.window, 0)
         buf = {k: v[cut:] for k, v in buf.items()}
@@ -329,6 +322,28 @@ def segments_written(out_dir: str, process_index: int, per_segment: int = 1) -> 
     return [j for j in segments if all(j * per_segment + p in done for p in range(per_segment))]
 
 
+def stamps_and_keys(cfg: GenerateConfig, buf_start: int, pairs_Nx2: np.ndarray):
+    """-> (each sample's simulation time in ns, its 9 frames' steps in the segment (N, 9), their keys
+    (N, 9): step and world slot, equal keys the same render)."""
+    stamp_ns = (buf_start + pairs_Nx2[:, 0]) * cfg.step_ns  # pairs are sorted by step
+    steps = buf_start + pairs_Nx2[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
+    return stamp_ns, steps, steps * cfg.worlds + pairs_Nx2[:, 1:]
+
+
+class RowsSink:
+    """run_segment's on_samples as whole DESIGN rows: fn(rows, stamp_ns, frame_keys, true_depth), the
+    rows with each sample's 9-frame clip, its frames' keys and (level 1) their true depth, else None."""
+
+    def __init__(self, cfg: GenerateConfig, fn):
+        self.cfg, self.fn = cfg, fn
+
+    def __call__(self, buf: dict, buf_start: int, pairs_Nx2: np.ndarray, id_base: int):
+        cfg = self.cfg
+        stamp_ns, steps, keys = stamps_and_keys(cfg, buf_start, pairs_Nx2)
+        true = buf["depth_true"][steps - buf_start, pairs_Nx2[:, 1:]] if cfg.stereo else None
+        self.fn(assemble(buf, pairs_Nx2, cfg, id_base, cfg.worlds), stamp_ns, keys, true)
+
+
 class InProcessWriter:
     """ProcessSink's writer set for write_procs=1: one ShardWriter.add_frames behind a Background."""
 
@@ -346,7 +361,7 @@ class InProcessWriter:
 
 
 class ProcessSink:
-    """run_segment's on_buffer when writing: world slot b's samples go to writer b % n (n =
+    """run_segment's on_samples when writing: world slot b's samples go to writer b % n (n =
     write_procs processes, or this process's one writer), each distinct frame once, gathered straight
     into the buffer it travels in (not the 9 frames of every sample: most are shared)."""
 
@@ -356,9 +371,7 @@ class ProcessSink:
     def __call__(self, buf: dict, buf_start: int, pairs_Nx2: np.ndarray, id_base: int):
         cfg, n = self.cfg, len(self.writers)
         rows = assemble(buf, pairs_Nx2, cfg, id_base, cfg.worlds, depth=False)
-        stamp_ns = (buf_start + pairs_Nx2[:, 0]) * cfg.step_ns
-        steps = buf_start + pairs_Nx2[:, :1] + cfg.frame_stride * np.arange(FUTURE + 1)
-        keys = steps * cfg.worlds + pairs_Nx2[:, 1:]  # as in run_segment: (step, world slot)
+        stamp_ns, _, keys = stamps_and_keys(cfg, buf_start, pairs_Nx2)
         flat = {k: buf[k].reshape(-1, *buf[k].shape[2:]) for k in ("depth", "depth_true") if k in buf}
         for p in range(n):
             sel = np.flatnonzero(pairs_Nx2[:, 1] % n == p)
@@ -525,7 +538,7 @@ def main(cfg: GenerateConfig) -> dict:
             if cfg.write:  # distinct frames once, to the processes or to this process's writer
                 sink = ProcessSink(cfg, procs if procs is not None else InProcessWriter(background))
             try:
-                counts = run_segment(cfg, segment, chunk_fn, mesh, None, progress, on_buffer=sink)
+                counts = run_segment(cfg, segment, chunk_fn, mesh, sink, progress)
             except BaseException:
                 if writer:
                     finish(writer, background, ok=False)

@@ -44,7 +44,8 @@ def test_generate_then_read_identical_and_resume(tmp_path):
 
     def fly(seg):  # -> [(rows, stamp_ns)] per batch
         calls = []
-        generate.run_segment(cfg, seg, chunk_fn, mesh, lambda *a: calls.append(a), lambda c: None)
+        rows = generate.RowsSink(cfg, lambda *a: calls.append(a))
+        generate.run_segment(cfg, seg, chunk_fn, mesh, rows, lambda c: None)
         return calls
 
     stamps = []
