@@ -465,10 +465,10 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
             if at_log or last:
                 skipped_now = int(state.skipped)
                 if skipped_now > skipped_seen:  # a step between log lines was skipped: put it on record
-                    _log_skipped(log, pending[:-1], desc, getattr(step_fn, "grad_leaf_names", []))
+                    _log_skipped(log, pending[:-1], desc, step_fn.grad_leaf_names)
                 pending, skipped_seen = [], skipped_now
                 host = _to_host(metrics)
-                _bad_leaf(host, getattr(step_fn, "grad_leaf_names", []))
+                _bad_leaf(host, step_fn.grad_leaf_names)
                 host["step"] = done
                 host["skipped_total"] = skipped_now
                 host["wall_s"] = round(time.perf_counter() - t_start, 3)  # since this invocation's start

@@ -159,7 +159,7 @@ def value_problem(arrays: dict, row: str = "row") -> str | None:
         if bad_rows.size:
             r = int(bad_rows[0])
             values = np.asarray(arr[r], np.float64).ravel()
-            v = values[~(np.isfinite(values) & ((values >= 0) | (not nonneg)))][0]
+            v = values[_bad(values, nonneg)][0]
             what = "non-finite or negative" if nonneg else "non-finite"
             return f"{key!r}: {bad_rows.size} {row}(s) with {what} values, the first {row} {r} (value {v})"
     return None
@@ -174,12 +174,21 @@ def _bad_rows(arr, nonneg: bool, chunk: int = 4096) -> np.ndarray:
         a = np.asarray(arr[start : start + chunk])
         if not a.size:
             continue
-        lo, hi = a.min(), a.max()
-        if (lo >= 0 if nonneg else lo > -np.inf) and hi < np.inf:
-            continue
-        ok = np.isfinite(a) & (a >= 0) if nonneg else np.isfinite(a)
-        out.append(start + np.flatnonzero(~ok.reshape(len(a), -1).all(axis=1)))
+        if not _passes(a, nonneg):
+            out.append(start + np.flatnonzero(_bad(a, nonneg).reshape(len(a), -1).any(axis=1)))
     return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+def _passes(a: np.ndarray, nonneg: bool) -> bool:
+    """No NaN, no inf (and with nonneg no negative) in `a`, by one min and one max: NaN fails both
+    comparisons. The fast path; `_bad` finds the culprits where it fails."""
+    lo, hi = a.min(), a.max()
+    return bool((lo >= 0 if nonneg else lo > -np.inf) and hi < np.inf)
+
+
+def _bad(a: np.ndarray, nonneg: bool) -> np.ndarray:
+    """Mask of the non-finite (with nonneg, also the negative) entries of `a`."""
+    return ~(np.isfinite(a) & (a >= 0)) if nonneg else ~np.isfinite(a)
 
 
 class _Frames(NamedTuple):
@@ -215,8 +224,8 @@ def _check_frames(known: dict, pics: _Frames):
             continue
         seen.add(key)
         for name, d in (("depth", pics.frames), ("true_depth", pics.true)):
-            if d is not None and not (d[f].min() >= 0 and d[f].max() < np.inf):
-                bad = d[f][~(np.isfinite(d[f]) & (d[f] >= 0))]
+            if d is not None and not _passes(d[f], nonneg=True):
+                bad = d[f][_bad(d[f], nonneg=True)]
                 raise ValueError(f"batch {name!r}: sample {i} frame {j} holds {bad.size} "
                                  f"non-finite or negative pixels (value {bad[0]})")  # fmt: skip
 
