@@ -4,10 +4,11 @@ Work is cut into segments: segment j resets every world slot from key fold_in(ro
 the training scene set's generator stream (envs.scenes: no evaluation scene comes from it),
 flies `segment_steps` replans with auto-reset, and becomes exactly one shard (fpjax.base.mcap_shards,
 written atomically), or with `write_procs` = n > 1 n shards, world slot b's samples in shard
-j * n + b % n, each written by a process of its own (fpjax.base.shard_procs: one Python process writes
-about 12 flight-h/min, the simulator makes 30 on an H100). A rerun counts this process's complete
-shards and resumes at the next segment whose shards are not all there, so nothing written is lost,
-and the data are identical to an uninterrupted run and, up to their split into files, for every n.
+j * n + b % n, each written by a process of its own (fpjax.base.shard_procs: one Python process
+writes far slower than the simulator flies on a GPU; envs.bench_writer measures it). A rerun counts
+this process's complete shards and resumes at the next segment whose shards are not all there, so
+nothing written is lost, and the data are identical to an uninterrupted run and, up to their split
+into files, for every n.
 
 A sample at replan step i (DESIGN.md table) is the observation at i, the expert's plan at i (its
 free points b3..b7 in the ego frame are the label), and the depth frames at i + 2k, k = 1..8 (0.2 s
@@ -70,7 +71,7 @@ class GenerateConfig:
     write: bool = True  # False: roll out and count only (benchmark)
     write_threads: int = 4  # segments' shards written side by side while the next segments fly
     # >1: each segment becomes write_procs shards, world slot b's samples in shard b % write_procs,
-    # each written by a process of its own (fpjax.base.shard_procs): one process writes ~12 flight-h/min
+    # each written by a process of its own (fpjax.base.shard_procs; envs.bench_writer times them)
     write_procs: int = 1
     env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
     expert: expertlib.ExpertConfig = expertlib.ExpertConfig()

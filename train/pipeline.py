@@ -188,7 +188,7 @@ class PipelineConfig:
     segments: int = 2  # shards per process: 2 x 1024 worlds x 300 replans = 17 flight-hours
     segment_steps: int = 300  # replans per world per shard (0.1 s each)
     sample_every: int = 3  # keep every n-th replan as a training sample
-    write_procs: int = 4  # envs.generate: shard-writer processes (one writes ~12 flight-h/min)
+    write_procs: int = 4  # envs.generate: shard-writer processes (one cannot keep up with the GPU)
     generate_timeout_s: float = 420.0
     # Level-1 data: envs.generate --level=1 --stereo=true (D455 stereo depth, matched on the host's
     # cores), mixed in by the pyramid's weights. The paper's 8 flight-hours: 1024 worlds x 3 segments.

@@ -167,8 +167,8 @@ def value_problem(arrays: dict, row: str = "row") -> str | None:
 
 def _bad_rows(arr, nonneg: bool, chunk: int = 4096) -> np.ndarray:
     """Rows of `arr` holding a non-finite (or, with nonneg, a negative) value. Chunked so that a
-    memory-mapped frame file is checked without loading it whole; a chunk whose min and max pass (NaN
-    fails both comparisons) costs two reductions, about 10 GB/s, so the writer's check is ~1 % of it."""
+    memory-mapped frame file is checked without loading it whole; a chunk that `_passes` costs two
+    reductions."""
     out = []
     for start in range(0, len(arr), chunk):
         a = np.asarray(arr[start : start + chunk])
@@ -214,8 +214,8 @@ class _Frames(NamedTuple):
 
 def _check_frames(known: dict, pics: _Frames):
     """Refuse (ValueError) a batch before any of it is written if a frame not in `known` (the open
-    shard's frames, checked when they came) holds a non-finite value or a negative depth. Each new
-    frame costs one min and one max (~5 us, a few % of the writer's work per frame; NaN fails both)."""
+    shard's frames, checked when they came) holds a non-finite value or a negative depth. Only new
+    frames are looked at, each by `_passes`: the 9-fold clips of a batch would cost the writer far more."""
     seen = set()
     for i, j in np.ndindex(*pics.index.shape):
         f = pics.index[i, j]
