@@ -1,11 +1,11 @@
 """Shard writers in processes of their own, so that writing scales with cores.
 
-One Python process writes far fewer flight-hours of depth per minute than the simulator flies on a GPU
-(`mcap_shards.ShardWriter`: the message encoding holds the GIL, so writer threads do not add up; `python
--m envs.bench_writer` measures both ways). `WriterProcesses(n)` starts n spawned processes, each owning
-at most one open ShardWriter at a time; envs.generate hands process p the samples of its world slots
-(slot b to process b % n: no frame is shared between their shards), each distinct frame once
-(`ShardWriter.add_frames`).
+One Python process writes far fewer flight-hours of depth per minute than the simulator flies on a
+GPU (`mcap_shards.ShardWriter`: the message encoding holds the GIL, so writer threads do not add up;
+`python -m envs.bench_writer` measures both ways). `WriterProcesses(n)` starts n spawned processes,
+each owning at most one open ShardWriter at a time; envs.generate hands process p the samples of its
+world slots (slot b to process b % n: no frame is shared between their shards), each distinct frame
+once (`ShardWriter.add_frames`).
 
 Frames travel through files on a RAM disk (/dev/shm where there is one, else the temp directory):
 `frames_buffer(F)` hands out a memory-mapped (F, 96, 160) array the caller fills in place (the one
