@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import os
 import shutil
 import sys
@@ -26,7 +25,7 @@ import time
 import jax
 
 from envs import generate
-from fpjax.base import cli, mcap_shards
+from fpjax.base import cli, mcap_shards, results_io
 from fpjax.base.shard_procs import WriterProcesses
 from fpjax.mesh import local_world_mesh
 
@@ -62,23 +61,16 @@ def record(cfg: generate.GenerateConfig) -> list[tuple]:
     return batches
 
 
-def _in_process(cfg, batches, out_dir) -> float:
+def _in_process(cfg, batches, out_dir, distinct: bool) -> float:
+    """One in-process writer fed 9-frame rows (RowsSink) or distinct frames (ProcessSink)."""
     t = time.perf_counter()
     with mcap_shards.ShardWriter(
         out_dir, 1 << 40, _meta(cfg), shard_index=0, frame_dt_ns=cfg.frame_dt_ns
     ) as w:
-        sink = generate.RowsSink(cfg, w.add)
-        for batch in batches:
-            sink(*batch)
-    return time.perf_counter() - t
-
-
-def _in_process_frames(cfg, batches, out_dir) -> float:
-    t = time.perf_counter()
-    with mcap_shards.ShardWriter(
-        out_dir, 1 << 40, _meta(cfg), shard_index=0, frame_dt_ns=cfg.frame_dt_ns
-    ) as w:
-        sink = generate.ProcessSink(cfg, generate.InProcessWriter(w.add_frames))
+        if distinct:
+            sink = generate.ProcessSink(cfg, generate.InProcessWriter(w.add_frames))
+        else:
+            sink = generate.RowsSink(cfg, w.add)
         for batch in batches:
             sink(*batch)
     return time.perf_counter() - t
@@ -117,8 +109,8 @@ def main(cfg: BenchWriterConfig) -> list[dict]:
     print(f"{samples} samples ({flight_h:.3f} flight-h)\n{'writer':>16} {'wall s':>8} {'flight-h/min':>13} "
           f"{'vs baseline':>12}")  # fmt: skip
     rows = []
-    base = _in_process(gen, batches, os.path.join(root, "in_process"))
-    frames = _in_process_frames(gen, batches, os.path.join(root, "in_process_frames"))
+    base = _in_process(gen, batches, os.path.join(root, "in_process"), distinct=False)
+    frames = _in_process(gen, batches, os.path.join(root, "in_process_frames"), distinct=True)
     for name, wall in [("in process", base), ("in process, frames", frames)] + [
         (f"{n} processes", _processes(gen, batches, os.path.join(root, f"procs{n}"), n)) for n in cfg.procs
     ]:
@@ -128,28 +120,18 @@ def main(cfg: BenchWriterConfig) -> list[dict]:
     if not cfg.out_dir:
         shutil.rmtree(root, ignore_errors=True)
     if cfg.json:
-        from envs.stereo_check import _commit
-
         result = {
             "benchmark": "envs.bench_writer (shard writing alone, the same expert samples on every row)",
             "command": " ".join(["python -m envs.bench_writer"] + sys.argv[1:]),
-            "commit": _commit(),
+            "commit": results_io.git_commit(),
             "device": f"{jax.devices()[0].device_kind}, {os.cpu_count()} host cores",
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "samples": samples,
             "flight_hours": flight_h,
             "rows": rows,
         }
-        _write_json(cfg.json, result)
+        results_io.write_json_atomic(cfg.json, result)
     return rows
-
-
-def _write_json(path: str, obj) -> None:
-    """Atomically: a temp file, then rename."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

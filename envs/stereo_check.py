@@ -16,9 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
-import os
-import subprocess
 import sys
 
 import jax
@@ -28,6 +25,7 @@ import numpy as np
 from envs import camera, forest, scenes, sensing_fit
 from envs.depth_stats import edge_mask, statistics  # noqa: F401  (edge_mask: this module's API too)
 from envs.stereo import StereoConfig, ir_pair_batch, stereo_from_ir_batch, truth_from_z
+from fpjax.base import results_io
 
 STEREO_STREAM = 0x57E0  # scenes.stream_key path of this module's poses: far from generate/dagger streams
 
@@ -80,16 +78,6 @@ def random_poses(key, cfg: RunConfig):
 
     pos, rot = jax.vmap(pose)(s)
     return worlds, pos, rot
-
-
-def _commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10
-        )
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def _figure(path: str, stereo_hxw, truth_hxw, stats: dict, max_range: float) -> str:
@@ -168,7 +156,7 @@ def main(cfg: RunConfig) -> dict:
         "command": " ".join(["python -m envs.stereo_check"] + sys.argv[1:]),
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "device": "CPU" if dev.platform == "cpu" else dev.device_kind,
-        "commit": _commit(),
+        "commit": results_io.git_commit(),
         "frames": cfg.frames,
         "scene_set": cfg.scene_set,
         "config": dataclasses.asdict(cfg),
@@ -183,10 +171,7 @@ def main(cfg: RunConfig) -> dict:
     }
     if cfg.fit_noise:
         result["noise_model"] = noise_model_record(stereo_b, truth_b, stats, sc.max_range)
-    os.makedirs(os.path.dirname(cfg.out) or ".", exist_ok=True)
-    with open(cfg.out + ".tmp", "w") as f:
-        json.dump(result, f, indent=1)
-    os.replace(cfg.out + ".tmp", cfg.out)
+    results_io.write_json_atomic(cfg.out, result)
     if cfg.figure:
         result["figure"] = _figure(cfg.figure, stereo_b[0], truth_b[0], stats, sc.max_range)
         print(f"stereo_check: {result['figure']}")

@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +21,7 @@ import numpy as np
 
 from fpjax import checkpoint, optim, vae
 from fpjax.base import cli
+from fpjax.base.results_io import write_json_atomic  # noqa: F401  (train.common.write_json_atomic: its callers')
 from train import data, loop
 
 STATS_FILE = "latent_stats.json"
@@ -103,17 +103,6 @@ def latest_params(run_dir: str, template_params, use_ema: bool = True):
     state = checkpoint.load(path, jax.eval_shape(state_of, template_params))
     params = optim.ema_params(state.opt) if use_ema else state.params
     return params, checkpoint.load_meta(path).config
-
-
-def write_json_atomic(path: str, obj) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 class FrozenVAE:
