@@ -95,6 +95,20 @@ def test_gpu_preset_keeps_the_time_boxes():
     assert {s.cfg.optim.warmup_frac for s in st.values() if hasattr(s.cfg, "optim")} == {0.1}
 
 
+def test_cpu_preset_budgets_every_training_stage_and_has_no_wall_limits(tmp_path):
+    cfg = dataclasses.replace(pipeline.PRESETS["cpu"], root=str(tmp_path))
+    stages = pipeline.plan(cfg)
+    st = {s.name: s for s in stages}
+    assert "phase2_bc" not in st and st["evaluate"].cfg.sensing == ("ideal", "realistic")
+    assert not any(s.timeout_s for s in stages)  # a CPU's speed varies: the budget's caps end stages
+    spend = pipeline.recipe_budget(cfg, stages)  # raises where the hour cannot hold the stages
+    assert set(spend.boxes) == {"vae", "distill", "phase1", "phase2", "phase2_agg1"}
+    # float32 on a CPU (bf16 matmuls are emulated there), the small WAM on the tiny VAE's latents
+    p2 = st["phase2"].cfg
+    assert p2.loop.compute_dtype == "float32" and p2.model.d_video == 128 and p2.loop.batch_size == 16
+    assert st["generate"].cfg.worlds == 64 and st["evaluate"].cfg.trials == 25
+
+
 def test_the_ablation_gets_the_rounds_measured_minutes(tmp_path):
     st = pipeline.plan(dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path)))
     done = {"phase2": {"wall_s": 999.0}, "dagger1": {"wall_s": 60.0}, "phase2_agg1": {"wall_s": 90.0},
