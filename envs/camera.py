@@ -190,18 +190,30 @@ def _score(support_fn, valid_N, cam_pos_x3, cam_R_3x3, cfg):
     return jnp.where(visible, near[None], INF)
 
 
+def score_cylinders(xy_Nx2, r_N, z_lo_N, z_hi_N, valid_N, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
+    """`_score` of vertical cylinders spanning z_lo..z_hi: (T, N), +inf where culled."""
+    support = lambda n: _support_cyl(n, xy_Nx2, r_N, z_lo_N, z_hi_N)  # noqa: E731
+    return _score(support, valid_N, cam_pos_x3, cam_R_3x3, cfg)
+
+
+def score_capsules(a_Kx3, b_Kx3, r_K, valid_K, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
+    """`_score` of capsules: (T, K), +inf where culled."""
+    return _score(lambda n: _support_capsule(n, a_Kx3, b_Kx3, r_K), valid_K, cam_pos_x3, cam_R_3x3, cfg)
+
+
+def score_boxes(center_Mx3, half_Mx3, yaw_M, valid_M, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
+    """`_score` of yawed boxes: (T, M), +inf where culled."""
+    return _score(lambda n: _support_box(n, center_Mx3, half_Mx3, yaw_M), valid_M, cam_pos_x3, cam_R_3x3, cfg)
+
+
 def cull(world: World, cam_pos_x3, cam_R_3x3, cfg: CameraConfig):
     """`_score` of every tree, box and capsule for every tile: (T, N), (T, M), (T, K), +inf where culled."""
     trees, zeros = world.trees_Nx3, jnp.zeros_like(world.trees_Nx3[:, 2])
-    score_t = _score(
-        lambda n: _support_cyl(n, trees[:, :2], trees[:, 2], zeros, zeros + world.tree_h),
-        world.tree_valid_N,
-        cam_pos_x3,
-        cam_R_3x3,
-        cfg,
+    score_t = score_cylinders(
+        trees[:, :2], trees[:, 2], zeros, zeros + world.tree_h, world.tree_valid_N, cam_pos_x3, cam_R_3x3, cfg
     )
     ctr, half, yaw = world.box_center_Mx3, world.box_half_Mx3, world.box_yaw_M
-    score_b = _score(lambda n: _support_box(n, ctr, half, yaw), world.box_valid_M, cam_pos_x3, cam_R_3x3, cfg)
+    score_b = score_boxes(ctr, half, yaw, world.box_valid_M, cam_pos_x3, cam_R_3x3, cfg)
     a, b, r = world.cap_a_Kx3, world.cap_b_Kx3, world.cap_r_K
-    score_c = _score(lambda n: _support_capsule(n, a, b, r), world.cap_valid_K, cam_pos_x3, cam_R_3x3, cfg)
+    score_c = score_capsules(a, b, r, world.cap_valid_K, cam_pos_x3, cam_R_3x3, cfg)
     return score_t, score_b, score_c

@@ -14,6 +14,7 @@ Shapes: B worlds (episodes), S steps.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -26,7 +27,7 @@ import numpy as np
 
 from envs import env as envlib
 from envs import expert as expertlib
-from envs import forest, quadrotor, scenery
+from envs import forest, quadrotor, scenery, visibility
 from envs import guide as guidelib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
@@ -69,9 +70,13 @@ def expert_plan_batch(state: envlib.State, key, ecfg: expertlib.ExpertConfig, fi
         state.plan_valid[:, None], bz.acceleration(state.plan_8x3, cfg.replan_dt, cfg.horizon_s), 0.0
     )
     keys = jax.random.split(key, qs.pos_x3.shape[0])
+    world = state.world
+    if ecfg.sensing_limited:
+        seen = functools.partial(visibility.seen_world, cam=cfg.camera, near_m=ecfg.near_m)
+        world = jax.vmap(seen)(world, qs.pos_x3, qs.quat_x4)
     plan = jax.vmap(expertlib.plan, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, 0, None, None if fields is None else 0))
     ctrl_w, info = plan(
-        state.world, qs.pos_x3, qs.vel_x3, a0, state.world.goal_x3, state.speed_cmd,
+        world, qs.pos_x3, qs.vel_x3, a0, state.world.goal_x3, state.speed_cmd,
         state.plan_8x3, state.plan_valid, keys, ecfg, fields,
     )  # fmt: skip
     return jax.vmap(sv.world_to_ego_points)(ctrl_w, qs.pos_x3, sv.yaw_of_quat(qs.quat_x4)), info

@@ -64,11 +64,18 @@ class ExpertConfig:
     # expert; train.evaluate turns it on for the indoor expert row.
     guide: bool = False
     guide_grid: guidelib.GuideConfig = guidelib.GuideConfig()
+    # Plan against only the obstacles the drone's depth camera could see from the replan pose, or
+    # within near_m of it (envs.visibility): labels a student of that frame could learn. Applied by
+    # envs.closed_loop.expert_plan_batch, which knows the camera; off: every obstacle.
+    sensing_limited: bool = False
+    near_m: float = 1.0
 
     def __post_init__(self):
         for name in ("horizon_s", "replan_dt", "drone_radius", "a_max", "brake_acc"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExpertConfig.{name}={getattr(self, name)!r} must be > 0")
+        if self.near_m < 0:
+            raise ValueError(f"ExpertConfig.near_m={self.near_m!r} must be >= 0")
         if self.n_yaw < 1 or self.n_samples < 4:
             raise ValueError(f"ExpertConfig.n_yaw={self.n_yaw}, n_samples={self.n_samples} are too small")
 

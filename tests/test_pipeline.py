@@ -109,6 +109,18 @@ def test_cpu_preset_budgets_every_training_stage_and_has_no_wall_limits(tmp_path
     assert st["generate"].cfg.worlds == 64 and st["evaluate"].cfg.trials == 25
 
 
+def test_the_sensing_limited_teacher_labels_every_level_and_round_and_is_flown(tmp_path):
+    cfg = dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path), expert_sensing_limited=True)
+    st = _stages(cfg)
+    teachers = [st[n].cfg.expert for n in ("generate", "generate_rich", "dagger1", "dagger2")]
+    assert all(t.sensing_limited for t in teachers) and "expert_fov" in st["evaluate"].cfg.planners
+    plain = _stages(dataclasses.replace(cfg, expert_sensing_limited=False))
+    assert (
+        not plain["generate"].cfg.expert.sensing_limited and not plain["dagger1"].cfg.expert.sensing_limited
+    )
+    assert "expert_fov" not in plain["evaluate"].cfg.planners
+
+
 def test_the_ablation_gets_the_rounds_measured_minutes(tmp_path):
     st = pipeline.plan(dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path)))
     done = {"phase2": {"wall_s": 999.0}, "dagger1": {"wall_s": 60.0}, "phase2_agg1": {"wall_s": 90.0},

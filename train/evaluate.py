@@ -57,9 +57,12 @@ from envs import expert as expertlib
 from train import common, flight_mcap, stats
 from train.bench import call_seconds
 
-ALL_PLANNERS = ("flowpilot", "flowpilot_bc", "depth_frozen", "action_only", "expert", "yopo", "ego")
+DEFAULT_PLANNERS = ("flowpilot", "flowpilot_bc", "depth_frozen", "action_only", "expert", "yopo", "ego")
+# expert_fov: the expert planning on the obstacles its camera could see (envs.visibility), the
+# teacher of `envs.generate --expert.sensing_limited=true`.
+ALL_PLANNERS = DEFAULT_PLANNERS + ("expert_fov",)
 SENSING = ("ideal", "realistic")
-PRIVILEGED = ("expert",)  # reads the world itself: flown on ideal sensing only
+PRIVILEGED = ("expert", "expert_fov")  # read the world itself: flown on ideal sensing only
 # Forests unlike any training world (envs.generate flies sparsity 10, trunk radius 0.15-0.30 m): denser
 # than the grid's densest cell, trunks thinner than the thinnest, trunks thicker than the thickest.
 GENERALISATION = {
@@ -78,7 +81,7 @@ class EvalConfig:
     action_only_run: str = ""  # empty: the action_only planner is skipped
     bc_run: str = ""  # the flowpilot_bc planner's train.phase2 run; empty: skipped
     distill_run: str = ""  # empty: V_c from the VAE encoder
-    planners: tuple[str, ...] = ALL_PLANNERS
+    planners: tuple[str, ...] = DEFAULT_PLANNERS
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     sparsities: tuple[float, ...] = (10.0, 15.0)
     generalisation: tuple[str, ...] = tuple(GENERALISATION)  # forests unlike training's; empty: none
@@ -163,6 +166,8 @@ def make_planners(cfg: EvalConfig) -> dict:
                 out[name] = (pol.planner(), pol)
         elif name == "expert":
             out[name] = (closed_loop.expert_planner(expertlib.ExpertConfig()), None)
+        elif name == "expert_fov":
+            out[name] = (closed_loop.expert_planner(expertlib.ExpertConfig(sensing_limited=True)), None)
         elif name == "yopo":
             out[name] = (yopo.planner(), None)
         elif name == "ego":

@@ -188,6 +188,9 @@ class PipelineConfig:
     segments: int = 2  # shards per process: 2 x 1024 worlds x 300 replans = 17 flight-hours
     segment_steps: int = 300  # replans per world per shard (0.1 s each)
     sample_every: int = 3  # keep every n-th replan as a training sample
+    # The teacher of the data and of the aggregation rounds' labels plans against only what the depth
+    # camera could see (envs.visibility; the evaluation then also flies it, as expert_fov).
+    expert_sensing_limited: bool = False
     write_procs: int = 4  # envs.generate: shard-writer processes (one cannot keep up with the GPU)
     generate_timeout_s: float = 420.0
     # Level-1 data: envs.generate --level=1 --stereo=true (D455 stereo depth, matched on the host's
@@ -365,6 +368,8 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         generate.PRESETS[p], out_dir=path("data"), worlds=cfg.worlds, segments=cfg.segments,
         segment_steps=cfg.segment_steps, sample_every=cfg.sample_every, write_procs=cfg.write_procs,
     )  # fmt: skip
+    teacher = dataclasses.replace(gen.expert, sensing_limited=cfg.expert_sensing_limited)
+    gen = dataclasses.replace(gen, expert=teacher)
     gen_l1 = None if not cfg.level1_segments else dataclasses.replace(
         gen, out_dir=path("data_l1"), level=1, stereo=True, worlds=cfg.level1_worlds,
         segments=cfg.level1_segments, chunk_steps=10, env=_scene_env(gen.env, cfg.level1_scene),
@@ -392,7 +397,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
             dagger.PRESETS["quick" if p == "quick" else "base"], policy_run=policy_run,
             distill_run=path("distill"), out_dir=path(f"data_agg{r}"), round=r,
             beta=cfg.dagger_beta * cfg.dagger_beta_decay ** (r - 1), worlds=cfg.dagger_worlds, segments=1,
-            samples_per_segment=cfg.dagger_samples,
+            samples_per_segment=cfg.dagger_samples, expert=teacher,
         )  # fmt: skip
         agg_data = dataclasses.replace(agg_data, sim=(*agg_data.sim, collect.out_dir))
         train_r = _train_cfg(p2_base, cfg, path(f"phase2_agg{r}"), cfg.dagger_train, agg_data,
@@ -427,7 +432,8 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
                     init_from=path("phase2"))  # fmt: skip
     with_bc = cfg.bc_ablation and cfg.dagger_rounds > 0
     planners = ("flowpilot", "flowpilot_bc") if with_bc else ("flowpilot",)
-    planners += ("depth_frozen", "expert", "yopo", "ego") + (("action_only",) if cfg.with_action_only else ())
+    planners += ("depth_frozen", "expert") + (("expert_fov",) if cfg.expert_sensing_limited else ())
+    planners += ("yopo", "ego") + (("action_only",) if cfg.with_action_only else ())
     ev = dataclasses.replace(
         evaluate.PRESETS["quick" if p == "quick" else "default"], flowpilot_run=policy_run,
         bc_run=bc.run_dir if with_bc else "", distill_run=path("distill"), trials=cfg.trials,
