@@ -421,6 +421,18 @@ def config_json(cfg) -> str:
 
 
 _ABSENT = object()  # a field only one side has (another code version): counts as a change
+# Fields added to the config after data were first written, each with the value that writes what
+# shards from before it hold: a shard's config without the field reads as that value.
+ADDED_FIELDS = {"write_procs": 1, "expert.sensing_limited": False, "expert.near_m": 1.0}
+
+
+def with_added_fields(old: dict, new: dict) -> dict:
+    """A shard's recorded config (nested) with the ADDED_FIELDS that `new` has and it lacks, flattened."""
+    flat, now = _flatten(old), _flatten(new)
+    for key, value in ADDED_FIELDS.items():
+        if key in now and key not in flat:
+            flat[key] = value
+    return flat
 
 
 def _shown(value) -> str:
@@ -444,10 +456,8 @@ def check_out_dir(cfg):
     shards = mcap_shards.list_complete_shards(cfg.out_dir)
     if not shards:
         return
-    old = json.loads(mcap_shards.read_shard_metadata(shards[0])["config"])
-    if hasattr(cfg, "write_procs"):
-        old.setdefault("write_procs", 1)  # shards from before the field: one shard per segment
-    changes = config_changes(old, json.loads(config_json(cfg)))
+    old, new = json.loads(mcap_shards.read_shard_metadata(shards[0])["config"]), json.loads(config_json(cfg))
+    changes = config_changes(with_added_fields(old, new), new)
     if changes:
         raise OutDirMismatch(
             f"{cfg.out_dir} holds shards generated with another config (e.g. {shards[0]}); "

@@ -1,6 +1,7 @@
 """envs.generate: generate-then-read identity, sample windows, resume; the expert flies closed loop."""
 
 import dataclasses
+import json
 import os
 
 import jax
@@ -133,6 +134,28 @@ def test_config_changes_names_absent_fields():
         "env.gone: true -> (absent)",
         "env.new: (absent) -> 0.5",
     ]
+
+
+def test_fields_added_later_read_as_the_value_old_shards_were_written_with():
+    new = json.loads(generate.config_json(generate.PRESETS["quick"]))
+    old = json.loads(generate.config_json(generate.PRESETS["quick"]))
+    for key in ("sensing_limited", "near_m"):
+        del old["expert"][key]
+    del old["write_procs"]
+    assert generate.config_changes(generate.with_added_fields(old, new), new) == []
+    new["expert"]["sensing_limited"] = True  # a teacher that writes other data than the old shards'
+    new["write_procs"] = 4
+    assert generate.config_changes(generate.with_added_fields(old, new), new) == [
+        "expert.sensing_limited: false -> true",
+        "write_procs: 1 -> 4",
+    ]
+    # A field the new side lacks stays a change: nothing says what the old value wrote.
+    old["retired"] = 2
+    assert (
+        generate.config_changes(generate.with_added_fields(old, new), new)[0]
+        == "expert.sensing_limited: false -> true"
+    )
+    assert "retired: 2 -> (absent)" in generate.config_changes(generate.with_added_fields(old, new), new)
 
 
 def test_bad_config_names_the_field():
