@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import camera, closed_loop, expert, forest, quadrotor, visibility
+from envs import camera, closed_loop, expert, forest, label_gap, quadrotor, visibility
 from envs import env as envlib
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
@@ -138,3 +138,20 @@ def test_expert_plan_batch_plans_on_the_seen_world_only():
     assert np.all(np.isfinite(np.asarray(got)))
     n_seen, n_all = int(jnp.sum(seen_valid)), int(jnp.sum(state.world.tree_valid_N))
     assert 0 < n_seen < n_all
+
+
+def test_label_gap_counts_the_replans_whose_label_dodges_an_unseen_trunk():
+    cfg = envlib.EnvConfig()
+    clear = _world([(30.0, 9.0, 0.3)])  # far off the route: neither plan cares
+    hidden = _world([(7.5, 0.0, 0.3)])  # on the route, beyond the camera's range from the start
+    states = [envlib.reset(jax.random.key(i), cfg, world=w) for i, w in enumerate((clear, hidden))]
+    state = jax.tree.map(lambda *a: jnp.stack(a), *states)
+    speeds = jnp.array([8.0, 8.0])
+    state = dataclasses.replace(state, speed_cmd=speeds, obs=state.obs._replace(speed_cmd=speeds))
+    gap, live = jax.jit(lambda s, k: label_gap.gaps(s, k, expert.ExpertConfig(), 8))(state, jax.random.key(0))
+    gap, live = np.asarray(gap), np.asarray(live)
+    assert live.all() and np.all(gap[:, 0] == 0.0) and gap[:, 1].max() > 0.3
+    rows = label_gap.summary(gap, live, np.asarray(speeds), (8.0,), 0.3)
+    differ = gap[:, 1] > 0.3
+    assert rows["8"]["replans"] == 16 and rows["8"]["differ_fraction"] == pytest.approx(differ.sum() / 16)
+    assert rows["8"]["mean_gap_m_where_differ"] == pytest.approx(float(gap[differ, 1].mean()))
