@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 
 from fpjax import model as M
 from fpjax import optim
-from fpjax.base import cli
+from fpjax.base import cli, results_io
 from fpjax.mesh import maybe_initialize_distributed
 from train import budget, common, loop
 from train.budget import TrainBox
@@ -738,6 +738,10 @@ def main(cfg: PipelineConfig) -> dict:
 
         with open(results_path) as f:
             flight = eval_report.flight_json(json.load(f), stages, done)
+        # Provenance first (results/flight.json's layout): what made these figures, from which code.
+        command = "python -m train.pipeline " + " ".join(sys.argv[1:])
+        date = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        flight = {"commit": results_io.git_commit(), "command": command, "date": date, **flight}
         rich_path = os.path.join(cfg.root, "eval_rich", "results.json")
         if done.get("evaluate_rich", {}).get("status") == "ok" and os.path.isfile(rich_path):
             with open(rich_path) as f:
