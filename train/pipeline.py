@@ -248,12 +248,13 @@ _QUICK_BOXES = dict(
 PRESETS = {
     "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
-    # An hour of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
-    # the tiny VAE and encoder, 1.07 flight-hours of expert data, one aggregation round, and a test
-    # grid of 25 trials x 2 speeds x 2 sparsities under both sensing profiles.
+    # 75 minutes of a CPU workstation (sized on 2 cores, where the latents stage alone takes 13): the
+    # base hyperparameters on the small WAM and the tiny VAE and encoder, 1.07 flight-hours of expert
+    # data, one aggregation round, and a test grid of 25 trials x 2 speeds x 2 sparsities under both
+    # sensing profiles.
     "cpu": PipelineConfig(
         root="runs/cpu",
-        minutes=60.0,
+        minutes=75.0,
         collect_minutes=3.0,
         eval_minutes=14.0,
         model="small",
