@@ -56,8 +56,8 @@ def seen_masks(world: World, pos_x3, quat_x4, cam: cameralib.CameraConfig, near_
         world.box_center_Mx3, world.box_half_Mx3, world.box_yaw_M, world.box_valid_M, cam_pos, cam_R, cam
     )
     # Distance from the drone to each obstacle's surface, for the ones beside it: horizontal for
-    # trunks (they stand from the ground up), an upper bound for boxes (centre distance less the half
-    # diagonal), exact for capsules.
+    # trunks (they stand from the ground up), a lower bound for boxes (centre distance less the half
+    # diagonal: no box within near_m is missed), exact for capsules.
     d_tree = jnp.linalg.norm(trees[:, :2] - pos_x3[:2], axis=-1) - trees[:, 2]
     d_box = jnp.linalg.norm(world.box_center_Mx3 - pos_x3, axis=-1) - jnp.linalg.norm(
         world.box_half_Mx3, axis=-1

@@ -365,12 +365,12 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     sim = (path("data"),) + ((path("data_rich"),) if cfg.rich_segments else ())
     data = common.DataConfig(sim=sim, photoreal=level1, cache_dir=path("cache"))
     model = M.PRESETS[cfg.model]
+    gen_base = generate.PRESETS[p]
+    teacher = dataclasses.replace(gen_base.expert, sensing_limited=cfg.expert_sensing_limited)
     gen = dataclasses.replace(
-        generate.PRESETS[p], out_dir=path("data"), worlds=cfg.worlds, segments=cfg.segments,
+        gen_base, out_dir=path("data"), worlds=cfg.worlds, segments=cfg.segments, expert=teacher,
         segment_steps=cfg.segment_steps, sample_every=cfg.sample_every, write_procs=cfg.write_procs,
     )  # fmt: skip
-    teacher = dataclasses.replace(gen.expert, sensing_limited=cfg.expert_sensing_limited)
-    gen = dataclasses.replace(gen, expert=teacher)
     gen_l1 = None if not cfg.level1_segments else dataclasses.replace(
         gen, out_dir=path("data_l1"), level=1, stereo=True, worlds=cfg.level1_worlds,
         segments=cfg.level1_segments, chunk_steps=10, env=_scene_env(gen.env, cfg.level1_scene),
