@@ -15,6 +15,8 @@ free points b3..b7 in the ego frame are the label), and the depth frames at i + 
 apart over the 1.6 s horizon). It is kept only when those steps belong to the same episode; one in
 every `sample_every` steps is kept. Its ROS time in the shard is its step's simulation time since the
 segment's reset, i * replan_dt, shared by all worlds (fpjax.base.mcap_shards explains the clock).
+With `perturb` on (envs.perturb), bursts push some slots' executed plans off course; the labels stay
+the expert's, and a sample is kept only when no step of its window was perturbed.
 
 An out_dir holds one dataset: a rerun whose config differs from its shards' in a field that changes
 the data (anything outside RESUMABLE_FIELDS) is refused rather than appended.
@@ -40,6 +42,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
@@ -47,12 +50,15 @@ from jax.sharding import PartitionSpec as P
 from envs import camera, closed_loop, quadrotor, scenes
 from envs import env as envlib
 from envs import expert as expertlib
+from envs import perturb as perturblib
 from envs import stereo as d455lib
 from fpjax import bernstein as bz
 from fpjax.base import mcap_shards
 
 FUTURE = 8
 GENERATOR_STREAM = 0  # the expert's flights; train.dagger's rounds use streams 1, 2, ...
+PERTURB_STREAM = 0x5EED  # fold_in of a segment's key that gives its burst schedule (envs.perturb)
+COUNTS = ("episodes", "success", "collision", "steps", "samples", "perturbed_steps")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +81,9 @@ class GenerateConfig:
     write_procs: int = 1
     env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
     expert: expertlib.ExpertConfig = expertlib.ExpertConfig()
+    # Recovery data (envs.perturb): bursts that push the executed plan off course in a share of the
+    # world slots; samples whose window holds a burst step are dropped. Off by default.
+    perturb: perturblib.PerturbConfig = perturblib.PerturbConfig()
 
     def __post_init__(self):
         names = ("worlds", "segments", "segment_steps", "chunk_steps", "sample_every", "write_threads",
@@ -150,9 +159,11 @@ def _ir_record(state: envlib.State, key, d455: d455lib.StereoConfig) -> dict:
     return {"ir_left": u8(left), "ir_right": u8(right), "true_z": z.astype(np.float16)}
 
 
-def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig, d455=None):
+def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig, d455=None, perturb=None):
     """Plan with the expert for every world and advance; -> (new_state, record of the pre-step obs);
-    with `d455` (a StereoConfig) the record holds the stereo camera's images too."""
+    with `d455` (a StereoConfig) the record holds the stereo camera's images too; with `perturb`
+    (PerturbConfig, Schedule, segment step) the executed plan is the burst's where one is active, the
+    label the expert's own, and the record says which slots were perturbed."""
     if d455 is not None:
         key, k_ir = jax.random.split(key)
     ctrl_ego, info = closed_loop.expert_plan_batch(state, key, ecfg)
@@ -169,17 +180,38 @@ def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig, d455=Non
     }
     if d455 is not None:
         rec.update(_ir_record(state, k_ir, d455))
-    new = jax.vmap(envlib.step)(state, ctrl_ego)
+    executed = ctrl_ego
+    if perturb is not None:
+        pcfg, sched, step = perturb
+        active = perturblib.active_B(sched, step, pcfg)
+        executed = perturblib.apply(ctrl_ego, perturblib.offsets_Bx3(sched, step, pcfg), active)
+        rec["perturbed"] = active
+    new = jax.vmap(envlib.step)(state, executed)
     rec.update(done=new.status.done, success=new.status.success, collision=new.status.collision)
     return new, rec
 
 
-def make_chunk_fn(ecfg: expertlib.ExpertConfig, n_steps: int, d455=None):
-    def chunk(state, key):
-        step = lambda s, k: expert_step(s, k, ecfg, d455)  # noqa: E731
-        return jax.lax.scan(step, state, jax.random.split(key, n_steps))
+def make_chunk_fn(ecfg: expertlib.ExpertConfig, n_steps: int, d455=None, perturb=None):
+    """A jitted chunk of n_steps expert replans: chunk(state, key) -> (state, records); with `perturb`
+    (a PerturbConfig that is on) chunk(state, key, first_step, schedule), first_step the chunk's first
+    replan in the segment (the bursts' clock)."""
+    if perturb is None or not perturb.on:
 
-    return jax.jit(chunk)
+        def chunk(state, key):
+            step = lambda s, k: expert_step(s, k, ecfg, d455)  # noqa: E731
+            return jax.lax.scan(step, state, jax.random.split(key, n_steps))
+
+        return jax.jit(chunk)
+
+    def chunk_perturbed(state, key, first_step, sched):
+        def step(s, xs):
+            k, i = xs
+            return expert_step(s, k, ecfg, d455, (perturb, sched, i))
+
+        steps = first_step + jnp.arange(n_steps, dtype=jnp.int32)
+        return jax.lax.scan(step, state, (jax.random.split(key, n_steps), steps))
+
+    return jax.jit(chunk_perturbed)
 
 
 def stereo_frames(rec: dict, first_step: int, cfg: GenerateConfig) -> dict:
@@ -196,14 +228,18 @@ def stereo_frames(rec: dict, first_step: int, cfg: GenerateConfig) -> dict:
     return {**rec, "depth": depth, "depth_true": true}
 
 
-def select_samples(episode_SxB: np.ndarray, first_step: int, cfg: GenerateConfig) -> np.ndarray:
-    """(row, world) pairs whose 8 future frames lie in the same episode; row r is step first_step + r."""
+def select_samples(episode_SxB: np.ndarray, first_step: int, cfg: GenerateConfig,
+                   perturbed_SxB: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """(row, world) pairs whose 8 future frames lie in the same episode (and, given `perturbed_SxB`,
+    whose window holds no perturbed step); row r is step first_step + r."""
     n = episode_SxB.shape[0] - cfg.window
     if n <= 0:
         return np.zeros((0, 2), np.int64)
     rows = np.arange(n)
     rows = rows[(first_step + rows) % cfg.sample_every == 0]
     same_RxB = episode_SxB[rows + cfg.window] == episode_SxB[rows]
+    if perturbed_SxB is not None:
+        same_RxB &= perturblib.clean_windows(perturbed_SxB, rows, cfg.window)
     r, b = np.nonzero(same_RxB)
     return np.stack([rows[r], b], -1).astype(np.int64)
 
@@ -244,14 +280,18 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
     k_reset, k_run = jax.random.split(key)
     state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
     state = _shard_worlds(state, mesh)
+    sched = None  # bursts' schedule: its own key, so the expert's keys are those of clean data
+    if cfg.perturb.on:
+        sched = perturblib.schedule(jax.random.fold_in(key, PERTURB_STREAM), cfg.worlds, cfg.perturb)
     buf, buf_start = None, 0  # buffered step records; row 0 is step buf_start of the segment
-    counts = {"episodes": 0, "success": 0, "collision": 0, "steps": 0, "samples": 0}
+    counts = dict.fromkeys(COUNTS, 0)
     id_base = ((jax.process_index() << 20) + segment) << 32
     starts = range(0, cfg.segment_steps, cfg.chunk_steps)
     sizes = [min(cfg.chunk_steps, cfg.segment_steps - s) for s in starts]
 
     def launch(state, first_step, n):  # asynchronous: returns device futures at once
-        return chunk_fn(n)(state, jax.random.fold_in(k_run, first_step))
+        k = jax.random.fold_in(k_run, first_step)
+        return chunk_fn(n)(state, k) if sched is None else chunk_fn(n)(state, k, first_step, sched)
 
     # The next chunk is dispatched before this one's records are fetched and written, so the host's
     # copy, sample assembly and shard writing overlap the device's simulation of the next chunk.
@@ -266,8 +306,9 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
         counts["success"] += int(rec["success"].sum())
         counts["collision"] += int((rec["collision"] & rec["done"]).sum())
         counts["steps"] += n * cfg.worlds
+        counts["perturbed_steps"] += int(rec["perturbed"].sum()) if "perturbed" in rec else 0
         buf = rec if buf is None else {k: np.concatenate([buf[k], rec[k]]) for k in rec}
-        pairs = select_samples(buf["episode"], buf_start, cfg)
+        pairs = select_samples(buf["episode"], buf_start, cfg, buf.get("perturbed"))
         if len(pairs):
             counts["samples"] += len(pairs)
             if on_samples is not None:  # None: count only (write=False); assembly is the writer's cost
@@ -423,7 +464,12 @@ def config_json(cfg) -> str:
 _ABSENT = object()  # a field only one side has (another code version): counts as a change
 # Fields added to the config after data were first written, each with the value that writes what
 # shards from before it hold: a shard's config without the field reads as that value.
-ADDED_FIELDS = {"write_procs": 1, "expert.sensing_limited": False, "expert.near_m": 1.0}
+ADDED_FIELDS = {
+    "write_procs": 1,
+    "expert.sensing_limited": False,
+    "expert.near_m": 1.0,
+    **{f"perturb.{k}": v for k, v in dataclasses.asdict(perturblib.PerturbConfig()).items()},
+}
 
 
 def with_added_fields(old: dict, new: dict) -> dict:
@@ -481,10 +527,10 @@ def main(cfg: GenerateConfig) -> dict:
 
     def chunk_fn(n):
         if n not in fns:
-            fns[n] = make_chunk_fn(cfg.expert, n, cfg.d455 if cfg.stereo else None)
+            fns[n] = make_chunk_fn(cfg.expert, n, cfg.d455 if cfg.stereo else None, cfg.perturb)
         return fns[n]
 
-    total = {"episodes": 0, "success": 0, "collision": 0, "steps": 0, "samples": 0}
+    total = dict.fromkeys(COUNTS, 0)
     t0 = time.perf_counter()
     marks: dict = {}
     meta = {
@@ -584,6 +630,7 @@ def main(cfg: GenerateConfig) -> dict:
         "episodes_finished": total["episodes"],
         "expert_success_rate": total["success"] / max(total["episodes"], 1),
         "expert_collision_rate": total["collision"] / max(total["episodes"], 1),
+        "perturbed_step_share": total["perturbed_steps"] / max(total["steps"], 1),
         "wall_s": wall,
         "flight_hours_per_minute": hours / max(wall / 60, 1e-9),
         "steady_flight_hours_per_minute": _steady(marks, total["steps"], cfg.env.replan_dt),

@@ -121,6 +121,15 @@ def test_the_sensing_limited_teacher_labels_every_level_and_round_and_is_flown(t
     assert "expert_fov" not in plain["evaluate"].cfg.planners
 
 
+def test_recovery_data_reach_every_generated_level(tmp_path):
+    cfg = dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path), recovery_fraction=0.5)
+    st = _stages(cfg)
+    assert st["generate"].cfg.perturb.fraction == 0.5 and st["generate_rich"].cfg.perturb.fraction == 0.5
+    assert not _stages(dataclasses.replace(cfg, recovery_fraction=0.0))["generate"].cfg.perturb.on
+    with pytest.raises(ValueError, match="PerturbConfig.fraction"):
+        _stages(dataclasses.replace(cfg, recovery_fraction=2.0))
+
+
 def test_the_ablation_gets_the_rounds_measured_minutes(tmp_path):
     st = pipeline.plan(dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path)))
     done = {"phase2": {"wall_s": 999.0}, "dagger1": {"wall_s": 60.0}, "phase2_agg1": {"wall_s": 90.0},

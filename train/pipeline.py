@@ -191,6 +191,10 @@ class PipelineConfig:
     # The teacher of the data and of the aggregation rounds' labels plans against only what the depth
     # camera could see (envs.visibility; the evaluation then also flies it, as expert_fov).
     expert_sensing_limited: bool = False
+    # Recovery data (envs.perturb): this share of the generator's world slots fly bursts that push the
+    # expert's executed plan off course (its labels stay the expert's), so the base data show the
+    # expert returning to its altitude and line; 0: plain expert flights.
+    recovery_fraction: float = 0.0
     write_procs: int = 4  # envs.generate: shard-writer processes (one cannot keep up with the GPU)
     generate_timeout_s: float = 420.0
     # Level-1 data: envs.generate --level=1 --stereo=true (D455 stereo depth, matched on the host's
@@ -367,9 +371,11 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     model = M.PRESETS[cfg.model]
     gen_base = generate.PRESETS[p]
     teacher = dataclasses.replace(gen_base.expert, sensing_limited=cfg.expert_sensing_limited)
+    recovery = dataclasses.replace(gen_base.perturb, fraction=cfg.recovery_fraction)
     gen = dataclasses.replace(
         gen_base, out_dir=path("data"), worlds=cfg.worlds, segments=cfg.segments, expert=teacher,
         segment_steps=cfg.segment_steps, sample_every=cfg.sample_every, write_procs=cfg.write_procs,
+        perturb=recovery,
     )  # fmt: skip
     gen_l1 = None if not cfg.level1_segments else dataclasses.replace(
         gen, out_dir=path("data_l1"), level=1, stereo=True, worlds=cfg.level1_worlds,
