@@ -170,6 +170,7 @@ def episode_metrics(final: envlib.State, speeds_B) -> dict:
         "collision": np.asarray(st.collision),
         "timeout": ~ended & ~diverged,
         "out_of_bounds": np.asarray(st.out_of_bounds),
+        "ground_hit": np.asarray(st.ground_hit),  # of the collisions, those with the ground plane
         "diverged": diverged & ~ended,
         "time": t,
         "mean_speed": mean_speed,
@@ -183,7 +184,7 @@ def episode_metrics(final: envlib.State, speeds_B) -> dict:
 def pool(ep: dict) -> dict:
     ok = ep["success"]
     out = {"episodes": int(ok.size)}
-    for k in ("success", "collision", "timeout", "out_of_bounds", "diverged"):
+    for k in ("success", "collision", "timeout", "out_of_bounds", "diverged", "ground_hit"):
         out[f"{k}_rate"] = float(np.mean(ep[k]))
     for k in ("time", "mean_speed", "peak_speed", "v_cmd_ratio", "norm_jerk"):
         vals = ep[k][ok]

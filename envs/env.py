@@ -97,6 +97,7 @@ class Status(NamedTuple):
     timeout: jnp.ndarray
     done: jnp.ndarray
     out_of_bounds: jnp.ndarray  # left the world (a failure that is not a collision)
+    ground_hit: jnp.ndarray  # the collision was the ground plane (below drone_radius), not an obstacle
 
 
 class Metrics(NamedTuple):
@@ -156,7 +157,7 @@ def _observe(world, data, plan_8x3, plan_valid, speed_cmd, cfg: EnvConfig) -> Ob
 
 def _zero_status():
     f = jnp.array(False)
-    return Status(f, f, f, f, f)
+    return Status(f, f, f, f, f, f)
 
 
 def _zero_metrics(clear):
@@ -215,8 +216,14 @@ def _advance(state: State, ctrl_8x3) -> State:
         trace = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), old_trace, trace)
     pos_Tx3 = trace.pos_Tx3
     clear_T = jax.vmap(lambda p: forest.clearance(world, p))(pos_Tx3)
-    hit_T = (clear_T < cfg.drone_radius) | (pos_Tx3[:, 2] < cfg.drone_radius)
+    low_T = pos_Tx3[:, 2] < cfg.drone_radius
+    hit_T = (clear_T < cfg.drone_radius) | low_T
     hit_so_far_T = jnp.cumsum(hit_T) > 0
+    # The first hit of this step decides what was hit; an obstacle touched at that tick counts as one.
+    first = jnp.argmax(hit_T)
+    ground_hit = state.status.ground_hit | (
+        ~state.status.collision & hit_T[first] & low_T[first] & (clear_T[first] >= cfg.drone_radius)
+    )
     at_goal_T = jnp.linalg.norm(pos_Tx3 - world.goal_x3, axis=-1) < cfg.goal_radius
     collision = state.status.collision | hit_so_far_T[-1]
     success = state.status.success | jnp.any(at_goal_T & ~hit_so_far_T)
@@ -238,7 +245,8 @@ def _advance(state: State, ctrl_8x3) -> State:
         jnp.maximum(m.max_speed, jnp.max(trace.speed_T)),
         m.jerk_sq + jnp.sum(jerk_Tx3**2) * cfg.control.ctrl_dt,
     )
-    status = Status(collision, success, timeout, collision | success | timeout | out_of_bounds, out_of_bounds)
+    done = collision | success | timeout | out_of_bounds
+    status = Status(collision, success, timeout, done, out_of_bounds, ground_hit)
     return dataclasses.replace(
         state,
         data=data,

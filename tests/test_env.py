@@ -84,9 +84,23 @@ def test_trunk_collision_flags_and_freezes_the_world():
     x = float(state.data.qpos[0])
     assert 3.2 < x < 4.0  # stopped being simulated near the trunk surface less the drone radius
     assert float(state.metrics.min_clearance) < CFG.drone_radius
+    assert not bool(state.status.ground_hit)  # the trunk, not the ground
     frozen = STEP(state, _goto(state.obs, speed=5.0))
     for a, b in zip(jax.tree.leaves(frozen), jax.tree.leaves(state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_flying_into_the_ground_is_a_ground_hit():
+    # A goal 2 m below the ground, 6 m ahead: the drone descends into the ground plane, no trunk near.
+    state = RESET(jax.random.PRNGKey(5), CFG, world=_world([6.0, 0.0, -2.0]))
+    for _ in range(40):
+        state = STEP(state, _goto(state.obs, speed=4.0))
+        if bool(state.status.done):
+            break
+    st = state.status
+    assert bool(st.collision) and bool(st.ground_hit) and not bool(st.success)
+    assert float(state.data.qpos[2]) < CFG.drone_radius + 0.05  # stopped at the ground, not above it
+    assert float(state.metrics.min_clearance) > 1.0  # the lone trunk is far away
 
 
 def test_leaving_the_world_ends_the_episode_as_a_failure():

@@ -20,6 +20,7 @@ from train.stats import wilson
 _ROWS = [
     ("success_rate", "Success rate", "{:.0%}"),
     ("collision_rate", "Collision rate", "{:.0%}"),
+    ("ground_hit_rate", "  of which the ground", "{:.0%}"),
     ("timeout_rate", "Timeout rate", "{:.0%}"),
     ("out_of_bounds_rate", "Left the world", "{:.0%}"),
     ("diverged_rate", "Non-finite state", "{:.0%}"),
@@ -31,7 +32,7 @@ _ROWS = [
 ]
 
 
-_OUTCOMES = ("success", "collision", "timeout", "out_of_bounds", "diverged")
+_OUTCOMES = ("success", "collision", "timeout", "out_of_bounds", "diverged", "ground_hit")
 
 
 def counts(pooled: dict) -> dict:
@@ -117,7 +118,7 @@ def _planner_entry(by_forest: dict) -> dict:
     c = _sum_counts(cell["pooled"] for cell in by_forest.values())
     lo, hi = wilson(c["success"], c["episodes"])
     return {"pooled_success": c["success"] / max(c["episodes"], 1), "pooled_ci95": [lo, hi],
-            "episodes": c["episodes"], "collisions": c["collision"],
+            "episodes": c["episodes"], "collisions": c["collision"], "ground_hits": c["ground_hit"],
             "cells": _cell_rates(by_forest)}  # fmt: skip
 
 
