@@ -38,15 +38,16 @@ _OUTCOMES = ("success", "collision", "timeout", "out_of_bounds", "diverged", "gr
 def counts(pooled: dict) -> dict:
     """Episodes of each outcome of one `closed_loop.pool` result, from its rates."""
     n = pooled["episodes"]
-    return {"episodes": n, **{k: round(pooled[f"{k}_rate"] * n) for k in _OUTCOMES}}
+    # Results written before ground hits were recorded have no such rate: their count reads as absent.
+    return {"episodes": n, **{k: round(pooled[f"{k}_rate"] * n) for k in _OUTCOMES if f"{k}_rate" in pooled}}
 
 
 def _sum_counts(cells) -> dict:
-    out = {"episodes": 0, **dict.fromkeys(_OUTCOMES, 0)}
+    out: dict = {}
     for c in cells:
         for k, v in counts(c).items():
-            out[k] += v
-    return out
+            out[k] = out.get(k, 0) + v
+    return out or {"episodes": 0, **dict.fromkeys(_OUTCOMES, 0)}
 
 
 def _ci(c: dict) -> str:
@@ -118,7 +119,7 @@ def _planner_entry(by_forest: dict) -> dict:
     c = _sum_counts(cell["pooled"] for cell in by_forest.values())
     lo, hi = wilson(c["success"], c["episodes"])
     return {"pooled_success": c["success"] / max(c["episodes"], 1), "pooled_ci95": [lo, hi],
-            "episodes": c["episodes"], "collisions": c["collision"], "ground_hits": c["ground_hit"],
+            "episodes": c["episodes"], "collisions": c["collision"], "ground_hits": c.get("ground_hit"),
             "cells": _cell_rates(by_forest)}  # fmt: skip
 
 
@@ -245,6 +246,8 @@ def _pooled_over_sparsity(results: dict, name: str) -> dict:
     n = np.array([c["pooled"]["episodes"] for c in cells], float)
     out = {}
     for key, _, _ in _ROWS:
+        if not all(key in c["pooled"] for c in cells):
+            continue  # a metric these results predate
         vals = [c["pooled"][key] for c in cells]
         if isinstance(vals[0], list):
             means = np.array([v[0] for v in vals])
@@ -265,6 +268,8 @@ def markdown(results: dict) -> str:
     pooled = {n: _pooled_over_sparsity(results, n) for n in names}
     grid_counts = {n: _sum_counts(c["pooled"] for c in results["grid"][n].values()) for n in names}
     for key, label, fmt in _ROWS:
+        if not all(key in pooled[n] for n in names):
+            continue
         lines.append(f"| {label} | " + " | ".join(_fmt(fmt, pooled[n][key]) for n in names) + " |")
         if key == "success_rate":
             cis = " | ".join(_ci(grid_counts[n]) for n in names)

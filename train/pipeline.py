@@ -252,13 +252,14 @@ _QUICK_BOXES = dict(
 PRESETS = {
     "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
-    # 75 minutes of a CPU workstation (sized on 2 cores, where the latents stage alone takes 13): the
-    # base hyperparameters on the small WAM and the tiny VAE and encoder, 1.07 flight-hours of expert
-    # data, one aggregation round, and a test grid of 25 trials x 2 speeds x 2 sparsities under both
-    # sensing profiles.
+    # 75 minutes of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
+    # the tiny VAE and encoder, 1.07 flight-hours of expert flights, half the world slots flying
+    # recovery bursts, one aggregation round, and a test grid of 25 trials x 2 speeds x 2 sparsities
+    # under both sensing profiles.
     "cpu": PipelineConfig(
         root="runs/cpu",
         minutes=75.0,
+        recovery_fraction=0.5,
         collect_minutes=3.0,
         eval_minutes=14.0,
         model="small",
