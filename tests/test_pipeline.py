@@ -130,6 +130,23 @@ def test_recovery_data_reach_every_generated_level(tmp_path):
         _stages(dataclasses.replace(cfg, recovery_fraction=2.0))
 
 
+def test_a_validation_tie_goes_to_the_lower_action_loss(tmp_path, monkeypatch):
+    from train import evaluate
+
+    runs = [str(tmp_path / n) for n in ("phase2", "phase2_agg1", "phase2_agg2")]
+    for run, loss in zip(runs, (0.017, 0.060, None), strict=True):
+        os.makedirs(run)
+        with open(os.path.join(run, "summary.json"), "w") as f:
+            json.dump({} if loss is None else {"val_loss_action": loss}, f)
+    rates = {runs[0]: 0.0, runs[1]: 0.0, runs[2]: 0.0}
+    monkeypatch.setattr(evaluate, "success_of_runs", lambda c, cfg: dict(rates))
+    assert pipeline._chooser(runs)(None)["chosen"] == runs[0]  # tie: the lowest loss, not the latest
+    rates[runs[2]] = 0.1
+    out = pipeline._chooser(runs)(None)
+    assert out["chosen"] == runs[2] and out["val_loss_action"][runs[2]] == float("inf")  # success first
+    assert json.load(open(tmp_path / "choose.json"))["chosen"] == runs[2]
+
+
 def test_the_ablation_gets_the_rounds_measured_minutes(tmp_path):
     st = pipeline.plan(dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path)))
     done = {"phase2": {"wall_s": 999.0}, "dagger1": {"wall_s": 60.0}, "phase2_agg1": {"wall_s": 90.0},

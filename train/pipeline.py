@@ -532,16 +532,29 @@ def action_only_box(cfg: PipelineConfig) -> TrainBox:
     )
 
 
+def val_loss_action(run_dir: str) -> float:
+    """A training run's validation action loss from its summary.json; inf where it has none."""
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
+            value = json.load(f).get("val_loss_action")
+    except (OSError, ValueError):
+        return float("inf")
+    return float(value) if isinstance(value, (int, float)) else float("inf")
+
+
 def _chooser(candidates: list[str]) -> Callable:
     """The `choose` stage: validation success of each candidate run (train.evaluate.success_of_runs);
-    returns {"chosen": the best run (the later one on a tie), "val_success": {run: rate}}."""
+    returns {"chosen": the best run, "val_success": {run: rate}, "val_loss_action": {run: loss}}. A tie
+    in success goes to the lower validation action loss (summary.json), then to the later run: a round
+    trained a few steps on mixed data can tie at a few trials while predicting worse."""
 
     def run(val_cfg) -> dict:
         from train import evaluate
 
         rates = evaluate.success_of_runs(candidates, val_cfg)
-        best = max(range(len(candidates)), key=lambda i: (rates[candidates[i]], i))
-        out = {"chosen": candidates[best], "val_success": rates}
+        losses = {c: val_loss_action(c) for c in candidates}
+        best = max(range(len(candidates)), key=lambda i: (rates[candidates[i]], -losses[candidates[i]], i))
+        out = {"chosen": candidates[best], "val_success": rates, "val_loss_action": losses}
         common.write_json_atomic(os.path.join(os.path.dirname(candidates[0]), "choose.json"), out)
         return out
 
