@@ -192,26 +192,25 @@ def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig, d455=Non
 
 
 def make_chunk_fn(ecfg: expertlib.ExpertConfig, n_steps: int, d455=None, perturb=None):
-    """A jitted chunk of n_steps expert replans: chunk(state, key) -> (state, records); with `perturb`
-    (a PerturbConfig that is on) chunk(state, key, first_step, schedule), first_step the chunk's first
-    replan in the segment (the bursts' clock)."""
-    if perturb is None or not perturb.on:
+    """A jitted chunk of n_steps expert replans: chunk(state, key, first_step=0, schedule=None) ->
+    (state, records). With `perturb` (a PerturbConfig that is on) `schedule` is its burst schedule
+    (envs.perturb.schedule) and first_step the chunk's first replan in the segment (the bursts' clock);
+    without, both stay unset."""
+    on = perturb is not None and perturb.on
 
-        def chunk(state, key):
-            step = lambda s, k: expert_step(s, k, ecfg, d455)  # noqa: E731
-            return jax.lax.scan(step, state, jax.random.split(key, n_steps))
+    def chunk(state, key, first_step=0, schedule=None):
+        if on != (schedule is not None):
+            raise ValueError(f"make_chunk_fn: perturb {'on' if on else 'off'} but schedule is "
+                             f"{'missing' if on else 'given'}")  # fmt: skip
 
-        return jax.jit(chunk)
-
-    def chunk_perturbed(state, key, first_step, sched):
         def step(s, xs):
             k, i = xs
-            return expert_step(s, k, ecfg, d455, (perturb, sched, i))
+            return expert_step(s, k, ecfg, d455, (perturb, schedule, i) if on else None)
 
         steps = first_step + jnp.arange(n_steps, dtype=jnp.int32)
         return jax.lax.scan(step, state, (jax.random.split(key, n_steps), steps))
 
-    return jax.jit(chunk_perturbed)
+    return jax.jit(chunk)
 
 
 def stereo_frames(rec: dict, first_step: int, cfg: GenerateConfig) -> dict:
@@ -291,7 +290,7 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
 
     def launch(state, first_step, n):  # asynchronous: returns device futures at once
         k = jax.random.fold_in(k_run, first_step)
-        return chunk_fn(n)(state, k) if sched is None else chunk_fn(n)(state, k, first_step, sched)
+        return chunk_fn(n)(state, k, first_step, sched)
 
     # The next chunk is dispatched before this one's records are fetched and written, so the host's
     # copy, sample assembly and shard writing overlap the device's simulation of the next chunk.
