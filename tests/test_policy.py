@@ -84,3 +84,51 @@ def test_an_older_run_directory_still_loads(tmp_path, vae_run, model_params):
     pol = Policy(_wam_run(tmp_path / "old", vae_run, model_params, edit=old))
     assert (pol.steps, pol.shift) == (flow.SAMPLE_STEPS, flow.SAMPLE_SHIFT)
     assert pol.train_cfg.optim == WAMTrainConfig().optim
+
+
+def test_ranked_policy_draws_k_plans_per_world_from_that_worlds_state(tmp_path, vae_run, model_params):
+    from envs import camera
+    from envs import env as envlib
+    from fpjax import bernstein as bz
+    from fpjax.base import geometry as geo
+    from train import rank
+
+    run = _wam_run(tmp_path / "p2", vae_run, model_params)
+    K, cam = 3, camera.CameraConfig()
+    pol = Policy(run, samples=K)
+    rng = np.random.default_rng(4)
+    # Distinct ego states per world, so a sample conditioned on the other world's state would show.
+    s = np.zeros((2, 25), np.float32)
+    s[:, geo.Q], s[:, geo.PG] = [1.0, 0.0, 0.0, 0.0], [[20.0, 1.0, 0.0], [15.0, -2.0, 0.5]]
+    s[0, geo.V0], s[1, geo.V0] = [3.0, 0.5, 0.0], [6.0, -1.0, 0.2]
+    s[0, geo.A0], s[1, geo.A0] = [0.5, 0.0, 0.0], [-1.0, 2.0, 0.0]
+    obs = envlib.Obs(
+        depth_HxW=jax.numpy.asarray(rng.uniform(0.5, 6.0, (2, cam.height, cam.width)), jax.numpy.float32),
+        state_goal_25=jax.numpy.asarray(s),
+        speed_cmd=jax.numpy.array([4.0, 7.0]),
+        prev_ctrl_8x3=jax.numpy.zeros((2, 8, 3)),
+        prev_valid=jax.numpy.zeros((2,), bool),
+    )
+
+    def both(key, o):  # the ranked plan, and the costs of the worlds' samples scored in reverse order
+        out = pol.plan_ranked(key, o, cam)
+        flip = jax.tree.map(lambda x: x[::-1], o)
+        return out, rank.costs(out[3][::-1], *flip, cam)[::-1]
+
+    (ctrl, best, cost, all_ctrl), want = jax.jit(both)(jax.random.key(1), obs)
+    all_ctrl, best, cost = np.asarray(all_ctrl, np.float64), np.asarray(best), np.asarray(cost)
+    assert all_ctrl.shape == (2, K, 8, 3) and cost.shape == (2, K)
+    # The first three control points are fixed by each world's own p0, v0, a0 (closed form, degree 7).
+    T = bz.HORIZON_S
+    for b in range(2):
+        v0, a0 = s[b, geo.V0].astype(np.float64), s[b, geo.A0].astype(np.float64)
+        c1 = v0 * T / 7
+        c2 = a0 * T**2 / 42 + 2 * c1
+        for k in range(K):
+            np.testing.assert_allclose(all_ctrl[b, k, :3], [np.zeros(3), c1, c2], atol=1e-4)
+    assert not np.allclose(all_ctrl[:, 0], all_ctrl[:, 1])  # independent noise per sample
+    np.testing.assert_array_equal(best, cost.argmin(-1))
+    np.testing.assert_allclose(np.asarray(ctrl), all_ctrl[np.arange(2), best], rtol=1e-6)
+    np.testing.assert_allclose(cost, np.asarray(want), rtol=1e-4, atol=1e-4)  # each world's own scores
+    planners = evaluate.make_planners(evaluate.EvalConfig(planners=("flowpilot_ranked",), flowpilot_run=run))
+    assert planners["flowpilot_ranked"][1].samples == rank.RANK_SAMPLES

@@ -13,6 +13,8 @@ bushes, rocks, mounds), on trials of its own: that scene kind's test grid. A pla
   flowpilot_bc    a second FlowPilot run (`bc_run`), flown the same way: behaviour cloning alone at the
                   GPU minutes the first spent on aggregation rounds (train.pipeline's ablation)
   depth_frozen    the same run, video latents held at noise, t_v = 1 (paper Table I ablation)
+  flowpilot_ranked  the same run drawing `rank_samples` plans per replan and flying the one with the
+                  lowest YOPO-style cost on the current depth image (train.rank)
   action_only     a train.phase2 run of ModelConfig(video=False)
   expert          the privileged planner (upper bound; it sees every obstacle)
   yopo            reactive motion primitives on the current depth image, in the style of YOPO
@@ -54,13 +56,13 @@ import numpy as np
 from envs import closed_loop, forest, scenery, scenes
 from envs import env as envlib
 from envs import expert as expertlib
-from train import common, flight_mcap, stats
+from train import common, flight_mcap, rank, stats
 from train.bench import call_seconds
 
 DEFAULT_PLANNERS = ("flowpilot", "flowpilot_bc", "depth_frozen", "action_only", "expert", "yopo", "ego")
 # expert_fov: the expert planning on the obstacles its camera could see (envs.visibility), the
 # teacher of `envs.generate --expert.sensing_limited=true`.
-ALL_PLANNERS = DEFAULT_PLANNERS + ("expert_fov",)
+ALL_PLANNERS = DEFAULT_PLANNERS + ("expert_fov", "flowpilot_ranked")
 SENSING = ("ideal", "realistic")
 PRIVILEGED = ("expert", "expert_fov")  # read the world itself: flown on ideal sensing only
 # Forests unlike any training world (envs.generate flies sparsity 10, trunk radius 0.15-0.30 m): denser
@@ -81,6 +83,7 @@ class EvalConfig:
     action_only_run: str = ""  # empty: the action_only planner is skipped
     bc_run: str = ""  # the flowpilot_bc planner's train.phase2 run; empty: skipped
     distill_run: str = ""  # empty: V_c from the VAE encoder
+    rank_samples: int = rank.RANK_SAMPLES  # flowpilot_ranked: plans drawn per replan
     planners: tuple[str, ...] = DEFAULT_PLANNERS
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     sparsities: tuple[float, ...] = (10.0, 15.0)
@@ -113,6 +116,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.planners: unknown {bad}; choose from {ALL_PLANNERS}")
         if self.trials < 1 or not self.speeds or not self.sparsities:
             raise ValueError("EvalConfig needs trials >= 1 and at least one speed and sparsity")
+        if self.rank_samples < 2:
+            raise ValueError(f"EvalConfig.rank_samples={self.rank_samples}: ranking needs at least 2 plans")
         if self.flights_mcap < 0:
             raise ValueError(f"EvalConfig.flights_mcap={self.flights_mcap} must be >= 0")
         scenes.check(self.scene_set, "EvalConfig.scene_set")
@@ -156,6 +161,10 @@ def make_planners(cfg: EvalConfig) -> dict:
             if name == "depth_frozen" and not pol.cfg.video:
                 continue
             out[name] = (pol.planner(), pol)
+        elif name == "flowpilot_ranked":
+            if cfg.flowpilot_run:
+                pol = Policy(cfg.flowpilot_run, distill_run=cfg.distill_run, samples=cfg.rank_samples)
+                out[name] = (pol.planner(), pol)
         elif name == "flowpilot_bc":
             if cfg.bc_run:
                 pol = Policy(cfg.bc_run, distill_run=cfg.distill_run)

@@ -7,9 +7,10 @@ The conditioning latent V_c is the VAE's posterior mean of the current frame (`v
 exactly latent frame 0 of the training clip) standardised like in training, or the distilled
 encoder's regression of it when a train.distill run is given (the onboard path). `mode="frozen"` is
 the paper's depth-frozen inference; an action-only run (model.video=False) plans the same way
-without a video stream.
+without a video stream. With `samples=K > 1` the planner draws K plans per replan (V_c encoded once)
+and flies the one the current depth image clears best (train.rank).
 
-Shapes: B batch, H x W depth, h x w x C latent grid.
+Shapes: B batch, K samples per world, H x W depth, h x w x C latent grid.
 """
 
 from __future__ import annotations
@@ -20,15 +21,17 @@ import jax.numpy as jnp
 from fpjax import checkpoint, distill, flow, vae
 from fpjax import model as M
 from fpjax.base import cli
-from train import common
+from train import common, rank
 from train.wam import WAMTrainConfig
 
 
 class Policy:
     def __init__(
         self, run_dir: str, mode: str = "full", steps: int | None = None, distill_run: str = "",
-        shift: float | None = None,
+        shift: float | None = None, samples: int = 1,
     ):  # fmt: skip
+        if samples < 1:
+            raise ValueError(f"Policy(samples={samples!r}): at least one plan per replan")
         step = checkpoint.latest_step(run_dir)
         if step is None:
             raise FileNotFoundError(f"{run_dir} holds no checkpoint of a train.phase2 run")
@@ -41,6 +44,7 @@ class Policy:
         self.params, _ = common.latest_params(run_dir, template)
         self.vae = common.FrozenVAE(self.train_cfg.vae_run)
         self.mode = mode
+        self.samples = samples
         self.steps = self.train_cfg.sample_steps if steps is None else steps
         self.shift = self.train_cfg.sample_shift if shift is None else shift
         self._folded = self._weights = None
@@ -72,15 +76,19 @@ class Policy:
             z = vae.encode_frame(c["vae"], self.vae.cfg, depth_BxHxW)
         return vae.standardize(z, c["stats"])
 
-    def plan(self, key, depth_BxHxW, state_goal, speed_cmd, prev_ctrl, prev_valid, consts=None) -> dict:
+    def plan(self, key, depth_BxHxW, state_goal, speed_cmd, prev_ctrl, prev_valid, consts=None,
+             cond_latent=None) -> dict:  # fmt: skip
         """flow.sample's outputs: 'ctrl' (B, 8, 3) in the ego frame, 'free', 'future_latent'.
-        ``consts`` (default: this policy's own, see `consts`) lets jit take the weights as arguments."""
+        ``consts`` (default: this policy's own, see `consts`) lets jit take the weights as arguments;
+        ``cond_latent`` (default: encoded from the depth) skips the encoder."""
         c = self.consts() if consts is None else consts
+        if cond_latent is None:
+            cond_latent = self.cond_latent(depth_BxHxW, c)
         return flow.sample(
             c["model"],
             self.cfg,
             key,
-            cond_latent=self.cond_latent(depth_BxHxW, c),
+            cond_latent=cond_latent,
             state_goal=state_goal,
             speed_cmd=speed_cmd,
             prev_ctrl=prev_ctrl,
@@ -100,10 +108,28 @@ class Policy:
 
         def plan_fn(state, key):
             o = state.obs
-            out = self.plan(key, o.depth_HxW, o.state_goal_25, o.speed_cmd, o.prev_ctrl_8x3, o.prev_valid, c)
-            return out["ctrl"]
+            if self.samples == 1:
+                return self.plan(key, o.depth_HxW, o.state_goal_25, o.speed_cmd, o.prev_ctrl_8x3,
+                                 o.prev_valid, c)["ctrl"]  # fmt: skip
+            return self.plan_ranked(key, o, state.cfg.camera, c)[0]
 
         return stateless(plan_fn)._replace(consts=c, rebind=self.planner)
+
+    def plan_ranked(self, key, obs, cam, consts=None):
+        """`samples` plans per world in one sampler call, ranked on the depth image (train.rank)
+        -> (ctrl_Bx8x3, best_B, cost_BxK, ctrl_BxKx8x3)."""
+        c = self.consts() if consts is None else consts
+        B, K = obs.depth_HxW.shape[0], self.samples
+
+        def rep(x):  # world b's rows at b*K .. b*K + K - 1
+            return jnp.repeat(x, K, axis=0)
+
+        z = rep(self.cond_latent(obs.depth_HxW, c))
+        out = self.plan(key, None, rep(obs.state_goal_25), rep(obs.speed_cmd), rep(obs.prev_ctrl_8x3),
+                        rep(obs.prev_valid), c, cond_latent=z)  # fmt: skip
+        ctrl_BxKx8x3 = out["ctrl"].reshape(B, K, *out["ctrl"].shape[1:])
+        ctrl, best, cost = rank.rank(ctrl_BxKx8x3, obs, cam)
+        return ctrl, best, cost, ctrl_BxKx8x3
 
     def decode_future(self, cond_latent, future_latent):
         """Standardised V_c and future latents -> the 9 depth frames the VAE decodes (diagnostics)."""
