@@ -119,6 +119,11 @@ def test_the_sensing_limited_teacher_labels_every_level_and_round_and_is_flown(t
         not plain["generate"].cfg.expert.sensing_limited and not plain["dagger1"].cfg.expert.sensing_limited
     )
     assert "expert_fov" not in plain["evaluate"].cfg.planners
+    assert "flowpilot_ranked" not in plain["evaluate"].cfg.planners
+    ranked = _stages(dataclasses.replace(cfg, eval_ranked=True))["evaluate"].cfg
+    assert (
+        "flowpilot_ranked" in ranked.planners and ranked.flowpilot_run == plain["evaluate"].cfg.flowpilot_run
+    )
 
 
 def test_recovery_data_reach_every_generated_level(tmp_path):

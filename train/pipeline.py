@@ -231,6 +231,7 @@ class PipelineConfig:
     eval_indoor: bool = True  # train.evaluate: also the zero-shot indoor layouts
     eval_generalisation: bool = True  # train.evaluate: also the forests unlike training's
     sensing: tuple[str, ...] = ("ideal",)  # train.evaluate: add "realistic" for onboard-realistic sensing
+    eval_ranked: bool = False  # train.evaluate: also fly flowpilot_ranked (train.rank), the same run
     # train.evaluate --scene=rich: the rich forests' own test grid (the same planners, trials and
     # speeds; no generalisation forests, no indoor) in root/eval_rich, after the headline grid and
     # outside the recipe's minutes.
@@ -442,6 +443,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     planners = ("flowpilot", "flowpilot_bc") if with_bc else ("flowpilot",)
     planners += ("depth_frozen", "expert") + (("expert_fov",) if cfg.expert_sensing_limited else ())
     planners += ("yopo", "ego") + (("action_only",) if cfg.with_action_only else ())
+    planners += ("flowpilot_ranked",) if cfg.eval_ranked else ()
     ev = dataclasses.replace(
         evaluate.PRESETS["quick" if p == "quick" else "default"], flowpilot_run=policy_run,
         bc_run=bc.run_dir if with_bc else "", distill_run=path("distill"), trials=cfg.trials,
