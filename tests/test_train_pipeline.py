@@ -289,3 +289,26 @@ def test_success_of_runs_flies_each_run_through_one_compiled_loop(runs, monkeypa
     assert set(rates) == {p2, str(twin)} and rates[p2] == rates[str(twin)]  # same weights, same scenes
     (fly,) = flyers
     assert len(fly._fns) == 1  # one compile served both runs
+
+
+def test_plan_error_from_another_rows_depth_changes_with_the_image_only(runs):
+    """plan_error_other_depth_m plans each row from the next row's depth: equal to full when every
+    row holds the same image (same states, same noise), different when the images differ."""
+    root, _, p2_summary, p1 = runs
+    assert np.isfinite(p2_summary["plan_error_other_depth_m"])
+    cfg = dataclasses.replace(p1, phase=2, run_dir=str(root / "p2"))
+    params, _ = common.latest_params(cfg.run_dir, M.init(jax.random.key(0), cfg.model))
+    # Three steps from AdaLN-zero gates leave the action nearly blind to the image: open the gates.
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    params = jax.tree.unflatten(tree, [x + 0.1 * jax.random.normal(k, x.shape, x.dtype)
+                                       for x, k in zip(leaves, keys, strict=True)])  # fmt: skip
+    frozen = common.FrozenVAE(cfg.vae_run)
+    ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
+    batches = [ds.batch_at(0)]
+    same = [dict(b, depth=np.broadcast_to(b["depth"][:1], b["depth"].shape).copy()) for b in batches]
+    key = jax.random.key(3)
+    err_same = wam.plan_error(params, cfg, frozen, same, key)
+    assert err_same["plan_error_other_depth_m"] == pytest.approx(err_same["plan_error_full_m"], rel=1e-5)
+    err = wam.plan_error(params, cfg, frozen, batches, key)
+    assert abs(err["plan_error_other_depth_m"] - err["plan_error_full_m"]) > 1e-3

@@ -19,6 +19,8 @@ bushes, rocks, mounds), on trials of its own: that scene kind's test grid. A pla
   expert          the privileged planner (upper bound; it sees every obstacle)
   yopo            reactive motion primitives on the current depth image, in the style of YOPO
   ego             local map fused from depth + odometry, gradient optimization, in the style of EGO-Planner
+  blind           the yopo lattice scored on an empty image: ignores the camera, the floor a depth-based
+                  planner must clear (envs.baselines.blind)
 
 Metrics (per cell and pooled; README defines them): success rate, collision rate, timeout rate, task
 time (successful episodes), mean speed (path length / flight time), peak speed, v_cmd ratio (mean speed
@@ -59,7 +61,9 @@ from envs import expert as expertlib
 from train import common, flight_mcap, rank, stats
 from train.bench import call_seconds
 
-DEFAULT_PLANNERS = ("flowpilot", "flowpilot_bc", "depth_frozen", "action_only", "expert", "yopo", "ego")
+DEFAULT_PLANNERS = (
+    "flowpilot", "flowpilot_bc", "depth_frozen", "action_only", "expert", "yopo", "ego", "blind",
+)  # fmt: skip
 # expert_fov: the expert planning on the obstacles its camera could see (envs.visibility), the
 # teacher of `envs.generate --expert.sensing_limited=true`.
 ALL_PLANNERS = DEFAULT_PLANNERS + ("expert_fov", "flowpilot_ranked")
@@ -148,7 +152,7 @@ PRESETS = {
 
 def make_planners(cfg: EvalConfig) -> dict:
     """name -> (closed_loop.Planner, policy or None); planners whose inputs are missing are skipped."""
-    from envs.baselines import ego, yopo
+    from envs.baselines import blind, ego, yopo
     from train.policy import Policy
 
     out = {}
@@ -181,6 +185,8 @@ def make_planners(cfg: EvalConfig) -> dict:
             out[name] = (yopo.planner(), None)
         elif name == "ego":
             out[name] = (ego.planner(), None)
+        elif name == "blind":
+            out[name] = (blind.planner(), None)
     return out
 
 

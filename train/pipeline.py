@@ -442,7 +442,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     with_bc = cfg.bc_ablation and cfg.dagger_rounds > 0
     planners = ("flowpilot", "flowpilot_bc") if with_bc else ("flowpilot",)
     planners += ("depth_frozen", "expert") + (("expert_fov",) if cfg.expert_sensing_limited else ())
-    planners += ("yopo", "ego") + (("action_only",) if cfg.with_action_only else ())
+    planners += ("yopo", "ego", "blind") + (("action_only",) if cfg.with_action_only else ())
     planners += ("flowpilot_ranked",) if cfg.eval_ranked else ()
     ev = dataclasses.replace(
         evaluate.PRESETS["quick" if p == "quick" else "default"], flowpilot_run=policy_run,

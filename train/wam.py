@@ -8,7 +8,9 @@ expert labels. Both encode the 9-frame depth clip with the frozen VAE inside the
 After training, `plan_error` measures the run's sampler (`sample_steps`, `sample_shift`: saved in
 config.json, so evaluation and export plan the same way) against the expert labels on validation
 batches (worlds training never drew, train.data): mean distance in metres between the sampled and
-the expert trajectory over the horizon; `val_loss` gives the training losses on the same batches.
+the expert trajectory over the horizon, and again with each row's depth taken from another row
+(``plan_error_other_depth_m``: how much the plan rests on the camera); `val_loss` gives the training
+losses on the same batches.
 """
 
 from __future__ import annotations
@@ -113,9 +115,12 @@ def initial_params(cfg: WAMTrainConfig):
 
 
 def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, key) -> dict:
-    """Mean |p_sampled(t) - p_expert(t)| over the horizon (m), full and depth-frozen sampling."""
+    """Mean |p_sampled(t) - p_expert(t)| over the horizon (m), full and depth-frozen sampling, and
+    full sampling from another row's depth image (``other_depth``, same states and noise): how much
+    the plan rests on what the camera sees. Near ``full``, the model plans from the state alone."""
     t = np.linspace(0.0, cfg.model.horizon_s, 17)
     modes = ("full", "frozen") if cfg.model.video else ("full",)  # action-only has no depth to freeze
+    out_modes = modes + ("other_depth",)
 
     @jax.jit
     def err(batch, k):
@@ -124,17 +129,20 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
         p0, v0, a0 = sg[:, sv.P0], sg[:, sv.V0], sg[:, sv.A0]
         ref = bernstein.position(bernstein.full_points(p0, v0, a0, fb["label_free"]), t)
         out = {}
-        for mode in modes:
+        for name in out_modes:
+            mode = "full" if name == "other_depth" else name
+            # other_depth: each row planned from the next row's depth image (another world's view).
+            cond = jnp.roll(fb["cond_latent"], 1, axis=0) if name == "other_depth" else fb["cond_latent"]
             s = flow.sample(
-                params, cfg.model, k, cond_latent=fb["cond_latent"], state_goal=sg,
+                params, cfg.model, k, cond_latent=cond, state_goal=sg,
                 speed_cmd=fb["speed_cmd"], prev_ctrl=fb["prev_ctrl"], prev_valid=fb["prev_valid"],
                 steps=cfg.sample_steps, shift=cfg.sample_shift, mode=mode,
             )  # fmt: skip
-            out[mode] = jnp.mean(jnp.linalg.norm(bernstein.position(s["ctrl"], t) - ref, axis=-1))
+            out[name] = jnp.mean(jnp.linalg.norm(bernstein.position(s["ctrl"], t) - ref, axis=-1))
         return out
 
     errs = [jax.device_get(err(b, jax.random.fold_in(key, i))) for i, b in enumerate(batches)]
-    return {f"plan_error_{m}_m": float(np.mean([e[m] for e in errs])) for m in modes}
+    return {f"plan_error_{m}_m": float(np.mean([e[m] for e in errs])) for m in out_modes}
 
 
 def val_loss(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, key) -> dict:
