@@ -46,14 +46,14 @@ def reference_points(p0, v0, a0, T: float):
     return p0[:, None] + (k / 7.0) * T * v0[:, None] + (m * (m - 1.0) / 84.0) * T * T * a0[:, None]
 
 
-def length_scale(speed_B, T: float):
-    return (torch.clamp(speed_B, min=ms.MIN_SPEED_SCALE) * T)[:, None, None]
+def length_scale(speed_B, T: float, scale: float):
+    return (scale * torch.clamp(speed_B, min=ms.MIN_SPEED_SCALE) * T)[:, None, None]
 
 
-def denormalize(z_Bx5x3, state_goal, speed_B, T: float):
+def denormalize(z_Bx5x3, state_goal, speed_B, T: float, scale: float):
     """Normalized action latent -> free points b3..b7 in metres (fpjax.bernstein.denormalize)."""
     p0, v0, a0 = state_goal[:, 0:3], state_goal[:, 3:6], state_goal[:, 6:9]
-    return reference_points(p0, v0, a0, T)[:, 3:] + length_scale(speed_B, T) * z_Bx5x3
+    return reference_points(p0, v0, a0, T)[:, 3:] + length_scale(speed_B, T, scale) * z_Bx5x3
 
 
 def normalize_conditioning(state_goal, speed_B, prev_ctrl, T: float):
@@ -64,7 +64,7 @@ def normalize_conditioning(state_goal, speed_B, prev_ctrl, T: float):
     goal = goal / torch.clamp(norm / ms.GOAL_CLIP, min=1.0)
     state = torch.cat([s[:, 0:12] / ms.STATE_SCALE, s[:, 12:16], goal, s[:, 19:25] / ms.STATE_SCALE], -1)
     base = reference_points(s[:, 0:3], s[:, 3:6], s[:, 6:9], T)
-    prev = (prev_ctrl.float() - base) / length_scale(speed_B.float(), T)
+    prev = (prev_ctrl.float() - base) / length_scale(speed_B.float(), T, 1.0)  # no action_scale
     return state, (speed_B.float() / ms.SPEED_SCALE)[:, None], prev.reshape(-1, 3 * ms.N_PREV)
 
 
@@ -309,5 +309,7 @@ class Planner(nn.Module):
         z_a, z_v = self.denoise(
             self.encode(depth), state_goal, speed_cmd, prev_ctrl, prev_valid, noise_action, noise_video
         )
-        free = denormalize(z_a, state_goal.float(), speed_cmd.float(), self.model_cfg.horizon_s)
+        free = denormalize(
+            z_a, state_goal.float(), speed_cmd.float(), self.model_cfg.horizon_s, self.model_cfg.action_scale
+        )
         return (free, z_v) if self.return_future else free

@@ -14,10 +14,12 @@ constrained start (c_0..c_2 = b0..b2, so it begins with p0, v0, a0) and then hol
     c_k = p0 + (k/7) T v0 + (m (m-1) / 84) T^2 a0 ,   m = min(k, 2),   k = 0..7,
 
 so its acceleration returns to zero and it ends at velocity v0. With the length scale
-L = max(speed, 1 m/s) * T (the distance flown at the commanded speed over the horizon),
+L = max(speed, 1 m/s) * T (the distance flown at the commanded speed over the horizon) and the model's
+``action_scale`` s (fpjax.base.model_spec.ACTION_SCALE: the expert's offsets over L have an RMS of about
+s, so z has about the unit scale of the flow's noise),
 
-    normalize:    z_k = (b_k - c_k) / L          k = 3..7
-    denormalize:  b_k = c_k + L z_k ,
+    normalize:    z_k = (b_k - c_k) / (s L)          k = 3..7
+    denormalize:  b_k = c_k + s L z_k ,
 
 an affine bijection for every state. z = 0 means "absorb the current acceleration and hold the current
 velocity": a neutral prediction never feeds back into ever larger accelerations across replans (an
@@ -126,22 +128,23 @@ def reference_points(p0_x3, v0_x3, a0_x3, horizon_s=HORIZON_S):
     return p0 + (k / 7.0) * T * v0 + (m * (m - 1.0) / 84.0) * T * T * a0
 
 
-def length_scale(speed, horizon_s=HORIZON_S):
-    """L = max(speed, 1 m/s) * T, broadcast to (..., 1, 1) for the 5x3 latent."""
+def length_scale(speed, horizon_s=HORIZON_S, scale=1.0):
+    """s L = scale * max(speed, 1 m/s) * T, broadcast to (..., 1, 1) for the 5x3 latent."""
     speed = jnp.asarray(speed)
-    return (jnp.maximum(speed, MIN_SPEED_SCALE) * horizon_s)[..., None, None]
+    return (scale * jnp.maximum(speed, MIN_SPEED_SCALE) * horizon_s)[..., None, None]
 
 
-def normalize(free_5x3, p0_x3, v0_x3, a0_x3, speed, horizon_s=HORIZON_S):
-    """Free points b3..b7 (metres) -> normalized latent z (see module docstring)."""
+def normalize(free_5x3, p0_x3, v0_x3, a0_x3, speed, horizon_s=HORIZON_S, scale=1.0):
+    """Free points b3..b7 (metres) -> normalized latent z (see module docstring); ``scale``: the
+    model's action_scale s."""
     c_5x3 = reference_points(p0_x3, v0_x3, a0_x3, horizon_s)[..., NUM_FIXED:, :]
-    return (jnp.asarray(free_5x3) - c_5x3) / length_scale(speed, horizon_s)
+    return (jnp.asarray(free_5x3) - c_5x3) / length_scale(speed, horizon_s, scale)
 
 
-def denormalize(z_5x3, p0_x3, v0_x3, a0_x3, speed, horizon_s=HORIZON_S):
+def denormalize(z_5x3, p0_x3, v0_x3, a0_x3, speed, horizon_s=HORIZON_S, scale=1.0):
     """Normalized latent z -> free points b3..b7 in metres; exact inverse of `normalize`."""
     c_5x3 = reference_points(p0_x3, v0_x3, a0_x3, horizon_s)[..., NUM_FIXED:, :]
-    return c_5x3 + length_scale(speed, horizon_s) * jnp.asarray(z_5x3)
+    return c_5x3 + length_scale(speed, horizon_s, scale) * jnp.asarray(z_5x3)
 
 
 def transform_points(ctrl_Kx3, R_3x3, t_3):

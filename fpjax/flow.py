@@ -103,7 +103,9 @@ def loss(
     eps_a = jax.random.normal(k_ea, (B, M.N_FREE, 3))
     if action_loss:
         p0, v0, a0 = _ego_state(batch["state_goal"])
-        z0_a = bernstein.normalize(batch["label_free"], p0, v0, a0, batch["speed_cmd"], cfg.horizon_s)
+        z0_a = bernstein.normalize(
+            batch["label_free"], p0, v0, a0, batch["speed_cmd"], cfg.horizon_s, cfg.action_scale
+        )
         sigma_a = sample_sigma(k_sa, (B,))
     else:
         z0_a, sigma_a = jnp.zeros_like(eps_a), jnp.ones((B,))
@@ -217,7 +219,7 @@ def sample(
     if cfg.video and mode == "frozen":
         z_v = eps_v - v_v  # one-step clean estimate at sigma_V = 1, for diagnostics only
     p0, v0, a0 = _ego_state(state_goal)
-    free = bernstein.denormalize(z_a, p0, v0, a0, speed_cmd, cfg.horizon_s)
+    free = bernstein.denormalize(z_a, p0, v0, a0, speed_cmd, cfg.horizon_s, cfg.action_scale)
     return {
         "free_norm": z_a,
         "free": free,

@@ -103,6 +103,8 @@ def normalize_conditioning(cfg: ModelConfig, state_goal, speed_cmd, prev_ctrl):
     state = jnp.concatenate(parts, axis=-1)
     T = cfg.horizon_s
     base = bernstein.reference_points(f["p0"], f["v0"], f["a0"], T)
+    # The previous plan as offsets over L, without the action latent's action_scale: an input, whose
+    # scale the embedding absorbs, and Phase 1 (which sees it) stays independent of that scale.
     prev = (prev_ctrl - base) / bernstein.length_scale(speed_cmd, T)
     return state, (speed_cmd / SPEED_SCALE)[:, None], prev.reshape(prev_ctrl.shape[0], 3 * N_PREV)
 

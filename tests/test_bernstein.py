@@ -9,6 +9,7 @@ import pytest
 from scipy.interpolate import BPoly
 
 from fpjax import bernstein as bz
+from fpjax.base import model_spec as ms
 
 T = bz.HORIZON_S
 
@@ -171,3 +172,20 @@ def test_float32_default_dtype_stays_float32():
 def test_bad_order_raises():
     with pytest.raises(ValueError, match="order"):
         bz.derivative(np.zeros((8, 3)), 0.1, 8)
+
+
+def test_action_scale_divides_the_offsets_and_gives_expert_like_offsets_unit_scale():
+    """z = (b - c) / (s L) exactly, and the default s makes an expert-sized dodge about unit scale."""
+    rng = np.random.default_rng(5)
+    p0, v0, a0 = rng.normal(size=(3, 4, 3))
+    speed = rng.uniform(3.0, 8.0, size=4)
+    free = rng.normal(size=(4, 5, 3))
+    s = ms.ACTION_SCALE
+    z1, zs = bz.normalize(free, p0, v0, a0, speed), bz.normalize(free, p0, v0, a0, speed, scale=s)
+    np.testing.assert_allclose(np.asarray(zs), np.asarray(z1) / s, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(bz.denormalize(zs, p0, v0, a0, speed, scale=s)), free, atol=1e-12)
+    # A 2 m sideways end offset at 5 m/s (8 m over the horizon): z = 0.25 / s, of order one.
+    ref = np.asarray(bz.reference_points(np.zeros(3), [5.0, 0, 0], np.zeros(3)))[3:]
+    dodge = ref + np.outer(np.arange(1, 6) / 5, [0.0, 2.0, 0.0])
+    z = np.asarray(bz.normalize(dodge, np.zeros(3), [5.0, 0, 0], np.zeros(3), 5.0, scale=s))
+    assert 1.0 < z[-1, 1] < 2.5 and np.all(np.abs(z[:, [0, 2]]) < 1e-12)

@@ -86,7 +86,7 @@ def test_sampler_is_exact_on_straight_paths(steps):
     assert len(calls) == steps and all(c["mask_mode"] == "full" for c in calls)
     np.testing.assert_allclose([c["t_video"][0] for c in calls], flow.sigma_grid(steps)[:-1], rtol=1e-6)
 
-    # Control points: the paper's eq. 4 for b0..b2, and b3..b7 = c_k + L z (bernstein docstring).
+    # Control points: the paper's eq. 4 for b0..b2, and b3..b7 = c_k + s L z (bernstein docstring).
     s = np.asarray(cond["state_goal"], np.float64)
     p0, v0, a0 = s[:, 0:3], s[:, 3:6], s[:, 6:9]
     b1 = p0 + T / 7 * v0
@@ -96,7 +96,8 @@ def test_sampler_is_exact_on_straight_paths(steps):
     k = np.arange(3, 8)[None, :, None]
     c_k = p0[:, None] + k / 7 * T * v0[:, None] + T**2 / 42 * a0[:, None]  # velocity-holding reference
     L = np.maximum(np.asarray(cond["speed_cmd"], np.float64), 1.0)[:, None, None] * T
-    np.testing.assert_allclose(out["ctrl"][:, 3:], c_k + L * np.asarray(c_a), rtol=1e-5, atol=1e-4)
+    sL = CFG.action_scale * L
+    np.testing.assert_allclose(out["ctrl"][:, 3:], c_k + sL * np.asarray(c_a), rtol=1e-5, atol=1e-4)
     np.testing.assert_array_equal(out["free"], out["ctrl"][:, 3:])
 
 
@@ -131,7 +132,9 @@ def test_loss_matches_convention_through_captured_inputs():
     batch = batch_for(CFG, B)
     batch["prev_valid"] = jnp.asarray(np.arange(B) % 2 == 0)
     s = batch["state_goal"]
-    z0_a = bernstein.normalize(batch["label_free"], s[:, 0:3], s[:, 3:6], s[:, 6:9], batch["speed_cmd"], T)
+    z0_a = bernstein.normalize(
+        batch["label_free"], s[:, 0:3], s[:, 3:6], s[:, 6:9], batch["speed_cmd"], T, CFG.action_scale
+    )
     seen = {}
 
     def capture(params, cfg, **kw):
@@ -195,7 +198,9 @@ def toy_batch(key, B):
         speed_cmd=speed,
         prev_ctrl=jnp.zeros((B, 8, 3)),
         prev_valid=jnp.zeros((B,), bool),
-        label_free=bernstein.denormalize(z, state[:, :3], state[:, 3:6], state[:, 6:9], speed, T),
+        label_free=bernstein.denormalize(
+            z, state[:, :3], state[:, 3:6], state[:, 6:9], speed, T, TOY.action_scale
+        ),
     ), z
 
 

@@ -24,8 +24,9 @@ def plan_one(s_25, speed, prev_8x3, prev_valid, cfg: yopo.YopoConfig, cam):
     return yopo.plan_one(empty_HxW, s_25, speed, prev_8x3, prev_valid, cfg, cam)
 
 
-def planner(cfg: yopo.YopoConfig = yopo.YopoConfig()) -> closed_loop.Planner:
+def planner(cfg: yopo.YopoConfig | None = None) -> closed_loop.Planner:
     """Stateless batched planner reading ``state_B.obs`` except its depth image."""
+    cfg = yopo.YopoConfig() if cfg is None else cfg
 
     def plan_fn(state, key):
         del key  # deterministic

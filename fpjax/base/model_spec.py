@@ -25,6 +25,12 @@ N_FREE = N_POINTS - 3  # free control points b3..b7 (b0..b2 are fixed by the sta
 N_PREV = N_POINTS  # control points of the previous plan
 HORIZON_S = 1.6  # s, DESIGN.md
 MIN_SPEED_SCALE = 1.0  # m/s; keeps the action normalization finite when hovering
+# The expert's free points, as offsets from the reference curve over L (fpjax.bernstein), have an RMS of
+# 0.14 (elements 0.01-0.26; envs.generate's flights, 3-8 m/s). Flow matching draws unit-variance noise,
+# so at that scale a 3-step sampler's last step starts where the action is still buried in noise and
+# lands on the conditional mean: dodge-left and dodge-right averaged into the trunk. Dividing by this
+# gives the action latent about the noise's unit scale. 1.0 is the former normalization.
+ACTION_SCALE = 0.15
 
 # Conditioning scales (fpjax.model.normalize_conditioning).
 STATE_DIM = geometry.DIM
@@ -70,6 +76,7 @@ class ModelConfig:
     rope_theta: float = 10000.0
     horizon_s: float = HORIZON_S
     video: bool = True  # False: the action-only variant
+    action_scale: float = ACTION_SCALE  # z^A = (b - c) / (action_scale L) (fpjax.bernstein)
 
     def __post_init__(self):
         (h, w), (ph, pw) = self.latent_hw, self.patch
@@ -79,6 +86,8 @@ class ModelConfig:
             raise ValueError(f"unknown ffn {self.ffn!r}")
         if self.head_dim % 2:
             raise ValueError(f"RoPE needs an even head_dim, got {self.head_dim}")
+        if not self.action_scale > 0:
+            raise ValueError(f"ModelConfig.action_scale={self.action_scale!r} must be > 0")
 
     @property
     def grid(self) -> tuple[int, int]:
