@@ -292,7 +292,7 @@ def test_success_of_runs_flies_each_run_through_one_compiled_loop(runs, monkeypa
 
 
 def test_plan_error_from_another_rows_depth_changes_with_the_image_only(runs):
-    """plan_error_other_depth_m plans each row from the next row's depth: equal to full when every
+    """plan_error_other_depth_m plans each row from the previous row's depth: equal to full when every
     row holds the same image (same states, same noise), different when the images differ."""
     root, _, p2_summary, p1 = runs
     assert np.isfinite(p2_summary["plan_error_other_depth_m"])

@@ -119,8 +119,10 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
     full sampling from another row's depth image (``other_depth``, same states and noise): how much
     the plan rests on what the camera sees. Near ``full``, the model plans from the state alone."""
     t = np.linspace(0.0, cfg.model.horizon_s, 17)
-    modes = ("full", "frozen") if cfg.model.video else ("full",)  # action-only has no depth to freeze
-    out_modes = modes + ("other_depth",)
+    # (name, sampler mode, depth from another row): action-only has no depth to freeze; other_depth
+    # plans each row from the previous row's depth image (another world's view).
+    variants = [("full", "full", False), ("frozen", "frozen", False), ("other_depth", "full", True)]
+    variants = [v for v in variants if cfg.model.video or v[1] != "frozen"]
 
     @jax.jit
     def err(batch, k):
@@ -129,10 +131,8 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
         p0, v0, a0 = sg[:, sv.P0], sg[:, sv.V0], sg[:, sv.A0]
         ref = bernstein.position(bernstein.full_points(p0, v0, a0, fb["label_free"]), t)
         out = {}
-        for name in out_modes:
-            mode = "full" if name == "other_depth" else name
-            # other_depth: each row planned from the next row's depth image (another world's view).
-            cond = jnp.roll(fb["cond_latent"], 1, axis=0) if name == "other_depth" else fb["cond_latent"]
+        for name, mode, other in variants:
+            cond = jnp.roll(fb["cond_latent"], 1, axis=0) if other else fb["cond_latent"]
             s = flow.sample(
                 params, cfg.model, k, cond_latent=cond, state_goal=sg,
                 speed_cmd=fb["speed_cmd"], prev_ctrl=fb["prev_ctrl"], prev_valid=fb["prev_valid"],
@@ -142,7 +142,7 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
         return out
 
     errs = [jax.device_get(err(b, jax.random.fold_in(key, i))) for i, b in enumerate(batches)]
-    return {f"plan_error_{m}_m": float(np.mean([e[m] for e in errs])) for m in out_modes}
+    return {f"plan_error_{n}_m": float(np.mean([e[n] for e in errs])) for n, _, _ in variants}
 
 
 def val_loss(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, key) -> dict:

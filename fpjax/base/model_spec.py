@@ -29,7 +29,7 @@ MIN_SPEED_SCALE = 1.0  # m/s; keeps the action normalization finite when hoverin
 # 0.14 (elements 0.01-0.26; envs.generate's flights, 3-8 m/s). Flow matching draws unit-variance noise,
 # so at that scale a 3-step sampler's last step starts where the action is still buried in noise and
 # lands on the conditional mean: dodge-left and dodge-right averaged into the trunk. Dividing by this
-# gives the action latent about the noise's unit scale. 1.0 is the former normalization.
+# gives the action latent about the noise's unit scale; 1.0 leaves the offsets over L unscaled.
 ACTION_SCALE = 0.15
 
 # Conditioning scales (fpjax.model.normalize_conditioning).
