@@ -36,6 +36,7 @@ Shapes: B worlds, S steps in a chunk, H x W depth, Hn x Wn the stereo camera's n
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -243,6 +244,16 @@ def select_samples(episode_SxB: np.ndarray, first_step: int, cfg: GenerateConfig
     return np.stack([rows[r], b], -1).astype(np.int64)
 
 
+def shard_id_base(cfg: GenerateConfig, process: int, segment: int) -> int:
+    """The episode-id base of one process's segment: a 30-bit digest of (seed, scene set, level,
+    process, segment) in bits 32-61, so datasets made with other seeds or levels never share world ids
+    (the validation split holds out whole ids); bits 0-31 count episodes x worlds, and bit 62 stays
+    clear for train.dagger's ids."""
+    what = f"{cfg.seed}/{cfg.scene_set}/{cfg.level}/{process}/{segment}".encode()
+    digest = int.from_bytes(hashlib.blake2b(what, digest_size=8).digest(), "little")
+    return (digest & ((1 << 30) - 1)) << 32
+
+
 def assemble(recs: dict, pairs_Nx2: np.ndarray, cfg: GenerateConfig, id_base: int, n_worlds: int,
              depth: bool = True) -> dict:  # fmt: skip
     """DESIGN.md sample rows from buffered step records (numpy fancy indexing, no per-sample loop);
@@ -284,7 +295,7 @@ def run_segment(cfg: GenerateConfig, segment: int, chunk_fn, mesh, on_samples, o
         sched = perturblib.schedule(jax.random.fold_in(key, PERTURB_STREAM), cfg.worlds, cfg.perturb)
     buf, buf_start = None, 0  # buffered step records; row 0 is step buf_start of the segment
     counts = dict.fromkeys(COUNTS, 0)
-    id_base = ((jax.process_index() << 20) + segment) << 32
+    id_base = shard_id_base(cfg, jax.process_index(), segment)
     starts = range(0, cfg.segment_steps, cfg.chunk_steps)
     sizes = [min(cfg.chunk_steps, cfg.segment_steps - s) for s in starts]
 

@@ -298,3 +298,24 @@ def test_bench_writer_rows_write_the_same_samples(tmp_path):
         b = _rows_by_episode(str(tmp_path / other))
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=f"{other}: {k}")
+
+
+def test_shard_id_bases_are_apart_across_seeds_levels_processes_and_segments():
+    """Datasets from other seeds (the pipeline's rich data, a second seed's data) or levels never share
+    world ids: the validation split holds out whole ids, so a shared id would tie two worlds together."""
+    cfg = dataclasses.replace(CFG, seed=0)
+    bases = {
+        (seed, level, proc, seg): generate.shard_id_base(
+            dataclasses.replace(cfg, seed=seed, level=level, stereo=level == 1), proc, seg
+        )
+        for seed in (0, 1, 2, 7)
+        for level in (0, 1)
+        for proc in (0, 1, 3)
+        for seg in (0, 1, 2)
+    }
+    values = np.array(list(bases.values()), np.int64)
+    assert len(np.unique(values)) == len(values)
+    assert np.all(values % (1 << 32) == 0)  # bits 0-31 are the episode x world count
+    assert np.all(values >> 62 == 0) and np.all(values > 0)  # bit 62 is train.dagger's
+    # The same shard gets the same base in every run (a resumed run's ids stay those of its first).
+    assert generate.shard_id_base(cfg, 1, 2) == bases[(0, 0, 1, 2)]
