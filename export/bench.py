@@ -299,6 +299,11 @@ def main(cfg: BenchConfig) -> dict:
         )
         ref = bench_torch(reference, x, "cuda", cfg.runs, cfg.warmup, cuda_graph=True)
         results["torch+cudagraph, cuda, reference sampler"] = {STAGES[2]: ref[STAGES[2]]}
+        # The deployment precision (export.onnx --fp16): fp16 weights and compute, fp32 Euler state.
+        half = export_torch.build(bundle, dtype=torch.float16)
+        results["torch+cudagraph, cuda, fp16"] = bench_torch(
+            half, x, "cuda", cfg.runs, cfg.warmup, cuda_graph=True
+        )
         import onnxruntime as ort
 
         if "CUDAExecutionProvider" in ort.get_available_providers():

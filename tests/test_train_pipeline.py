@@ -312,3 +312,23 @@ def test_plan_error_from_another_rows_depth_changes_with_the_image_only(runs):
     assert err_same["plan_error_other_depth_m"] == pytest.approx(err_same["plan_error_full_m"], rel=1e-5)
     err = wam.plan_error(params, cfg, frozen, batches, key)
     assert abs(err["plan_error_other_depth_m"] - err["plan_error_full_m"]) > 1e-3
+
+
+def test_evaluate_flies_the_learned_planners_with_the_sampler_it_is_given(runs):
+    """--sample_steps / --sample_shift override every learned planner's Euler grid; 0 keeps the run's."""
+    from train import evaluate
+
+    run = str(runs[0] / "p2")
+    own = Policy(run)
+    names = ("flowpilot", "depth_frozen", "flowpilot_bc")
+    base = dict(flowpilot_run=run, bc_run=run, planners=names, indoor=False, figures=False)
+    kept = evaluate.make_planners(evaluate.EvalConfig(**base))
+    assert {n: (p.steps, p.shift) for n, (_, p) in kept.items()} == dict.fromkeys(
+        names, (own.steps, own.shift)
+    )
+    swept = evaluate.make_planners(evaluate.EvalConfig(**base, sample_steps=own.steps + 3, sample_shift=2.5))
+    assert {n: (p.steps, p.shift) for n, (_, p) in swept.items()} == dict.fromkeys(
+        names, (own.steps + 3, 2.5)
+    )
+    with pytest.raises(ValueError, match="sample_steps=-1"):
+        evaluate.EvalConfig(**base, sample_steps=-1)

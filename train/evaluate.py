@@ -88,6 +88,10 @@ class EvalConfig:
     bc_run: str = ""  # the flowpilot_bc planner's train.phase2 run; empty: skipped
     distill_run: str = ""  # empty: V_c from the VAE encoder
     rank_samples: int = rank.RANK_SAMPLES  # flowpilot_ranked: plans drawn per replan
+    # The learned planners' sampler: Euler steps and grid shift (fpjax.flow); 0: each run's own
+    # (its config's sample_steps, sample_shift), as the policy and the export fly it.
+    sample_steps: int = 0
+    sample_shift: float = 0.0
     planners: tuple[str, ...] = DEFAULT_PLANNERS
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     sparsities: tuple[float, ...] = (10.0, 15.0)
@@ -120,6 +124,11 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.planners: unknown {bad}; choose from {ALL_PLANNERS}")
         if self.trials < 1 or not self.speeds or not self.sparsities:
             raise ValueError("EvalConfig needs trials >= 1 and at least one speed and sparsity")
+        if self.sample_steps < 0 or self.sample_shift < 0:
+            raise ValueError(
+                f"EvalConfig.sample_steps={self.sample_steps!r}, sample_shift={self.sample_shift!r}: "
+                "0 (the run's own) or positive"
+            )
         if self.rank_samples < 2:
             raise ValueError(f"EvalConfig.rank_samples={self.rank_samples}: ranking needs at least 2 plans")
         if self.flights_mcap < 0:
@@ -155,27 +164,30 @@ def make_planners(cfg: EvalConfig) -> dict:
     from envs.baselines import blind, ego, yopo
     from train.policy import Policy
 
+    sampler = dict(steps=cfg.sample_steps or None, shift=cfg.sample_shift or None)
     out = {}
     for name in cfg.planners:
         if name in ("flowpilot", "depth_frozen"):
             if not cfg.flowpilot_run:
                 continue
             pol = Policy(cfg.flowpilot_run, mode="full" if name == "flowpilot" else "frozen",
-                         distill_run=cfg.distill_run)  # fmt: skip
+                         distill_run=cfg.distill_run, **sampler)  # fmt: skip
             if name == "depth_frozen" and not pol.cfg.video:
                 continue
             out[name] = (pol.planner(), pol)
         elif name == "flowpilot_ranked":
             if cfg.flowpilot_run:
-                pol = Policy(cfg.flowpilot_run, distill_run=cfg.distill_run, samples=cfg.rank_samples)
+                pol = Policy(
+                    cfg.flowpilot_run, distill_run=cfg.distill_run, samples=cfg.rank_samples, **sampler
+                )
                 out[name] = (pol.planner(), pol)
         elif name == "flowpilot_bc":
             if cfg.bc_run:
-                pol = Policy(cfg.bc_run, distill_run=cfg.distill_run)
+                pol = Policy(cfg.bc_run, distill_run=cfg.distill_run, **sampler)
                 out[name] = (pol.planner(), pol)
         elif name == "action_only":
             if cfg.action_only_run:
-                pol = Policy(cfg.action_only_run, distill_run=cfg.distill_run)
+                pol = Policy(cfg.action_only_run, distill_run=cfg.distill_run, **sampler)
                 out[name] = (pol.planner(), pol)
         elif name == "expert":
             out[name] = (closed_loop.expert_planner(expertlib.ExpertConfig()), None)
@@ -455,7 +467,9 @@ def success_of_runs(runs: list[str], cfg: EvalConfig) -> dict[str, float]:
     state, speeds = grid_states(cfg)
     out = {}
     for run in runs:
-        pol = Policy(run, distill_run=cfg.distill_run)
+        pol = Policy(
+            run, distill_run=cfg.distill_run, steps=cfg.sample_steps or None, shift=cfg.sample_shift or None
+        )
         final, _ = fly("flowpilot", pol.planner(), state, False)
         out[run] = float(np.mean(closed_loop.episode_metrics(final, speeds)["success"]))
         progress.line(f"{run}: success {out[run]:.3f} over {len(speeds)} {cfg.scene_set} episodes")
