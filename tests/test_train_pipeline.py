@@ -314,9 +314,10 @@ def test_plan_error_from_another_rows_depth_changes_with_the_image_only(runs):
     assert abs(err["plan_error_other_depth_m"] - err["plan_error_full_m"]) > 1e-3
 
 
-def test_evaluate_flies_the_learned_planners_with_the_sampler_it_is_given(runs):
+def test_evaluate_flies_the_learned_planners_with_the_sampler_it_is_given(runs, monkeypatch):
     """--sample_steps / --sample_shift override every learned planner's Euler grid; 0 keeps the run's."""
     from train import evaluate
+    from train import policy as policy_mod
 
     run = str(runs[0] / "p2")
     own = Policy(run)
@@ -332,3 +333,24 @@ def test_evaluate_flies_the_learned_planners_with_the_sampler_it_is_given(runs):
     )
     with pytest.raises(ValueError, match="sample_steps=-1"):
         evaluate.EvalConfig(**base, sample_steps=-1)
+    blind = evaluate.make_planners(evaluate.EvalConfig(**base, prev_plan=False))
+    assert {n: p.prev_plan for n, (_, p) in blind.items()} == dict.fromkeys(names, False)
+    # Without its previous plan a policy hands the sampler no valid previous plan, whatever the
+    # observation holds, and so plans as a policy told none is valid.
+    rng = np.random.default_rng(2)
+    B = 2
+    sg = np.zeros((B, 25), np.float32)
+    sg[:, geo.V0], sg[:, geo.Q] = rng.normal(size=(B, 3)), [1, 0, 0, 0]
+    depth = rng.uniform(0, 6, (B, 96, 160)).astype(np.float32)
+    speed, prev = np.full(B, 5.0, np.float32), rng.normal(size=(B, 8, 3)).astype(np.float32) * 3
+    key = jax.random.key(3)
+    seen = []
+    real = policy_mod.flow.sample
+    monkeypatch.setattr(
+        policy_mod.flow, "sample", lambda *a, **kw: seen.append(kw["prev_valid"]) or real(*a, **kw)
+    )
+    got = blind["flowpilot"][1].plan(key, depth, sg, speed, prev, np.ones(B, bool))["ctrl"]
+    none = own.plan(key, depth, sg, speed, prev, np.zeros(B, bool))["ctrl"]
+    own.plan(key, depth, sg, speed, prev, np.ones(B, bool))
+    assert [np.asarray(v).tolist() for v in seen] == [[False, False], [False, False], [True, True]]
+    np.testing.assert_allclose(np.asarray(got), np.asarray(none), rtol=1e-5, atol=1e-5)

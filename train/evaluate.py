@@ -92,6 +92,7 @@ class EvalConfig:
     # (its config's sample_steps, sample_shift), as the policy and the export fly it.
     sample_steps: int = 0
     sample_shift: float = 0.0
+    prev_plan: bool = True  # False: the learned planners fly without their previous plan (null token)
     planners: tuple[str, ...] = DEFAULT_PLANNERS
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     sparsities: tuple[float, ...] = (10.0, 15.0)
@@ -159,12 +160,17 @@ PRESETS = {
 }
 
 
+def sampler_of(cfg: EvalConfig) -> dict:
+    """The learned planners' Policy overrides: Euler steps and shift (None: the run's own), prev plan."""
+    return dict(steps=cfg.sample_steps or None, shift=cfg.sample_shift or None, prev_plan=cfg.prev_plan)
+
+
 def make_planners(cfg: EvalConfig) -> dict:
     """name -> (closed_loop.Planner, policy or None); planners whose inputs are missing are skipped."""
     from envs.baselines import blind, ego, yopo
     from train.policy import Policy
 
-    sampler = dict(steps=cfg.sample_steps or None, shift=cfg.sample_shift or None)
+    sampler = sampler_of(cfg)
     out = {}
     for name in cfg.planners:
         if name in ("flowpilot", "depth_frozen"):
@@ -467,9 +473,7 @@ def success_of_runs(runs: list[str], cfg: EvalConfig) -> dict[str, float]:
     state, speeds = grid_states(cfg)
     out = {}
     for run in runs:
-        pol = Policy(
-            run, distill_run=cfg.distill_run, steps=cfg.sample_steps or None, shift=cfg.sample_shift or None
-        )
+        pol = Policy(run, distill_run=cfg.distill_run, **sampler_of(cfg))
         final, _ = fly("flowpilot", pol.planner(), state, False)
         out[run] = float(np.mean(closed_loop.episode_metrics(final, speeds)["success"]))
         progress.line(f"{run}: success {out[run]:.3f} over {len(speeds)} {cfg.scene_set} episodes")

@@ -28,7 +28,7 @@ from train.wam import WAMTrainConfig
 class Policy:
     def __init__(
         self, run_dir: str, mode: str = "full", steps: int | None = None, distill_run: str = "",
-        shift: float | None = None, samples: int = 1,
+        shift: float | None = None, samples: int = 1, prev_plan: bool = True,
     ):  # fmt: skip
         if samples < 1:
             raise ValueError(f"Policy(samples={samples!r}): at least one plan per replan")
@@ -45,6 +45,9 @@ class Policy:
         self.vae = common.FrozenVAE(self.train_cfg.vae_run)
         self.mode = mode
         self.samples = samples
+        # False: every replan takes the previous-plan token's null embedding (the condition Phase 2's
+        # dropout trains with probability p_drop_prev), whatever the observation holds.
+        self.prev_plan = prev_plan
         self.steps = self.train_cfg.sample_steps if steps is None else steps
         self.shift = self.train_cfg.sample_shift if shift is None else shift
         self._folded = self._weights = None
@@ -84,6 +87,8 @@ class Policy:
         c = self.consts() if consts is None else consts
         if cond_latent is None:
             cond_latent = self.cond_latent(depth_BxHxW, c)
+        if not self.prev_plan:
+            prev_valid = jnp.zeros_like(prev_valid)
         return flow.sample(
             c["model"],
             self.cfg,
