@@ -46,11 +46,12 @@ def reference_points(p0, v0, a0, T: float):
     return p0[:, None] + (k / 7.0) * T * v0[:, None] + (m * (m - 1.0) / 84.0) * T * T * a0[:, None]
 
 
-def length_scale(speed_B, T: float, scale: float):
-    return (scale * torch.clamp(speed_B, min=ms.MIN_SPEED_SCALE) * T)[:, None, None]
+def length_scale(speed_B, T: float, scale):
+    """s L as fpjax.bernstein.length_scale; ``scale`` a number or the (5, 3) action_scales buffer."""
+    return scale * (torch.clamp(speed_B, min=ms.MIN_SPEED_SCALE) * T)[:, None, None]
 
 
-def denormalize(z_Bx5x3, state_goal, speed_B, T: float, scale: float):
+def denormalize(z_Bx5x3, state_goal, speed_B, T: float, scale):
     """Normalized action latent -> free points b3..b7 in metres (fpjax.bernstein.denormalize)."""
     p0, v0, a0 = state_goal[:, 0:3], state_goal[:, 3:6], state_goal[:, 6:9]
     return reference_points(p0, v0, a0, T)[:, 3:] + length_scale(speed_B, T, scale) * z_Bx5x3
@@ -235,6 +236,9 @@ class Planner(nn.Module):
         self.model = MoT(model_cfg)
         self.register_buffer("latent_mean", torch.zeros(model_cfg.latent_channels))
         self.register_buffer("latent_std", torch.ones(model_cfg.latent_channels))
+        # The action latent's scale, from the config (not a weight: no state-dict entry, float32 always).
+        scales = torch.from_numpy(model_cfg.action_scales())
+        self.register_buffer("action_scales", scales, persistent=False)
         self.folded: torch_sampler.FoldedSampler | None = None  # see fold()
 
     def set_compute_dtype(self, dtype: torch.dtype) -> Planner:
@@ -310,6 +314,6 @@ class Planner(nn.Module):
             self.encode(depth), state_goal, speed_cmd, prev_ctrl, prev_valid, noise_action, noise_video
         )
         free = denormalize(
-            z_a, state_goal.float(), speed_cmd.float(), self.model_cfg.horizon_s, self.model_cfg.action_scale
+            z_a, state_goal.float(), speed_cmd.float(), self.model_cfg.horizon_s, self.action_scales
         )
         return (free, z_v) if self.return_future else free

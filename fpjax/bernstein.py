@@ -129,9 +129,10 @@ def reference_points(p0_x3, v0_x3, a0_x3, horizon_s=HORIZON_S):
 
 
 def length_scale(speed, horizon_s=HORIZON_S, scale=1.0):
-    """s L = scale * max(speed, 1 m/s) * T, broadcast to (..., 1, 1) for the 5x3 latent."""
+    """s L = scale * max(speed, 1 m/s) * T, broadcast to (..., 1, 1) for the 5x3 latent; ``scale`` a
+    number or a (5, 3) array (ModelConfig.action_scales: one per element, giving (..., 5, 3))."""
     speed = jnp.asarray(speed)
-    return (scale * jnp.maximum(speed, MIN_SPEED_SCALE) * horizon_s)[..., None, None]
+    return jnp.asarray(scale) * (jnp.maximum(speed, MIN_SPEED_SCALE) * horizon_s)[..., None, None]
 
 
 def normalize(free_5x3, p0_x3, v0_x3, a0_x3, speed, horizon_s=HORIZON_S, scale=1.0):

@@ -104,7 +104,7 @@ def loss(
     if action_loss:
         p0, v0, a0 = _ego_state(batch["state_goal"])
         z0_a = bernstein.normalize(
-            batch["label_free"], p0, v0, a0, batch["speed_cmd"], cfg.horizon_s, cfg.action_scale
+            batch["label_free"], p0, v0, a0, batch["speed_cmd"], cfg.horizon_s, cfg.action_scales()
         )
         sigma_a = sample_sigma(k_sa, (B,))
     else:
@@ -219,7 +219,7 @@ def sample(
     if cfg.video and mode == "frozen":
         z_v = eps_v - v_v  # one-step clean estimate at sigma_V = 1, for diagnostics only
     p0, v0, a0 = _ego_state(state_goal)
-    free = bernstein.denormalize(z_a, p0, v0, a0, speed_cmd, cfg.horizon_s, cfg.action_scale)
+    free = bernstein.denormalize(z_a, p0, v0, a0, speed_cmd, cfg.horizon_s, cfg.action_scales())
     return {
         "free_norm": z_a,
         "free": free,

@@ -189,3 +189,28 @@ def test_action_scale_divides_the_offsets_and_gives_expert_like_offsets_unit_sca
     dodge = ref + np.outer(np.arange(1, 6) / 5, [0.0, 2.0, 0.0])
     z = np.asarray(bz.normalize(dodge, np.zeros(3), [5.0, 0, 0], np.zeros(3), 5.0, scale=s))
     assert 1.0 < z[-1, 1] < 2.5 and np.all(np.abs(z[:, [0, 2]]) < 1e-12)
+
+
+def test_per_element_action_scale_divides_each_element_by_its_own_scale():
+    """ModelConfig.action_scale_5x3: z_kj = (b_kj - c_kj) / (s s_kj L), element by element, inverted
+    exactly by denormalize; empty keeps the one scale; a wrong count or a non-positive entry is refused."""
+    rng = np.random.default_rng(6)
+    p0, v0, a0 = rng.normal(size=(3, 4, 3))
+    speed = rng.uniform(0.5, 8.0, size=4)  # below 1 m/s too: L uses max(speed, 1)
+    free = rng.normal(size=(4, 5, 3))
+    per = tuple(x for row in ms.ACTION_SCALE_5x3 for x in row)
+    cfg = ms.ModelConfig(action_scale=2.0, action_scale_5x3=per)
+    s = cfg.action_scales()
+    assert s.shape == (5, 3) and s.dtype == np.float32
+    np.testing.assert_allclose(s, 2.0 * np.array(ms.ACTION_SCALE_5x3), rtol=1e-6)
+    z = np.asarray(bz.normalize(free, p0, v0, a0, speed, scale=s))
+    ref = np.asarray(bz.reference_points(p0, v0, a0))[:, 3:]
+    L = np.maximum(speed, 1.0)[:, None, None] * bz.HORIZON_S
+    np.testing.assert_allclose(z, (free - ref) / (L * s[None].astype(np.float64)), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(bz.denormalize(z, p0, v0, a0, speed, scale=s)), free, atol=1e-5)
+    one = ms.ModelConfig(action_scale=0.15).action_scales()
+    assert one.shape == (1, 1) and one[0, 0] == np.float32(0.15)
+    with pytest.raises(ValueError, match="action_scale_5x3"):
+        ms.ModelConfig(action_scale_5x3=per[:14])
+    with pytest.raises(ValueError, match="action_scale_5x3"):
+        ms.ModelConfig(action_scale_5x3=(0.0,) + per[1:])

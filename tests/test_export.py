@@ -33,7 +33,9 @@ from train.distill import DistillTrainConfig  # noqa: E402
 from train.wam import WAMTrainConfig  # noqa: E402
 
 CFG = M.PRESETS["tiny"]
-ACTION_ONLY = dataclasses.replace(CFG, video=False)
+# The action-only model also carries a per-element action scale: the parity tests cover both forms.
+PER_ELEMENT = tuple(x for row in ms.ACTION_SCALE_5x3 for x in row)
+ACTION_ONLY = dataclasses.replace(CFG, video=False, action_scale=1.0, action_scale_5x3=PER_ELEMENT)
 DCFG = distill.PRESETS["tiny"]
 B = 2
 
@@ -135,7 +137,7 @@ def test_planner_matches_jax_full_and_frozen(bundle, runs):
     check_against_jax(bundle, runs, ("full", "frozen"))
 
 
-def test_action_only_matches_jax(tmp_path):
+def test_action_only_with_per_element_action_scale_matches_jax(tmp_path):
     r = write_runs(tmp_path, ACTION_ONLY)
     bundle = et.convert(tmp_path / "phase2", tmp_path / "distill")
     assert not any(k.startswith("model.video") for k in bundle["state_dict"])

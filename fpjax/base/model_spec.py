@@ -31,6 +31,18 @@ MIN_SPEED_SCALE = 1.0  # m/s; keeps the action normalization finite when hoverin
 # lands on the conditional mean: dodge-left and dodge-right averaged into the trunk. Dividing by this
 # gives the action latent about the noise's unit scale; 1.0 leaves the offsets over L unscaled.
 ACTION_SCALE = 0.15
+# The same offsets' standard deviation element by element (free points b3..b7 x axes x, y, z of the ego
+# frame), on 7,002 samples of envs.generate's expert flights at 3-8 m/s: b3's are about a tenth of
+# b7's, and the vertical axis's less than half the horizontal ones, so one scale leaves the first
+# points and the vertical axis near the noise floor of the sampler's last step. As the model's
+# action_scale_5x3 (with action_scale 1) every element of z^A gets about unit scale.
+ACTION_SCALE_5x3 = (
+    (0.037, 0.040, 0.018),
+    (0.087, 0.098, 0.046),
+    (0.139, 0.159, 0.073),
+    (0.181, 0.207, 0.090),
+    (0.219, 0.243, 0.095),
+)
 
 # Conditioning scales (fpjax.model.normalize_conditioning).
 STATE_DIM = geometry.DIM
@@ -77,6 +89,8 @@ class ModelConfig:
     horizon_s: float = HORIZON_S
     video: bool = True  # False: the action-only variant
     action_scale: float = ACTION_SCALE  # z^A = (b - c) / (action_scale L) (fpjax.bernstein)
+    # Per-element factors of action_scale, 15 numbers (b3..b7 x x, y, z, row-major); empty: one scale.
+    action_scale_5x3: tuple[float, ...] = ()
 
     def __post_init__(self):
         (h, w), (ph, pw) = self.latent_hw, self.patch
@@ -88,6 +102,19 @@ class ModelConfig:
             raise ValueError(f"RoPE needs an even head_dim, got {self.head_dim}")
         if not self.action_scale > 0:
             raise ValueError(f"ModelConfig.action_scale={self.action_scale!r} must be > 0")
+        per = self.action_scale_5x3
+        if per and (len(per) != N_FREE * 3 or not all(x > 0 for x in per)):
+            raise ValueError(
+                f"ModelConfig.action_scale_5x3={per!r}: empty or {N_FREE * 3} positive numbers "
+                "(free points b3..b7 x axes, row-major)"
+            )
+
+    def action_scales(self) -> np.ndarray:
+        """The action latent's scale s of z^A = (b - c) / (s L): float32 (5, 3), or (1, 1) for one scale."""
+        s = np.float32(self.action_scale)
+        if not self.action_scale_5x3:
+            return np.full((1, 1), s, np.float32)
+        return s * np.asarray(self.action_scale_5x3, np.float32).reshape(N_FREE, 3)
 
     @property
     def grid(self) -> tuple[int, int]:
