@@ -35,7 +35,8 @@ ACTION_SCALE = 0.15
 # frame), on 7,002 samples of envs.generate's expert flights at 3-8 m/s: b3's are about a tenth of
 # b7's, and the vertical axis's less than half the horizontal ones, so one scale leaves the first
 # points and the vertical axis near the noise floor of the sampler's last step. As the model's
-# action_scale_5x3 (with action_scale 1) every element of z^A gets about unit scale.
+# action_scale_5x3 (with action_scale 1) every element of z^A gets about unit scale; not the default
+# (results/action_scale_ab_cpu.json compares the two forms in closed loop).
 ACTION_SCALE_5x3 = (
     (0.037, 0.040, 0.018),
     (0.087, 0.098, 0.046),
