@@ -133,14 +133,11 @@ def _attention(q, k, v, half_export: bool):
     return o.reshape(B, N, H * K)
 
 
-def _modulated_norm(x, weight, bias, half_export: bool = False):
-    """LayerNorm without affine, then x * (1 + scale) + shift, as one affine LayerNorm in float32. A
-    half-precision input takes the float32 affine as it is (torch's mixed-type LayerNorm: float32
-    statistics and affine, one kernel); an ONNX export casts around it instead, as LayerNormalization
-    wants one type (TensorRT's strongly typed mode keeps the casts)."""
-    if x.dtype == torch.float32 or half_export:
-        return F.layer_norm(x.float(), (x.shape[-1],), weight, bias, ms.NORM_EPS).to(x.dtype)
-    return F.layer_norm(x, (x.shape[-1],), weight, bias, ms.NORM_EPS)
+def _modulated_norm(x, weight, bias):
+    """LayerNorm without affine, then x * (1 + scale) + shift, as one affine LayerNorm in float32,
+    cast back to x's type. Half-precision input is cast up too: CUDA's LayerNorm refuses a half input
+    with a float32 affine (the CPU's accepts it), and ONNX's LayerNormalization wants one type."""
+    return F.layer_norm(x.float(), (x.shape[-1],), weight.float(), bias.float(), ms.NORM_EPS).to(x.dtype)
 
 
 def _mlp(folded: FoldedSampler, mlp: tl.MLP, i: int, s: str, x):
@@ -159,7 +156,7 @@ def _layer(planner, folded: FoldedSampler, i: int, step: int, xs: dict, half_exp
     qkv = torch.cat(
         [
             model.blocks[str(i)][s]
-            .attn.qkv(_modulated_norm(xs[s], mods[s][0], mods[s][1], half_export))
+            .attn.qkv(_modulated_norm(xs[s], mods[s][0], mods[s][1]))
             .reshape(B, xs[s].shape[1], 3, H, K)
             for s in folded.streams
         ],
@@ -174,9 +171,7 @@ def _layer(planner, folded: FoldedSampler, i: int, step: int, xs: dict, half_exp
     for s, n in cfg.stream_sizes().items():
         blk, m, g = model.blocks[str(i)][s], mods[s], gates[s]
         x = torch.addcmul(xs[s], g[0], blk.attn.proj(o[:, start : start + n]))
-        out[s] = torch.addcmul(
-            x, g[1], _mlp(folded, blk.mlp, i, s, _modulated_norm(x, m[3], m[4], half_export))
-        )
+        out[s] = torch.addcmul(x, g[1], _mlp(folded, blk.mlp, i, s, _modulated_norm(x, m[3], m[4])))
         start += n
     return out
 
@@ -221,18 +216,14 @@ def denoise(
         for i in range(cfg.n_layers):
             xs = _layer(planner, folded, i, step, xs, half_export)
         h = folded.head_action[step]
-        v_a = model.action_out.linear(
-            _modulated_norm(xs["action"][:, a0 : a0 + ms.N_FREE], h[0], h[1], half_export)
-        )
+        v_a = model.action_out.linear(_modulated_norm(xs["action"][:, a0 : a0 + ms.N_FREE], h[0], h[1]))
         z_a = torch.add(z_a, v_a.float(), alpha=dsig)
         # The video head where its output is read: every step but the last of the full sampler, and
         # the last (frozen: the only one) where the planner returns the future latent.
         last = step == planner.steps - 1
         if video and (planner.return_future if last else not frozen):
             h = folded.head_video[step]
-            tokens = model.video_out.linear(
-                _modulated_norm(xs["video"][:, cfg.n_cond :], h[0], h[1], half_export)
-            )
+            tokens = model.video_out.linear(_modulated_norm(xs["video"][:, cfg.n_cond :], h[0], h[1]))
             v_v = model.unpatchify(tokens, cfg.future_frames).float()
             if not frozen:
                 z_v = torch.add(z_v, v_v, alpha=dsig)

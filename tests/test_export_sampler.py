@@ -54,13 +54,25 @@ def test_folded_sampler_equals_the_reference_with_a_third_of_the_kernels(bundle,
     assert folded["native_layer_norm"] > 0 and reference["native_layer_norm"] == 0
 
 
-def test_folded_half_precision_keeps_float32_state_and_agrees(bundle):
+def test_folded_half_precision_keeps_float32_state_and_agrees(bundle, monkeypatch):
     p16 = et.build(bundle, dtype=torch.float16)
     ref = et.build(bundle)
     args16, args32 = _args(p16), _args(ref)
+    plain_layer_norm, norms = torch.nn.functional.layer_norm, []
+
+    def cuda_rules_layer_norm(x, shape, weight=None, bias=None, eps=1e-5):
+        # CUDA's LayerNorm refuses an input whose type differs from its affine's (the CPU's accepts
+        # it), so a half graph that passes here on the CPU would fail on the GPU.
+        for a in (weight, bias):
+            assert a is None or a.dtype == x.dtype, f"layer_norm: input {x.dtype}, affine {a.dtype}"
+        norms.append(x.dtype)
+        return plain_layer_norm(x, shape, weight, bias, eps)
+
+    monkeypatch.setattr(torch.nn.functional, "layer_norm", cuda_rules_layer_norm)
     with torch.no_grad():
         z16 = p16.denoise(*args16)[0]
         z32 = ref.denoise_reference(*args32)[0]
+    assert norms and set(norms) == {torch.float32}  # every LayerNorm in float32
     assert z16.dtype == torch.float32
     assert eo.cosine(z16.numpy(), z32.numpy()) >= 0.999
     for n, b in p16.folded.named_buffers():  # constants in float32; gates and w13 scale or map fp16
