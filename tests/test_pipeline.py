@@ -22,9 +22,11 @@ def _stages(cfg):
 def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     cfg = dataclasses.replace(QUICK, root=str(tmp_path))
     st = _stages(cfg)
-    assert list(st) == ["generate", "vae", "distill", "latents", "phase1", "phase2", "dagger1",
+    assert list(st) == ["generate", "frames", "vae", "distill", "latents", "phase1", "phase2", "dagger1",
                         "latents_agg1", "phase2_agg1", "choose", "phase2_bc", "evaluate"]  # fmt: skip
-    gen, vae, enc, lat, p1, p2, agg, lat_agg, p2_agg, choose, bc, ev = (st[n].cfg for n in st)
+    gen, frames, vae, enc, lat, p1, p2, agg, lat_agg, p2_agg, choose, bc, ev = (st[n].cfg for n in st)
+    # The frames stage decodes exactly the VAE's data, before the VAE's time box starts.
+    assert frames == vae.data
     # The latents stages encode exactly the next training stage's data, which then finds them cached.
     assert lat == p1 and lat_agg == p2_agg
     # The choice flies the runs on validation scenes only, never the test grid's.
@@ -48,7 +50,7 @@ def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     assert not any(s.timeout_s for s in st.values())  # no wall limits on a CPU of unknown speed
 
     more = _stages(dataclasses.replace(cfg, with_action_only=True, bench=True))
-    assert list(more)[11:] == ["action_only", "evaluate", "envs.bench", "envs.bench_writer", "train.bench",
+    assert list(more)[12:] == ["action_only", "evaluate", "envs.bench", "envs.bench_writer", "train.bench",
                                "export.bench"]  # fmt: skip
     ao, ev = more["action_only"].cfg, more["evaluate"].cfg
     assert not ao.model.video and not ao.init_from and not more["action_only"].required
@@ -78,8 +80,8 @@ def test_phase2_hyperparameters_match_train_phase2():
 def test_gpu_preset_keeps_the_time_boxes():
     st = _stages(dataclasses.replace(pipeline.PRESETS["gpu"], with_action_only=True))
     boxes = {n: s.timeout_s for n, s in st.items()}
-    assert boxes == {"generate": 420, "generate_rich": 420, "vae": 600, "distill": 300, "latents": 600,
-                     "phase1": 900, "phase2": 900,
+    assert boxes == {"generate": 420, "generate_rich": 420, "frames": 600, "vae": 600, "distill": 300,
+                     "latents": 600, "phase1": 900, "phase2": 900,
                      "dagger1": 300, "latents_agg1": 600, "phase2_agg1": 600,
                      "dagger2": 300, "latents_agg2": 600, "phase2_agg2": 600,
                      "choose": 600, "phase2_bc": 1800, "action_only": 900 + 900 + 600 + 600,
@@ -245,11 +247,8 @@ def test_action_only_gets_the_full_models_steps_and_minutes(tmp_path, monkeypatc
 def test_level_one_data_join_every_training_stage(tmp_path):
     st = _stages(dataclasses.replace(QUICK, root=str(tmp_path), level1_segments=2))
     l1 = st["generate_l1"].cfg
-    assert list(st)[:3] == ["generate", "generate_l1", "vae"] and (l1.level, l1.stereo, l1.segments) == (
-        1,
-        True,
-        2,
-    )
+    assert list(st)[:4] == ["generate", "generate_l1", "frames", "vae"]
+    assert (l1.level, l1.stereo, l1.segments) == (1, True, 2)
     assert l1.out_dir == str(tmp_path / "data_l1") and l1.d455.threads >= 1
     for name in ("vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_bc"):
         assert st[name].cfg.data.photoreal == (l1.out_dir,), name
@@ -307,7 +306,7 @@ def test_a_rerun_keeps_finished_stages_and_redoes_the_rest(tmp_path, monkeypatch
     monkeypatch.setattr(pipeline, "plan", lambda c: [stand_in(st) for st in real_plan(c)])
     with pytest.raises(pipeline.StageTimeout):
         pipeline.main(cfg)
-    assert ran == ["generate", "vae", "distill", "latents", "phase1"]
+    assert ran == ["generate", "frames", "vae", "distill", "latents", "phase1"]
     ran.clear(), fail.clear()
     summary = pipeline.main(cfg)  # resumes at Phase 1: the finished stages are kept, not trained on
     assert ran == ["phase1", "phase2", "dagger1", "latents_agg1", "phase2_agg1", "choose", "phase2_bc",

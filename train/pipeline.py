@@ -1,13 +1,13 @@
 """`python -m train.pipeline`: the whole paper pipeline, time-boxed and resumable.
 
-Expert data -> VAE -> distilled V_c encoder -> Phase 1 -> Phase 2 (behaviour cloning) -> on-policy
-aggregation rounds (train.dagger: fly the latest run mixed with the expert, label what it visits,
-train on everything so far) -> behaviour cloning alone for the same GPU minutes, the ablation (->
-the action-only variant) -> the closed-loop grid (-> the benchmarks), each stage's `main(cfg)` in
-this process. The `gpu` preset
-(also `base`) sizes it for one GPU, `quick` smoke-tests it on a CPU in minutes. Training stages
-resume (a rerun continues or skips what is done) and stop at their step count or their `*.minutes`
-cap (loop.max_minutes), whichever comes first; every stage also has a hard `*.timeout_s` wall limit.
+Expert data -> its decoded depth frames (the data cache) -> VAE -> distilled V_c encoder -> Phase 1
+-> Phase 2 (behaviour cloning) -> on-policy aggregation rounds (train.dagger: fly the latest run
+mixed with the expert, label what it visits, train on everything so far) -> behaviour cloning alone
+for the same GPU minutes, the ablation (-> the action-only variant) -> the closed-loop grid (-> the
+benchmarks), each stage's `main(cfg)` in this process. The `gpu` preset (also `base`) sizes it for
+one GPU, `quick` smoke-tests it on a CPU in minutes. Training stages resume (a rerun continues or
+skips what is done) and stop at their step count or their `*.minutes` cap (loop.max_minutes),
+whichever comes first; every stage also has a hard `*.timeout_s` wall limit.
 Every stage's config is checked before the first one starts.
 
 train.phase2's quick end-to-end job builds its missing upstream runs here too (`upstream_stages`).
@@ -210,6 +210,9 @@ class PipelineConfig:
     rich_worlds: int = 256
     vae: TrainBox = TrainBox(steps=3000, batch_size=64, minutes=3.5, timeout_s=600)
     latents_timeout_s: float = 600.0  # the latent caches of the base data and of each round's shards
+    # The decoded depth-frame cache of the base data (train.data), built before the VAE so that its
+    # decoding (minutes for 17 flight-hours) is not taken from the VAE's time box.
+    frames_timeout_s: float = 600.0
     distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
     phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
     phase2: TrainBox = TrainBox(steps=16000, batch_size=128, minutes=5.0, timeout_s=900)
@@ -288,6 +291,7 @@ PRESETS = {
         sensing=("ideal", "realistic"),
         speeds=(4.0, 8.0),
         latents_timeout_s=0.0,
+        frames_timeout_s=0.0,
         evaluate_timeout_s=0.0,
     ),
     "quick": PipelineConfig(
@@ -314,6 +318,7 @@ PRESETS = {
         speeds=(5.0, 8.0),
         generate_timeout_s=0.0,  # a CPU's speed varies too much for a wall limit to mean anything
         latents_timeout_s=0.0,
+        frames_timeout_s=0.0,
         evaluate_timeout_s=0.0,
         bench_timeout_s=0.0,
         **_QUICK_BOXES,
@@ -453,6 +458,13 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     )  # fmt: skip
     stages = [
         Stage("generate", f"expert data in {gen.out_dir}", generate.main, gen, cfg.generate_timeout_s),
+        Stage(
+            "frames",
+            f"the decoded depth frames of every shard in {data.cache_dir}",
+            _frames,
+            data,
+            cfg.frames_timeout_s,
+        ),  # fmt: skip
         Stage("vae", f"the VAE in {vae_cfg.run_dir}", vae.main, vae_cfg, cfg.vae.timeout_s),
         Stage(
             "distill", f"the V_c encoder in {enc_cfg.run_dir}", distill.main, enc_cfg, cfg.distill.timeout_s
@@ -561,6 +573,18 @@ def _chooser(candidates: list[str]) -> Callable:
         return out
 
     return run
+
+
+def _frames(data_cfg: common.DataConfig) -> dict:
+    """The `frames` stage: every input file of the training data decoded into the data cache
+    (train.data's entries: the files the training stages memory-map), under its own time box."""
+    import jax
+
+    t0 = time.perf_counter()
+    ds = common.build_dataset(data_cfg, jax.process_count(), 0)  # the index only: no batch is drawn
+    out = {"files": len(ds.paths), "rows": len(ds), "wall_s": round(time.perf_counter() - t0, 1)}
+    print("frames: " + json.dumps(out), file=sys.stderr)
+    return out
 
 
 def _latents(wam_cfg: WAMTrainConfig) -> dict:
