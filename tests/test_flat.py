@@ -135,3 +135,11 @@ def test_weight_decay_reaches_the_matrices_only():
     for k, x in to.flat_np(params).items():
         want = x * factor if x.ndim >= 2 else x
         np.testing.assert_allclose(got[k], want, rtol=1e-6, err_msg=k)
+
+
+def test_flat_state_default_is_trees_on_the_cpu_and_flat_elsewhere(monkeypatch):
+    assert loop.LoopConfig().flat_state is None
+    assert loop.uses_flat_state(None) is False  # this CPU: trees (flat measured 0.90x here)
+    assert loop.uses_flat_state(True) is True and loop.uses_flat_state(False) is False
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert loop.uses_flat_state(None) is True and loop.uses_flat_state(False) is False

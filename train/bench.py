@@ -133,8 +133,8 @@ def time_train_step(mcfg: M.ModelConfig, cfg: BenchConfig, batch_size: int, flat
     """Median step time of the real sharded Phase-2 train step at one batch size -> (rows, holder, run):
     ``run()`` takes one more step; ``holder["state"]`` is the newest state (the step donates its input)
     in the step's form, ``holder["tree"]()`` the same in tree form. `flat_state`: the state as
-    fpjax.flat buffers or as trees (None: train.loop's default)."""
-    flat_state = loop.LoopConfig.flat_state if flat_state is None else flat_state
+    fpjax.flat buffers or as trees (None: train.loop's default on this backend)."""
+    flat_state = loop.uses_flat_state(loop.LoopConfig.flat_state if flat_state is None else flat_state)
 
     def loss_fn(params, batch, key):
         return flow.loss(params, mcfg, key, batch, lam=1.0, mask_mode="full")
@@ -315,7 +315,7 @@ def main(cfg: BenchConfig) -> dict:
         params = holder["tree"]().params  # trained a few steps: not the zero-init heads
         del holder, run_step
         if cfg.compare_state_forms:  # the same step with the train state in loop.flat_state's other form
-            other_flat = not loop.LoopConfig.flat_state
+            other_flat = not loop.uses_flat_state(loop.LoopConfig.flat_state)
             name = "flat_state" if other_flat else "tree_state"
             with ja.use_backend(main_backend):
                 r = time_train_step(mcfg, cfg, cfg.batch_size, flat_state=other_flat)[0]

@@ -60,8 +60,10 @@ class LoopConfig:
     # Carry params, moments and EMA as one flat buffer per dtype (fpjax.flat) inside the loop: a few
     # step arguments instead of ~4 per parameter array, one optimizer pass, but the gradient's
     # concatenation and the weights' slices move ~16 more bytes per parameter. Checkpoints stay trees.
-    # Off until train.bench (its flat_state_* rows) shows it faster on a GPU.
-    flat_state: bool = False
+    # None: flat on an accelerator, trees on the CPU (`uses_flat_state`): train.bench's step, base model,
+    # batch 256, ran 1.52x faster flat on an H200 (the host's ~830 arguments per step dominate there),
+    # 0.90x on a 2-core CPU (the extra bytes dominate).
+    flat_state: bool | None = None
 
     def __post_init__(self):
         if self.steps < 0 or self.batch_size <= 0:
@@ -77,6 +79,11 @@ class LoopConfig:
             raise ValueError(f"LoopConfig.compute_dtype={self.compute_dtype!r}: one of {COMPUTE_DTYPES}")
         if self.max_minutes < 0:
             raise ValueError(f"LoopConfig.max_minutes={self.max_minutes!r} must be >= 0 (0: no limit)")
+
+
+def uses_flat_state(flat_state: bool | None) -> bool:
+    """LoopConfig.flat_state resolved: None is flat on any backend but the CPU."""
+    return jax.default_backend() != "cpu" if flat_state is None else bool(flat_state)
 
 
 def validate(loop_cfg: LoopConfig, what: str = "train", optim_cfg: optim.OptimConfig | None = None) -> None:
@@ -429,7 +436,7 @@ def _train(run_dir, loop_cfg, optim_cfg, loss_fn, init_params, batch_at, config_
     if restored is not None:
         state, meta = restored
         print(f"{desc}: resumed from step {meta.step} in {run_dir}", file=sys.stderr)
-    layout = flat.Layout.of(state.params) if loop_cfg.flat_state else None
+    layout = flat.Layout.of(state.params) if uses_flat_state(loop_cfg.flat_state) else None
     if layout is not None:
         state = flatten_state(state, layout)
     state = replicate(state, mesh)
