@@ -49,11 +49,18 @@ import jax.numpy as jnp
 from fpjax import bernstein
 from fpjax import model as M
 from fpjax.base import geometry as geo
-from fpjax.base.model_spec import SAMPLE_SHIFT, SAMPLE_STEPS, shift_sigma, sigma_grid
+from fpjax.base.model_spec import MIN_SPEED_SCALE, SAMPLE_SHIFT, SAMPLE_STEPS, shift_sigma, sigma_grid
 from fpjax.packed import Packed, unpacked
 
 SHIFT = 5.0
 P_DROP_PREV = 0.2
+V_REF = 5.5  # m/s, the middle of the commanded speeds (3-8): weight 1 in `speed_weight`
+
+
+def speed_weight(speed_B, power: float):
+    """(max(v, MIN_SPEED_SCALE) / V_REF)^power per sample; power 0 gives ones."""
+    v = jnp.maximum(jnp.asarray(speed_B, jnp.float32).reshape(-1), MIN_SPEED_SCALE)
+    return (v / V_REF) ** power
 
 
 def sample_sigma(key, shape, s: float = SHIFT):
@@ -94,9 +101,15 @@ def loss(
     action_loss: bool = True,
     video_loss: bool = True,
     p_drop_prev: float = P_DROP_PREV,
+    action_speed_power: float = 0.0,
     apply_fn=None,
 ):
-    """L_action + lam * L_video for one batch; flags and mask are static. Returns (loss, metrics)."""
+    """L_action + lam * L_video for one batch; flags and mask are static. Returns (loss, metrics).
+
+    ``action_speed_power`` p weighs each sample's action error by (max(v, 1) / V_REF)^p: the latent
+    is the offsets over L = v T, so equal latent errors are p = 2's equal errors in metres (a fast
+    sample's latent error costs proportionally more clearance). The metric ``loss_action`` stays
+    the unweighted mean."""
     apply_fn = M.apply if apply_fn is None else apply_fn
     k_sa, k_sv, k_ea, k_ev, k_drop = jax.random.split(key, 5)
     B = batch["state_goal"].shape[0]
@@ -127,8 +140,10 @@ def loss(
 
     total, metrics = jnp.zeros((), jnp.float32), {}
     if action_loss:
-        l_a = jnp.mean(jnp.square(v_action.astype(jnp.float32) - velocity_target(z0_a, eps_a)))
-        total, metrics["loss_action"] = total + l_a, l_a
+        err_B = jnp.mean(jnp.square(v_action.astype(jnp.float32) - velocity_target(z0_a, eps_a)), axis=(1, 2))
+        l_a = jnp.mean(err_B)
+        w_B = speed_weight(batch["speed_cmd"], action_speed_power)
+        total, metrics["loss_action"] = total + jnp.mean(w_B * err_B), l_a
     if cfg.video and video_loss:
         l_v = jnp.mean(jnp.square(v_video.astype(jnp.float32) - velocity_target(z0_v, eps_v)))
         total, metrics["loss_video"] = total + lam * l_v, l_v

@@ -169,6 +169,32 @@ def test_loss_matches_convention_through_captured_inputs():
     assert "loss_action" not in m and float(total) == pytest.approx(float(m["loss_video"]))
 
 
+def test_speed_power_weighs_each_samples_action_error_by_its_speed():
+    B = 64
+    batch = batch_for(CFG, B)
+    batch["speed_cmd"] = jnp.asarray(np.linspace(0.5, 8.0, B), jnp.float32)
+    s = batch["state_goal"]
+    z0_a = bernstein.normalize(
+        batch["label_free"], s[:, 0:3], s[:, 3:6], s[:, 6:9], batch["speed_cmd"], T, CFG.action_scale
+    )
+    seen = {}
+
+    def capture(params, cfg, **kw):
+        seen.update(kw)
+        return jnp.zeros_like(kw["noisy_video"]), jnp.zeros_like(kw["noisy_action"])
+
+    key = jax.random.PRNGKey(6)
+    total, m = flow.loss(None, CFG, key, batch, lam=0.0, action_speed_power=2.0, apply_fn=capture)
+    ta = np.asarray(seen["t_action"], np.float64)
+    u = (np.asarray(seen["noisy_action"], np.float64) - np.asarray(z0_a, np.float64)) / ta[:, None, None]
+    err_B = np.mean(u**2, axis=(1, 2))
+    w = (np.maximum(np.linspace(0.5, 8.0, B), 1.0) / 5.5) ** 2  # speeds under 1 m/s count as 1
+    assert float(total) == pytest.approx(np.mean(w * err_B), rel=2e-3)
+    assert float(m["loss_action"]) == pytest.approx(np.mean(err_B), rel=2e-3)  # the metric: unweighted
+    total0, _ = flow.loss(None, CFG, key, batch, lam=0.0, apply_fn=capture)
+    assert float(total0) == pytest.approx(np.mean(err_B), rel=2e-3)  # power 0: the plain mean
+
+
 def test_loss_gradients_through_the_real_model_are_finite():
     params = M.init(jax.random.PRNGKey(6), CFG)
     batch = batch_for(CFG, 2)

@@ -41,6 +41,8 @@ class WAMTrainConfig:
     optim: optim.OptimConfig = optim.OptimConfig(lr=3e-4, warmup_steps=100, ema_decay=0.995)
     lam: float = 1.0  # weight of the video loss
     p_drop_prev: float = flow.P_DROP_PREV  # P(previous-trajectory token -> null embedding), CFG-style
+    # Each sample's action error weighed by (speed / flow.V_REF)^p (flow.loss); 2: errors in metres.
+    action_speed_power: float = 0.0
     eval_batches: int = 2  # validation batches for the end-of-run plan error and losses
     sample_steps: int = flow.SAMPLE_STEPS  # Euler steps of the sampler (paper: 3); eval and export use it
     sample_shift: float = flow.SAMPLE_SHIFT  # the sampler grid's shift (1: uniform)
@@ -90,6 +92,7 @@ def make_loss(cfg: WAMTrainConfig, frozen: common.FrozenVAE):
             action_loss=not phase1,
             video_loss=True,
             p_drop_prev=cfg.p_drop_prev,
+            action_speed_power=cfg.action_speed_power,
         )
 
     return loss_fn
