@@ -127,19 +127,31 @@ def batch_for(cfg, B, seed=0):
     return b
 
 
-def test_loss_matches_convention_through_captured_inputs():
-    B = 4000
-    batch = batch_for(CFG, B)
-    batch["prev_valid"] = jnp.asarray(np.arange(B) % 2 == 0)
+def label_latent(batch):
+    """The batch's expert free points in the normalized action latent (the flow's z0^A)."""
     s = batch["state_goal"]
-    z0_a = bernstein.normalize(
+    return bernstein.normalize(
         batch["label_free"], s[:, 0:3], s[:, 3:6], s[:, 6:9], batch["speed_cmd"], T, CFG.action_scale
     )
+
+
+def zero_prediction():
+    """An apply_fn predicting zero velocity that records its inputs in the returned dict."""
     seen = {}
 
     def capture(params, cfg, **kw):
         seen.update(kw)
         return jnp.zeros_like(kw["noisy_video"]), jnp.zeros_like(kw["noisy_action"])
+
+    return seen, capture
+
+
+def test_loss_matches_convention_through_captured_inputs():
+    B = 4000
+    batch = batch_for(CFG, B)
+    batch["prev_valid"] = jnp.asarray(np.arange(B) % 2 == 0)
+    z0_a = label_latent(batch)
+    seen, capture = zero_prediction()
 
     total, m = flow.loss(None, CFG, jax.random.PRNGKey(4), batch, lam=0.5, apply_fn=capture)
     ta, tv = np.asarray(seen["t_action"]), np.asarray(seen["t_video"])
@@ -173,15 +185,8 @@ def test_speed_power_weighs_each_samples_action_error_by_its_speed():
     B = 64
     batch = batch_for(CFG, B)
     batch["speed_cmd"] = jnp.asarray(np.linspace(0.5, 8.0, B), jnp.float32)
-    s = batch["state_goal"]
-    z0_a = bernstein.normalize(
-        batch["label_free"], s[:, 0:3], s[:, 3:6], s[:, 6:9], batch["speed_cmd"], T, CFG.action_scale
-    )
-    seen = {}
-
-    def capture(params, cfg, **kw):
-        seen.update(kw)
-        return jnp.zeros_like(kw["noisy_video"]), jnp.zeros_like(kw["noisy_action"])
+    z0_a = label_latent(batch)
+    seen, capture = zero_prediction()
 
     key = jax.random.PRNGKey(6)
     total, m = flow.loss(None, CFG, key, batch, lam=0.0, action_speed_power=2.0, apply_fn=capture)
