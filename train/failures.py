@@ -28,7 +28,6 @@ Shapes: B episodes, S replans, P check instants, N trees.
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
 import time
 
@@ -120,6 +119,18 @@ def struck_tree(world, pos_x3):
     return jnp.argmin(d), jnp.min(d)
 
 
+def trunk_in_view(world, idx, pos_Jx3, quat_Jx4, cam):
+    """Whether trunk `idx` is in the camera's view and range from each pose (envs.visibility), (J,)."""
+    one = lambda p, q: visibility.seen_masks(world, p, q, cam, 0.0)[0][idx]  # noqa: E731
+    return jax.vmap(one)(jnp.asarray(pos_Jx3), jnp.asarray(quat_Jx4))
+
+
+def _false_run(ok_S, s: int) -> int:
+    """How many replans from s back (s, s-1, ...) were False before a True: s + 1 if none was."""
+    back = ok_S[s::-1]
+    return int(np.argmax(back)) if back.any() else s + 1
+
+
 def classify(trace, checks, world_B, env_cfg: envlib.EnvConfig) -> list[dict]:
     """One record per collision: its class, leads, speed and whether the struck trunk was seen."""
     tr = jax.device_get(trace)
@@ -133,22 +144,15 @@ def classify(trace, checks, world_B, env_cfg: envlib.EnvConfig) -> list[dict]:
         world = jax.tree.map(lambda a, b=b: a[b], world_B)
         idx, d = (np.asarray(x) for x in struck_tree(world, jnp.asarray(end)))
         ground = bool(end[2] < env_cfg.drone_radius and d >= env_cfg.drone_radius)
-        commit = 0
-        while s_hit - commit >= 0 and not win_ok[s_hit - commit, b]:
-            commit += 1
-        escape = 0
-        while s_hit - escape >= 0 and not exp_ok[s_hit - escape, b]:
-            escape += 1
+        commit, escape = _false_run(win_ok[:, b], s_hit), _false_run(exp_ok[:, b], s_hit)
         # Replans (looking back up to `look` of them) at which the struck trunk was in the camera's
         # view and range; the first sighting bounds how early a depth-only planner could react.
         look = min(s_hit, int(round(2.0 / dt)))
-
-        def seen(j, b=b, world=world, idx=idx, s_hit=s_hit):
-            pos, quat = jnp.asarray(tr["pos"][s_hit - j, b]), jnp.asarray(tr["quat"][s_hit - j, b])
-            return bool(np.asarray(visibility.seen_masks(world, pos, quat, env_cfg.camera, 0.0)[0])[idx])
-
-        seen_j = [seen(j) for j in range(look + 1)]
-        seen_lead = max((j for j in range(look + 1) if seen_j[j]), default=-1)
+        at_J = s_hit - np.arange(look + 1)  # the replans at leads 0..look
+        seen_J = np.asarray(
+            trunk_in_view(world, idx, tr["pos"][at_J, b], tr["quat"][at_J, b], env_cfg.camera)
+        )
+        seen_lead = int(np.flatnonzero(seen_J).max()) if seen_J.any() else -1
         if ground:
             cls = "ground"
         elif now_ok[s_hit, b]:
@@ -229,24 +233,19 @@ def main(cfg: FailuresConfig) -> dict:
     state, speeds = evaluate.grid_states(ev)
     steps = int(round(state.cfg.max_time / state.cfg.replan_dt))
     key = scenes.stream_key(ev.seed, ev.scene_set, evaluate._REPLAN_STREAM)
-    forests = evaluate.forests(ev)
-    n_per = ev.trials * len(ev.speeds)
     results = {"config": dataclasses.asdict(cfg), "device": jax.devices()[0].device_kind, "planners": {}}
     for name, (planner, _) in planners.items():
         t0 = time.perf_counter()
         fn = jax.jit(lambda c, s, k, p=planner: fly_with_shadow(closed_loop.bind(p, c), s, k, steps))
         final, trace = fn(planner.consts, state, key)
         checks = plan_checks(trace, final.world, state.cfg, cfg)
-        ep = closed_loop.episode_metrics(final, speeds)
         per = {}
-        for i, f in enumerate(forests):
-            sl = slice(i * n_per, (i + 1) * n_per)
+        for f, sl, ep, _ in evaluate.by_forest(ev, final, speeds):
             tr = jax.tree.map(lambda a, sl=sl: a[:, sl], trace)
             ck = tuple(a[:, sl] for a in checks)
-            wl = jax.tree.map(lambda a, sl=sl: a[sl], final.world)
-            recs = classify(tr, ck, wl, state.cfg)
+            recs = classify(tr, ck, evaluate._rows(final.world, sl), state.cfg)
             per[f.label] = {
-                "by_speed": summarize(recs, speeds[sl], ep["success"][sl], ck, np.asarray(tr["live"])),
+                "by_speed": summarize(recs, speeds[sl], ep["success"], ck, np.asarray(tr["live"])),
                 "collisions": recs,
             }
         results["planners"][name] = {"grid": per, "wall_s": time.perf_counter() - t0}
@@ -254,7 +253,6 @@ def main(cfg: FailuresConfig) -> dict:
             for v, e in entry["by_speed"].items():
                 print(f"{name} sparsity {label} speed {v}: " + describe(e), file=sys.stderr, flush=True)
     if cfg.out:
-        os.makedirs(os.path.dirname(os.path.abspath(cfg.out)), exist_ok=True)
         common.write_json_atomic(cfg.out, results)
     return results
 
