@@ -53,6 +53,12 @@ def test_dataset_reads_shards_and_bags_into_one_format(tmp_path):
     assert n_bag > 0 and len(ds) == 6 + n_bag and list(ds.level_counts) == [6, 0, n_bag]
     got = ds.gather(np.arange(len(ds)))
     want = concat([sim, bag_rows])
+    # The cache stores frames as float16: the depth is the input's, rounded once, within 4 mm at 6 m.
+    assert td.FRAME_DTYPE == np.float16
+    err = np.abs(got["depth"] - want["depth"])
+    assert 0 < err.max() <= 4e-3 and float(want["depth"].max()) <= 6.0
+    assert np.all(err <= np.abs(want["depth"]) * 2.0**-11)  # half a float16 ulp: rounded, not truncated
+    want["depth"] = want["depth"].astype(np.float16).astype(np.float32)
     for key, (shape, dtype) in ms.SAMPLE_SPEC.items():
         assert got[key].dtype == dtype and got[key].shape == (len(ds), *shape)
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)

@@ -33,6 +33,7 @@ import numpy as np
 from fpjax import flat, flow, model_cost, optim, trace_summary
 from fpjax import joint_attention as ja
 from fpjax import model as M
+from fpjax.base.results_io import write_json_atomic
 from fpjax.mesh import data_mesh
 from train import bench_vae, loop
 
@@ -291,18 +292,26 @@ def main(cfg: BenchConfig) -> dict:
     mcfg = M.PRESETS[cfg.model]
     dev = jax.devices()[0]
     rows = {"device": f"{jax.device_count()} x {dev.device_kind}", "model": cfg.model}
+    profiles = {}
+
+    def stage_done(part: dict) -> None:
+        """Print a finished stage and rewrite --out with every row so far, so that a run cut
+        short by a timeout still leaves its numbers (`complete` tells the two apart)."""
+        _progress(part)
+        if cfg.out:
+            write_json_atomic(cfg.out, dict(rows, profiles=profiles, complete=False))
+
     rows["params_M"] = model_cost.param_count(mcfg) / 1e6
     ceiling = matmul_ceiling(cfg.matmul_n, cfg.dtype)
     rows["matmul_ceiling_tflops"] = ceiling
     rows["xla_flags"] = os.environ.get("XLA_FLAGS", "")
-    _progress(rows)
+    stage_done(rows)
 
     peak = _peak(cfg.dtype)
     main_backend = cfg.attention
     rows["attention"] = "pallas" if ja.use_pallas(main_backend) else "xla"
     other = "xla" if rows["attention"] == "pallas" else "pallas"
     compare = jax.default_backend() == "gpu" if cfg.compare is None else cfg.compare
-    profiles = {}
     params = M.init(jax.random.key(0), mcfg)
     if not cfg.plan_only:
         with ja.use_backend(main_backend):
@@ -326,13 +335,14 @@ def main(cfg: BenchConfig) -> dict:
                 }
             )
             rows[f"step_speedup_vs_{name}"] = rows[f"{name}_step_ms"] / rows["step_ms"]
-            _progress({k: v for k, v in rows.items() if name in k})
+            stage_done({k: v for k, v in rows.items() if name in k})
 
     params = jax.device_put(params)  # stays on the device: a host copy would be re-sent every call
     one = synthetic_batch(mcfg, 1, jax.random.key(7))  # device arrays
     with ja.use_backend(main_backend):
         plan_rows, ctrl = _time_plans(params, mcfg, cfg, one, profiles)
     rows.update(plan_rows)
+    stage_done(plan_rows)
     if "train_step" in profiles:
         rows["step_kernels"] = profiles["train_step"]["kernels"]
     if compare:  # the other attention backend on the same weights, batch and keys
@@ -349,7 +359,7 @@ def main(cfg: BenchConfig) -> dict:
         rows["plan_speedup_vs_" + other] = (
             rows[f"{other}_plan_3step_ms_median"] / rows["plan_3step_ms_median"]
         )
-        _progress(
+        stage_done(
             {
                 k: v
                 for k, v in rows.items()
@@ -358,6 +368,7 @@ def main(cfg: BenchConfig) -> dict:
         )
     if cfg.vae and not cfg.plan_only:
         rows.update(bench_vae.rows(cfg.vae, cfg.dtype, cfg.vae_batch, cfg.vae_runs, ceiling))
+        stage_done({k: v for k, v in rows.items() if k.startswith("vae")})
     # The sweep comes last: its large-batch compiles are the slowest part, and a timeout there
     # should not cost the plan's numbers.
     for batch_size in () if cfg.plan_only else cfg.sweep:
@@ -367,12 +378,12 @@ def main(cfg: BenchConfig) -> dict:
         for k in ("step_ms", "samples_per_s", "achieved_tflops", "mfu_vs_datasheet"):
             rows[f"b{batch_size}_{k}"] = r[k]
         del holder, run_step
+        stage_done({k: v for k, v in rows.items() if k.startswith(f"b{batch_size}_")})
     print(f"{'quantity':<28} value")
     for k, v in rows.items():
         print(f"{k:<28} {v:.4g}" if isinstance(v, float) else f"{k:<28} {v}")
     if cfg.out:
-        with open(cfg.out, "w") as f:
-            json.dump(dict(rows, profiles=profiles), f, indent=1)
+        write_json_atomic(cfg.out, dict(rows, profiles=profiles, complete=True))
     return rows
 
 

@@ -53,7 +53,10 @@ from train.rosbag import BagConfig, DataError, read_bag
 
 __all__ = ["BagConfig", "CacheError", "DataError", "PyramidConfig", "PyramidDataset", "Prefetcher", "Source"]
 
-CACHE_VERSION = "2"  # 2: entries are built only from files whose values value_problem passes
+CACHE_VERSION = "3"  # 2: only files whose values value_problem passes; 3: float16 frames
+# Frames are cached as float16: half the disk and page cache of float32 (17 flight-h of base data
+# is 31 GB in float32), at most 4 mm of rounding within the camera's 6 m range.
+FRAME_DTYPE = np.float16
 NUM_LEVELS = 3
 _FIELDS = [k for k in SAMPLE_SPEC if k != "depth"]
 _ARRAYS = ["frames", "depth_idx", *_FIELDS]  # the .npy files of a cache entry
@@ -208,11 +211,11 @@ def _build_entry(path: str, source: Source, out_dir: str):
     frames_path = os.path.join(out_dir, "frames.npy")
     if source.kind == "shard":
         frames, depth_idx, fields = read_shard_frames(path)
-        np.save(frames_path, frames)
+        np.save(frames_path, frames.astype(FRAME_DTYPE))
         if np.any(fields["level"] != source.level):
             raise DataError(f"{path}: holds level {np.unique(fields['level'])}, source says {source.level}")
     elif source.kind == "bag":
-        frames, depth_idx, fields = read_bag(path, source.bag, source.level, frames_path)
+        frames, depth_idx, fields = read_bag(path, source.bag, source.level, frames_path, FRAME_DTYPE)
         for arrays, row in [({"depth": frames}, "frame"), (fields, "sample")]:
             problem = value_problem(arrays, row)  # odometry with NaN poisons every batch that draws it
             if problem:

@@ -344,11 +344,12 @@ def _odom_covers(track: Track, lo_S, hi_S, max_gap_s) -> np.ndarray:
     return inside & (bad_gap[i_hi] == bad_gap[i_lo])
 
 
-def read_bag(path: str, cfg: BagConfig, level: int, frames_out: str):
+def read_bag(path: str, cfg: BagConfig, level: int, frames_out: str, frames_dtype=np.float32):
     """-> (frames_Fx96x160, depth_idx_Sx9, fields) like mcap_shards.read_shard_frames, for one bag.
 
     The frames some sample uses are written to the .npy `frames_out` (returned memory-mapped), so a
-    long bag never sits in RAM; the full-rate frames pass through a temp file beside it."""
+    long bag never sits in RAM; the full-rate frames pass through a temp file beside it. The frames
+    are stored as `frames_dtype` (the data cache stores float16)."""
     tmp = frames_out + ".allframes.npy"
     try:
         stamps_ns, frames_all, odom = _read_streams(path, cfg, tmp)
@@ -388,7 +389,8 @@ def read_bag(path: str, cfg: BagConfig, level: int, frames_out: str):
             "world_id": np.full(n, world, np.int64),
             "level": np.full(n, level, np.int8),
         }
-        frames = np.lib.format.open_memmap(frames_out, "w+", np.float32, (len(used),) + frames_all.shape[1:])
+        shape_Fxhxw = (len(used),) + frames_all.shape[1:]
+        frames = np.lib.format.open_memmap(frames_out, "w+", frames_dtype, shape_Fxhxw)
         for i in range(0, len(used), 1024):  # chunked gather keeps memory bounded
             frames[i : i + 1024] = frames_all[used[i : i + 1024]]
         frames.flush()
