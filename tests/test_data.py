@@ -85,6 +85,37 @@ def test_cache_is_built_once_and_keyed_by_mtime(tmp_path, monkeypatch):
     assert all(".tmp-" not in n for n in os.listdir(tmp_path / "c"))
 
 
+def test_parallel_prebuild_writes_the_entries_the_dataset_then_reads_without_decoding(tmp_path, monkeypatch):
+    write_level(tmp_path / "sim", 0, 10, np.random.default_rng(5), shard_size=3)  # 4 shards
+    shards = ms.list_complete_shards(str(tmp_path / "sim"))
+    with open(shards[2], "r+b") as f:  # one bad file: reported, left to the dataset to raise or skip
+        f.truncate(os.path.getsize(shards[2]) // 2)
+    src = (td.Source((str(tmp_path / "sim"),), 0),)
+    seq = td.PyramidConfig(
+        sources=src, level_weights=(1, 0, 0), cache_dir=str(tmp_path / "seq"), skip_bad=True
+    )
+    par = dataclasses.replace(seq, cache_dir=str(tmp_path / "par"))
+    out = td.prebuild_entries(par, workers=2)  # two spawned processes
+    assert out["files"] == 4 and out["built"] == 3 and list(out["failed"]) == [shards[2]]
+    assert "ShardError" in out["failed"][shards[2]]
+    assert len(os.listdir(tmp_path / "par")) == 3 and all(
+        ".tmp-" not in n for n in os.listdir(tmp_path / "par")
+    )
+    with pytest.warns(UserWarning, match="skipping bad input"):
+        want = td.PyramidDataset(seq, 2)  # one file after the other, in this process
+    calls = []
+    real = td.read_shard_frames
+    monkeypatch.setattr(td, "read_shard_frames", lambda p: calls.append(p) or real(p))
+    with pytest.warns(UserWarning, match="skipping bad input"):
+        got = td.PyramidDataset(par, 2)
+    assert calls == [shards[2]]  # only the bad file is read again: the built entries are used as they are
+    a, b = got.gather(np.arange(len(got))), want.gather(np.arange(len(want)))
+    assert len(got) == len(want) == 7
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert td.prebuild_entries(par, workers=2)["built"] == 0  # nothing left to build
+
+
 def test_skip_bad_warns_counts_and_keeps_the_rest(tmp_path):
     write_level(tmp_path / "sim", 0, 8, np.random.default_rng(2))
     shards = ms.list_complete_shards(str(tmp_path / "sim"))

@@ -51,6 +51,12 @@ class DataConfig:
 
 
 def build_dataset(cfg: DataConfig, batch_size: int, seed: int) -> data.PyramidDataset:
+    pcfg = pyramid_config(cfg, seed)
+    return data.PyramidDataset(pcfg, batch_size, jax.process_index(), jax.process_count())
+
+
+def pyramid_config(cfg: DataConfig, seed: int = 0) -> data.PyramidConfig:
+    """The train.data config of a DataConfig (its files, levels and cache), checked."""
     if cfg.empty:
         raise ValueError("DataConfig has no sources: pass --data.sim=DIR (and/or photoreal, real)")
     if len(cfg.image_hw) not in (0, 2):
@@ -72,7 +78,7 @@ def build_dataset(cfg: DataConfig, batch_size: int, seed: int) -> data.PyramidDa
         sources.append(data.Source(cfg.photoreal, 1))
     if cfg.real:
         sources.append(data.Source(cfg.real, 2, kind="bag", bag=bag))
-    pcfg = data.PyramidConfig(
+    return data.PyramidConfig(
         sources=tuple(sources),
         level_weights=tuple(cfg.level_weights),
         cache_dir=cfg.cache_dir,
@@ -80,7 +86,6 @@ def build_dataset(cfg: DataConfig, batch_size: int, seed: int) -> data.PyramidDa
         skip_bad=cfg.skip_bad,
         val_frac=cfg.val_frac,
     )
-    return data.PyramidDataset(pcfg, batch_size, jax.process_index(), jax.process_count())
 
 
 def latest_params(run_dir: str, template_params, use_ema: bool = True):

@@ -310,6 +310,58 @@ def load_entry(path: str, source: Source, cache_dir: str) -> dict[str, np.ndarra
     return entry
 
 
+def _build_one(path: str, source: Source, cache_dir: str) -> str | None:
+    """A worker of prebuild_entries: None, or why `path` could not be built (told again by the dataset)."""
+    try:
+        load_entry(path, source, cache_dir)
+    except CacheError:
+        raise
+    except Exception as e:
+        return f"{type(e).__name__}: {e}"
+    return None
+
+
+def prebuild_entries(cfg: PyramidConfig, workers: int) -> dict:
+    """Build the missing cache entries of every input file of `cfg` in `workers` processes at once.
+
+    Decoding a shard is one core's work (the MCAP reader, zstd, the float16 cast), so the 17 flight-hours
+    of the GPU recipe's base data decode about `workers` times faster than PyramidDataset's one file
+    after the other. Entries are written as load_entry writes them (temp directory, then rename), so
+    the dataset opened afterwards finds them built; a file that fails here is left to the dataset,
+    which raises or skips it (skip_bad) with the same message."""
+    import concurrent.futures
+    import multiprocessing
+
+    os.makedirs(cfg.cache_dir, exist_ok=True)
+    remove_stale_temps(cfg.cache_dir, _ENTRY_TMP)
+    files = [(path, source) for source in cfg.sources for path in _resolve(source)]
+    todo = []
+    for path, source in files:
+        try:
+            final = os.path.join(cfg.cache_dir, _cache_key(path, source))
+        except OSError:
+            continue  # the dataset names the file it cannot stat
+        if not os.path.exists(os.path.join(final, "complete.json")):
+            todo.append((path, source))
+    failed = {}
+    if todo and workers > 1:
+        # spawn, not fork: the parent may hold JAX's threads
+        ctx = multiprocessing.get_context("spawn")
+        n = min(workers, len(todo))
+        with concurrent.futures.ProcessPoolExecutor(n, mp_context=ctx) as pool:
+            jobs = {pool.submit(_build_one, path, source, cfg.cache_dir): path for path, source in todo}
+            for job in concurrent.futures.as_completed(jobs):
+                why = job.result()  # a CacheError re-raises here: the cache's fault stops the stage
+                if why:
+                    failed[jobs[job]] = why
+    else:
+        for path, source in todo:
+            why = _build_one(path, source, cfg.cache_dir)
+            if why:
+                failed[path] = why
+    return {"files": len(files), "built": len(todo) - len(failed), "failed": failed}
+
+
 def _allow_open_files(n: int):
     """Each memory map holds a file descriptor; lift the soft limit (up to the hard one) to fit n."""
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -213,6 +214,7 @@ class PipelineConfig:
     # The decoded depth-frame cache of the base data (train.data), built before the VAE so that its
     # decoding (minutes for 17 flight-hours) is not taken from the VAE's time box.
     frames_timeout_s: float = 600.0
+    frames_workers: int = 0  # processes decoding shards into the cache at once; 0: half the cores, <= 8
     distill: TrainBox = TrainBox(steps=2000, batch_size=128, minutes=1.5, timeout_s=300)
     phase1: TrainBox = TrainBox(steps=8000, batch_size=128, minutes=2.5, timeout_s=900)
     phase2: TrainBox = TrainBox(steps=16000, batch_size=128, minutes=5.0, timeout_s=900)
@@ -461,7 +463,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
         Stage(
             "frames",
             f"the decoded depth frames of every shard in {data.cache_dir}",
-            _frames,
+            functools.partial(_frames, workers=frames_workers(cfg.frames_workers)),
             data,
             cfg.frames_timeout_s,
         ),  # fmt: skip
@@ -575,14 +577,25 @@ def _chooser(candidates: list[str]) -> Callable:
     return run
 
 
-def _frames(data_cfg: common.DataConfig) -> dict:
+def frames_workers(n: int) -> int:
+    """--frames_workers: n, or for 0 half this host's cores, at most 8 (each holds a shard's frames)."""
+    return n if n > 0 else max(1, min(8, (os.cpu_count() or 2) // 2))
+
+
+def _frames(data_cfg: common.DataConfig, workers: int = 1) -> dict:
     """The `frames` stage: every input file of the training data decoded into the data cache
-    (train.data's entries: the files the training stages memory-map), under its own time box."""
+    (train.data's entries: the files the training stages memory-map), `workers` files at once,
+    under its own time box."""
     import jax
 
+    from train import data
+
     t0 = time.perf_counter()
+    built = data.prebuild_entries(common.pyramid_config(data_cfg), workers)
+    t_build = time.perf_counter() - t0
     ds = common.build_dataset(data_cfg, jax.process_count(), 0)  # the index only: no batch is drawn
-    out = {"files": len(ds.paths), "rows": len(ds), "wall_s": round(time.perf_counter() - t0, 1)}
+    out = {"files": len(ds.paths), "rows": len(ds), "built": built["built"], "workers": workers,
+           "build_s": round(t_build, 1), "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
     print("frames: " + json.dumps(out), file=sys.stderr)
     return out
 
