@@ -217,11 +217,13 @@ def test_the_gpu_preset_spends_its_minutes_on_the_training_stages(tmp_path):
     stages = pipeline.plan(cfg)
     spend = pipeline.recipe_budget(cfg, stages)
     assert set(spend.boxes) == {"vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_agg2"}
-    assert spend.reserve_s == {"dagger1": 60.0, "dagger2": 60.0, "evaluate": 300.0}
+    # Each round's collection and its latent encoding are reserved, not taken from its training's share.
+    assert spend.reserve_s == {"dagger1": 60.0, "dagger2": 60.0, "latents_agg1": 30.0, "latents_agg2": 30.0,
+                               "evaluate": 300.0}  # fmt: skip
     st = {s.name: s for s in stages}
     vae = pipeline.at_start(st["vae"], stages, {"generate": {"wall_s": 0.0}}, {}, spend)
-    # 24 min less 7 reserved, shared by weight: the VAE's 3.5 of 3.5 + 1.5 + 2.5 + 5 + 1.5 + 1.5 minutes.
-    assert vae.cfg.loop.max_minutes == pytest.approx(17 * 3.5 / 15.5, abs=0.01)
+    # 24 min less 8 reserved, shared by weight: the VAE's 3.5 of 3.5 + 1.5 + 2.5 + 5 + 1.5 + 1.5 minutes.
+    assert vae.cfg.loop.max_minutes == pytest.approx(16 * 3.5 / 15.5, abs=0.01)
     assert vae.cfg.loop.steps > st["vae"].cfg.loop.steps and vae.cfg.optim == st["vae"].cfg.optim
     assert vae.timeout_s == pytest.approx(60 * vae.cfg.loop.max_minutes + budget.STAGE_MARGIN_S, abs=0.1)
     gen = pipeline.at_start(st["generate"], stages, {}, {}, spend)

@@ -180,6 +180,7 @@ class PipelineConfig:
     root: str = "runs/gpu"  # every run, the data and the evaluation go under here
     minutes: float = 0.0  # the recipe's wall budget, split among the training stages (train.budget); 0: boxes
     collect_minutes: float = 1.0  # with --minutes: one aggregation round's expected collection wall
+    encode_minutes: float = 0.5  # with --minutes: one round's expected latent-encoding wall (latents_agg)
     eval_minutes: float = 5.0  # with --minutes: the checkpoint choice's and the test grid's expected wall
     presets: str = "base"  # which preset of each stage module the hyperparameters start from
     model: str = "base"  # fpjax.model preset
@@ -266,7 +267,8 @@ PRESETS = {
         root="runs/cpu",
         minutes=75.0,
         recovery_fraction=0.5,
-        collect_minutes=3.0,
+        collect_minutes=3.7,  # measured: 219 s to collect and 155 s to encode 64 worlds x 40 states
+        encode_minutes=2.6,
         eval_minutes=14.0,
         model="small",
         vae_model="tiny",
@@ -692,13 +694,16 @@ def _time_box(name: str, seconds: float):
 
 def recipe_budget(cfg: PipelineConfig, stages: list) -> budget.Budget | None:
     """`--minutes` over the training stages (weights: their boxes' minutes), with the aggregation
-    rounds' collections and the evaluation reserved; None without a budget."""
+    rounds' collections and encodings and the evaluation reserved; None without a budget."""
     if cfg.minutes <= 0:
         return None
     names = [st.name for st in stages]
     boxes = {"vae": cfg.vae, "distill": cfg.distill, "phase1": cfg.phase1, "phase2": cfg.phase2}
     boxes.update({n: cfg.dagger_train for n in names if n.startswith("phase2_agg")})
     reserve = {n: 60 * cfg.collect_minutes for n in names if n.startswith("dagger")}
+    # Unreserved, a round's encoding came out of its own training's share (the cpu recipe's round
+    # then trained 350 steps, too few to move its plans).
+    reserve.update({n: 60 * cfg.encode_minutes for n in names if n.startswith("latents_agg")})
     reserve["evaluate"] = 60 * cfg.eval_minutes  # the choice and the grid, both after the last training
     try:
         return budget.Budget(cfg.minutes, boxes, reserve, os.path.join(cfg.root, "budget.json"))
