@@ -261,8 +261,10 @@ PRESETS = {
     "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     # 75 minutes of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
     # the tiny VAE and encoder, 1.07 flight-hours of expert flights, half the world slots flying
-    # recovery bursts, one aggregation round, and a test grid of 25 trials x 2 speeds x 2 sparsities
-    # under both sensing profiles.
+    # recovery bursts, two aggregation rounds, and a test grid of 25 trials x 2 speeds x 2 sparsities
+    # under both sensing profiles. Phase 2 is shorter than the rounds' training together: on this
+    # preset's data behaviour cloning stops gaining after about 7,000 steps, while each round of
+    # 3,000 steps gains (results/dagger_ab_cpu.json).
     "cpu": PipelineConfig(
         root="runs/cpu",
         minutes=75.0,
@@ -279,11 +281,11 @@ PRESETS = {
         vae=TrainBox(steps=3000, batch_size=4, minutes=8.0),
         distill=TrainBox(steps=2000, batch_size=16, minutes=3.0),
         phase1=TrainBox(steps=8000, batch_size=16, minutes=8.0),
-        phase2=TrainBox(steps=16000, batch_size=16, minutes=16.0),
-        dagger_rounds=1,
+        phase2=TrainBox(steps=16000, batch_size=16, minutes=11.0),
+        dagger_rounds=2,
         dagger_worlds=64,
         dagger_timeout_s=0.0,
-        dagger_train=TrainBox(steps=4000, batch_size=16, minutes=4.0),
+        dagger_train=TrainBox(steps=4000, batch_size=16, minutes=5.0),
         bc_ablation=False,
         choose_trials=4,
         compute_dtype="float32",
