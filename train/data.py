@@ -310,6 +310,13 @@ def load_entry(path: str, source: Source, cache_dir: str) -> dict[str, np.ndarra
     return entry
 
 
+def _open_cache(cfg: PyramidConfig) -> list[tuple[str, Source]]:
+    """Create the cache directory, clear dead writers' temps, and list (file, source) of every input."""
+    os.makedirs(cfg.cache_dir, exist_ok=True)
+    remove_stale_temps(cfg.cache_dir, _ENTRY_TMP)
+    return [(path, source) for source in cfg.sources for path in _resolve(source)]
+
+
 def _build_one(path: str, source: Source, cache_dir: str) -> str | None:
     """A worker of prebuild_entries: None, or why `path` could not be built (told again by the dataset)."""
     try:
@@ -332,9 +339,7 @@ def prebuild_entries(cfg: PyramidConfig, workers: int) -> dict:
     import concurrent.futures
     import multiprocessing
 
-    os.makedirs(cfg.cache_dir, exist_ok=True)
-    remove_stale_temps(cfg.cache_dir, _ENTRY_TMP)
-    files = [(path, source) for source in cfg.sources for path in _resolve(source)]
+    files = _open_cache(cfg)
     todo = []
     for path, source in files:
         try:
@@ -381,9 +386,7 @@ class PyramidDataset:
         self.process_index, self.process_count = process_index, process_count
         self.bad_files: list[tuple[str, str]] = []
         entries, paths = [], []
-        os.makedirs(cfg.cache_dir, exist_ok=True)
-        remove_stale_temps(cfg.cache_dir, _ENTRY_TMP)
-        files = [(path, source) for source in cfg.sources for path in _resolve(source)]
+        files = _open_cache(cfg)
         _allow_open_files(len(files))
         for path, source in files:
             try:
