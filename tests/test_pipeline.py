@@ -121,6 +121,13 @@ def test_the_sensing_limited_teacher_labels_every_level_and_round_and_is_flown(t
         not plain["generate"].cfg.expert.sensing_limited and not plain["dagger1"].cfg.expert.sensing_limited
     )
     assert "expert_fov" not in plain["evaluate"].cfg.planners
+    # The rounds fly their own commanded speeds (biased high), the base data the env's 3-8 m/s.
+    assert [plain[n].cfg.env.speed_range for n in ("dagger1", "dagger2")] == [(5.0, 9.0)] * 2
+    assert plain["generate"].cfg.env.speed_range == (3.0, 8.0)
+    slow = _stages(dataclasses.replace(cfg, dagger_speed_range=(3.0, 4.0)))
+    assert slow["dagger2"].cfg.env.speed_range == (3.0, 4.0)
+    with pytest.raises(ValueError, match="speed_range"):
+        _stages(dataclasses.replace(cfg, dagger_speed_range=(6.0, 4.0)))
     assert "flowpilot_ranked" not in plain["evaluate"].cfg.planners
     ranked = _stages(dataclasses.replace(cfg, eval_ranked=True))["evaluate"].cfg
     assert (
@@ -218,12 +225,12 @@ def test_the_gpu_preset_spends_its_minutes_on_the_training_stages(tmp_path):
     spend = pipeline.recipe_budget(cfg, stages)
     assert set(spend.boxes) == {"vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_agg2"}
     # Each round's collection and its latent encoding are reserved, not taken from its training's share.
-    assert spend.reserve_s == {"dagger1": 60.0, "dagger2": 60.0, "latents_agg1": 30.0, "latents_agg2": 30.0,
-                               "evaluate": 300.0}  # fmt: skip
+    assert spend.reserve_s == {"dagger1": 228.0, "dagger2": 228.0, "latents_agg1": 150.0,
+                               "latents_agg2": 150.0, "evaluate": 300.0}  # fmt: skip
     st = {s.name: s for s in stages}
     vae = pipeline.at_start(st["vae"], stages, {"generate": {"wall_s": 0.0}}, {}, spend)
-    # 24 min less 8 reserved, shared by weight: the VAE's 3.5 of 3.5 + 1.5 + 2.5 + 5 + 1.5 + 1.5 minutes.
-    assert vae.cfg.loop.max_minutes == pytest.approx(16 * 3.5 / 15.5, abs=0.01)
+    # 24 min less 17.6 reserved, shared by weight: the VAE's 3.5 of 3.5 + 1.5 + 2.5 + 5 + 1.5 + 1.5 minutes.
+    assert vae.cfg.loop.max_minutes == pytest.approx((24 - 1056 / 60) * 3.5 / 15.5, abs=0.01)
     assert vae.cfg.loop.steps > st["vae"].cfg.loop.steps and vae.cfg.optim == st["vae"].cfg.optim
     assert vae.timeout_s == pytest.approx(60 * vae.cfg.loop.max_minutes + budget.STAGE_MARGIN_S, abs=0.1)
     gen = pipeline.at_start(st["generate"], stages, {}, {}, spend)

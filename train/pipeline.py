@@ -179,8 +179,10 @@ def report(prog: str, summary: dict, path: str) -> None:
 class PipelineConfig:
     root: str = "runs/gpu"  # every run, the data and the evaluation go under here
     minutes: float = 0.0  # the recipe's wall budget, split among the training stages (train.budget); 0: boxes
-    collect_minutes: float = 1.0  # with --minutes: one aggregation round's expected collection wall
-    encode_minutes: float = 0.5  # with --minutes: one round's expected latent-encoding wall (latents_agg)
+    # With --minutes: one aggregation round's expected collection and latent-encoding walls (on an
+    # H200 with 1024 dagger worlds: 227 s and 147 s, compilation included; results/recipe_stages.json).
+    collect_minutes: float = 3.8
+    encode_minutes: float = 2.5
     eval_minutes: float = 5.0  # with --minutes: the checkpoint choice's and the test grid's expected wall
     presets: str = "base"  # which preset of each stage module the hyperparameters start from
     model: str = "base"  # fpjax.model preset
@@ -224,6 +226,10 @@ class PipelineConfig:
     dagger_beta_decay: float = 0.5
     dagger_worlds: int = 1024  # train.dagger: parallel worlds
     dagger_samples: int = 40  # labelled states per world per round (sample_every replans apart)
+    # The rounds' commanded speeds, m/s, uniform per episode (the base data's: 3-8). Biased high, where
+    # the policy's own errors are: a round flown at 5-9 m/s gained 13 points over one at 3-8 at equal
+    # samples and steps, all of it at 8 m/s (results/dagger_ab_cpu.json, "speed_bias").
+    dagger_speed_range: tuple[float, float] = (5.0, 9.0)
     dagger_timeout_s: float = 300.0
     dagger_train: TrainBox = TrainBox(steps=4000, batch_size=128, minutes=1.5, timeout_s=600)  # per round
     bc_ablation: bool = True  # also continue Phase 2 on the base data alone for the rounds' GPU minutes
@@ -419,6 +425,9 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
             beta=cfg.dagger_beta * cfg.dagger_beta_decay ** (r - 1), worlds=cfg.dagger_worlds, segments=1,
             samples_per_segment=cfg.dagger_samples, expert=teacher,
         )  # fmt: skip
+        collect = dataclasses.replace(
+            collect, env=dataclasses.replace(collect.env, speed_range=tuple(cfg.dagger_speed_range))
+        )
         agg_data = dataclasses.replace(agg_data, sim=(*agg_data.sim, collect.out_dir))
         train_r = _train_cfg(p2_base, cfg, path(f"phase2_agg{r}"), cfg.dagger_train, agg_data,
                              vae_run=path("vae"), init_from=policy_run)  # fmt: skip

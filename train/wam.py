@@ -127,9 +127,11 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
     variants = [("full", "full", False), ("frozen", "frozen", False), ("other_depth", "full", True)]
     variants = [v for v in variants if cfg.model.video or v[1] != "frozen"]
 
+    # Weights are arguments, not closed over: as constants they were baked into the program (2.2 GB
+    # for the base model and VAE), slowing its compilation.
     @jax.jit
-    def err(batch, k):
-        fb = model_batch(frozen, frozen.params, batch)
+    def err(params, vae_params, batch, k):
+        fb = model_batch(frozen, vae_params, batch)
         sg = fb["state_goal"]
         p0, v0, a0 = sg[:, sv.P0], sg[:, sv.V0], sg[:, sv.A0]
         ref = bernstein.position(bernstein.full_points(p0, v0, a0, fb["label_free"]), t)
@@ -144,7 +146,8 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
             out[name] = jnp.mean(jnp.linalg.norm(bernstein.position(s["ctrl"], t) - ref, axis=-1))
         return out
 
-    errs = [jax.device_get(err(b, jax.random.fold_in(key, i))) for i, b in enumerate(batches)]
+    keys = [jax.random.fold_in(key, i) for i in range(len(batches))]
+    errs = [jax.device_get(err(params, frozen.params, b, k)) for b, k in zip(batches, keys, strict=True)]
     return {f"plan_error_{n}_m": float(np.mean([e[n] for e in errs])) for n, _, _ in variants}
 
 
