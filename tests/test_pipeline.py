@@ -121,11 +121,12 @@ def test_the_sensing_limited_teacher_labels_every_level_and_round_and_is_flown(t
         not plain["generate"].cfg.expert.sensing_limited and not plain["dagger1"].cfg.expert.sensing_limited
     )
     assert "expert_fov" not in plain["evaluate"].cfg.planners
-    # The rounds fly their own commanded speeds (biased high), the base data the env's 3-8 m/s.
-    assert [plain[n].cfg.env.speed_range for n in ("dagger1", "dagger2")] == [(5.0, 9.0)] * 2
-    assert plain["generate"].cfg.env.speed_range == (3.0, 8.0)
-    slow = _stages(dataclasses.replace(cfg, dagger_speed_range=(3.0, 4.0)))
-    assert slow["dagger2"].cfg.env.speed_range == (3.0, 4.0)
+    # Rounds from the second on fly their own commanded speeds (biased high), the base data and the
+    # first round the env's 3-8 m/s.
+    assert [plain[n].cfg.env.speed_range for n in ("generate", "dagger1", "dagger2")] == [
+        (3.0, 8.0), (3.0, 8.0), (5.0, 9.0)]  # fmt: skip
+    slow = _stages(dataclasses.replace(cfg, dagger_speed_range=(3.0, 4.0), dagger_speed_from=1))
+    assert [slow[n].cfg.env.speed_range for n in ("dagger1", "dagger2")] == [(3.0, 4.0)] * 2
     with pytest.raises(ValueError, match="speed_range"):
         _stages(dataclasses.replace(cfg, dagger_speed_range=(6.0, 4.0)))
     assert "flowpilot_ranked" not in plain["evaluate"].cfg.planners

@@ -226,10 +226,12 @@ class PipelineConfig:
     dagger_beta_decay: float = 0.5
     dagger_worlds: int = 1024  # train.dagger: parallel worlds
     dagger_samples: int = 40  # labelled states per world per round (sample_every replans apart)
-    # The rounds' commanded speeds, m/s, uniform per episode (the base data's: 3-8). Biased high, where
-    # the policy's own errors are: a round flown at 5-9 m/s gained 13 points over one at 3-8 at equal
-    # samples and steps, all of it at 8 m/s (results/dagger_ab_cpu.json, "speed_bias").
+    # Rounds from `dagger_speed_from` on fly these commanded speeds, m/s, uniform per episode; earlier
+    # rounds fly the base data's (3-8). Biased high, where the policy's errors are once it flies slowly
+    # well: a third round at 5-9 m/s gained 13 points over one at 3-8, a second 7 (equal samples and steps),
+    # while a first round at 5-9 cost the 4 m/s cells (results/dagger_ab_cpu.json, "speed_bias").
     dagger_speed_range: tuple[float, float] = (5.0, 9.0)
+    dagger_speed_from: int = 2
     dagger_timeout_s: float = 300.0
     dagger_train: TrainBox = TrainBox(steps=4000, batch_size=128, minutes=1.5, timeout_s=600)  # per round
     bc_ablation: bool = True  # also continue Phase 2 on the base data alone for the rounds' GPU minutes
@@ -425,9 +427,9 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
             beta=cfg.dagger_beta * cfg.dagger_beta_decay ** (r - 1), worlds=cfg.dagger_worlds, segments=1,
             samples_per_segment=cfg.dagger_samples, expert=teacher,
         )  # fmt: skip
-        collect = dataclasses.replace(
-            collect, env=dataclasses.replace(collect.env, speed_range=tuple(cfg.dagger_speed_range))
-        )
+        if r >= cfg.dagger_speed_from:
+            speeds = tuple(cfg.dagger_speed_range)
+            collect = dataclasses.replace(collect, env=dataclasses.replace(collect.env, speed_range=speeds))
         agg_data = dataclasses.replace(agg_data, sim=(*agg_data.sim, collect.out_dir))
         train_r = _train_cfg(p2_base, cfg, path(f"phase2_agg{r}"), cfg.dagger_train, agg_data,
                              vae_run=path("vae"), init_from=policy_run)  # fmt: skip
