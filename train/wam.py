@@ -127,8 +127,7 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
     variants = [("full", "full", False), ("frozen", "frozen", False), ("other_depth", "full", True)]
     variants = [v for v in variants if cfg.model.video or v[1] != "frozen"]
 
-    # Weights are arguments, not closed over: as constants they were baked into the program (2.2 GB
-    # for the base model and VAE), slowing its compilation.
+    # Weights are arguments, not closed over: closed over, they are baked into the program as constants.
     @jax.jit
     def err(params, vae_params, batch, k):
         fb = model_batch(frozen, vae_params, batch)
@@ -146,8 +145,9 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
             out[name] = jnp.mean(jnp.linalg.norm(bernstein.position(s["ctrl"], t) - ref, axis=-1))
         return out
 
-    keys = [jax.random.fold_in(key, i) for i in range(len(batches))]
-    errs = [jax.device_get(err(params, frozen.params, b, k)) for b, k in zip(batches, keys, strict=True)]
+    errs = []
+    for i, b in enumerate(batches):
+        errs.append(jax.device_get(err(params, frozen.params, b, jax.random.fold_in(key, i))))
     return {f"plan_error_{n}_m": float(np.mean([e[n] for e in errs])) for n, _, _ in variants}
 
 
