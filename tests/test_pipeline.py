@@ -345,3 +345,28 @@ def test_help_runs():
                          timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert "--phase2.minutes" in out.stdout and "quick" in out.stdout
+
+
+def test_compile_cache_keeps_compiled_programs_under_the_root(tmp_path):
+    """--compile_cache: a fresh process's compiles land in root/jax_cache, and a second process running
+    the same program loads it from there (JAX counts the hit)."""
+    code = f"""
+import dataclasses, jax, jax.numpy as jnp
+from jax._src import monitoring
+from train import pipeline
+hits = []
+monitoring.register_event_listener(lambda name, **kw: name.endswith("cache_hits") and hits.append(name))
+cfg = dataclasses.replace(pipeline.PRESETS["gpu"], root={str(tmp_path)!r})
+print(pipeline.use_compile_cache(cfg))
+jax.jit(lambda x: jnp.sin(x) @ x.T)(jnp.ones((64, 64))).block_until_ready()
+print(len(hits))
+"""
+    env = {**os.environ, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0", "JAX_PLATFORMS": "cpu"}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    runs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+            for _ in range(2)]  # fmt: skip
+    (where, first_hits), (_, second_hits) = (r.stdout.split() for r in runs)
+    assert where == str(tmp_path / "jax_cache") and os.listdir(where)
+    assert int(first_hits) == 0 and int(second_hits) >= 1
+    off = dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path), compile_cache=False)
+    assert pipeline.use_compile_cache(off) is None and QUICK.compile_cache is False

@@ -262,6 +262,21 @@ def test_dagger_round_writes_shards_training_reads_and_resumes(runs, tmp_path):
     assert again["samples"] == 0 and mcap_shards.list_complete_shards(cfg.out_dir) == [shard]
     with pytest.raises(generate.OutDirMismatch, match="beta"):
         dagger.main(dataclasses.replace(cfg, beta=0.25))
+    # Two writer processes: the same flights (same seed) in two shards, world slot b's in shard b % 2.
+    two = dataclasses.replace(cfg, out_dir=str(tmp_path / "agg2"), write_procs=2)
+    assert dagger.main(two)["samples"] == summary["samples"]
+    shards = mcap_shards.list_complete_shards(two.out_dir)
+    assert [mcap_shards.shard_index_of(p) for p in shards] == [0, 1]
+    pcfg2 = dataclasses.replace(pcfg, sources=(data.Source((two.out_dir,), 0),))
+    ds2 = data.PyramidDataset(pcfg2, batch_size=2)
+    rows2 = ds2.gather(np.arange(len(ds2)))
+    order, order2 = (
+        np.lexsort((rows["state_goal"][:, 0], ids)),
+        np.lexsort((rows2["state_goal"][:, 0], rows2["world_id"])),
+    )
+    for k in ("world_id", "depth", "state_goal", "speed_cmd", "label_free"):
+        np.testing.assert_array_equal(rows2[k][order2], rows[k][order], err_msg=k)
+    assert dagger.main(two)["samples"] == 0  # both shards complete: the segment is done
 
 
 @pytest.mark.slow

@@ -9,8 +9,9 @@ trains on the base data and every round's together (`--data.sim=BASE,ROUND1,...`
 Worlds come from the training scene set's stream `round` (envs.scenes; envs.generate's expert flights
 are stream 0), so a round never repeats the base data's worlds or another round's, and the episode
 and world ids carry the round, so the validation split (train.data) holds out whole worlds here too.
-Work is cut into segments, segment j written atomically as shard j; a rerun does the missing segments
-and refuses an out_dir written with another config, as envs.generate does.
+Work is cut into segments, segment j written atomically as shard j (shards j * n .. j * n + n - 1 with
+`write_procs` = n > 1); a rerun does the missing segments and refuses an out_dir written with another
+config, as envs.generate does.
 
 Shapes: B worlds, M sampled states in a chunk.
 """
@@ -45,13 +46,23 @@ class DaggerConfig:
     chunk_samples: int = 10  # labelled states per world per jitted call
     sample_every: int = 4  # replans between labelled states (0.1 s each)
     seed: int = 0
+    # >1: each segment becomes write_procs shards written by processes of their own (world slot b's
+    # samples in shard segment * write_procs + b % write_procs), so writing, and the later decode
+    # into the data cache, scale with cores: every labelled sample carries 9 frames of its own.
+    write_procs: int = 1
     env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
     expert: expertlib.ExpertConfig = expertlib.ExpertConfig()
 
     def __post_init__(self):
-        for name in ("worlds", "segments", "samples_per_segment", "chunk_samples", "sample_every"):
+        for name in ("worlds", "segments", "samples_per_segment", "chunk_samples", "sample_every",
+                     "write_procs"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"DaggerConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if self.write_procs > self.worlds:
+            raise ValueError(
+                f"DaggerConfig.write_procs={self.write_procs} exceeds worlds={self.worlds}: "
+                "each writer process writes the samples of its own world slots"
+            )
         if not 1 <= self.round <= 255:
             raise ValueError(f"DaggerConfig.round={self.round!r} must be in 1..255 (0 is envs.generate's)")
         if not 0.0 <= self.beta <= 1.0:
@@ -92,6 +103,94 @@ def rows_of(rec: dict, keep_MxB: np.ndarray, cfg: DaggerConfig, process: int, se
     return {**fields, "episode_id": world, "world_id": world, "level": np.zeros(len(m), np.int8)}
 
 
+def _open_sink(cfg: DaggerConfig, segment: int, pid: int, meta: dict, step_ns: int, procs):
+    """-> (add(rows, stamp_ns, keys), close(), abort()) writing one segment: its one shard through a
+    background thread, or its write_procs shards through the writer processes."""
+    seg_meta = {**meta, "segment": segment}
+    frame_ns = cfg.frame_stride * step_ns
+    if procs is None:
+        writer = mcap_shards.ShardWriter(cfg.out_dir, 1 << 40, seg_meta, pid, frame_dt_ns=frame_ns,
+                                         shard_index=segment)  # fmt: skip
+        background = generate.Background(writer.add)
+
+        def close():
+            background.join()
+            writer.close()
+
+        def abort():
+            background.join(raise_errors=False)
+            writer.abort()
+
+        return background, close, abort
+    n = cfg.write_procs
+    for p in range(n):
+        procs.open(p, out_dir=cfg.out_dir, shard_size=1 << 40, metadata=seg_meta, process_index=pid,
+                   frame_dt_ns=frame_ns, shard_index=segment * n + p)  # fmt: skip
+
+    def add(rows, stamp_ns, keys, slot_N):
+        for p in range(n):
+            sel = np.flatnonzero(slot_N % n == p)
+            if not len(sel):
+                continue
+            depth = rows["depth"]
+            frames = procs.frames_buffer(len(sel) * 9)
+            np.take(depth.reshape(len(depth), -1), sel, axis=0, out=frames.reshape(len(sel), -1))
+            fields = {k: v[sel] for k, v in rows.items() if k != "depth"}
+            index = np.arange(len(sel) * 9).reshape(-1, 9)
+            procs.add(p, fields, frames, index, stamp_ns[sel], keys[sel].reshape(-1))
+
+    def close():
+        for p in range(n):
+            procs.close(p)  # the shards appear as each process finishes; the next segment flies
+
+    return add, close, lambda: None  # an error aborts every process's shard (main)
+
+
+def _segment(cfg, segment, pid, mesh, planner, consts, fns, chunks, meta, step_ns, total, procs, t0):
+    """Fly and write one segment (its labelled states), adding its counts to `total`."""
+    key = scenes.stream_key(cfg.seed, "train", cfg.round, pid, segment)
+    k_reset, k_run = jax.random.split(key)
+    state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
+    state = jax.device_put(state, NamedSharding(mesh, P("data")))
+    memory = planner.init(state)
+    add, close, abort = _open_sink(cfg, segment, pid, meta, step_ns, procs)
+    try:
+        done = n_frames = 0
+        # The next chunk is dispatched before this one's records are fetched and written.
+        nxt = fns[chunks[0]](consts, memory, state, jax.random.fold_in(k_run, 0), cfg.beta)
+        for c, n in enumerate(chunks):
+            (memory, state), rec_dev = nxt
+            if c + 1 < len(chunks):
+                nxt = fns[chunks[c + 1]](consts, memory, state, jax.random.fold_in(k_run, c + 1), cfg.beta)
+            rec = jax.device_get(rec_dev)
+            keep = np.asarray(rec["keep"])
+            rows = rows_of(rec, keep, cfg, pid, segment)
+            m, b = np.nonzero(keep)
+            # Every branch renders its own frames: no two samples share one, so each gets a new key.
+            keys = n_frames + np.arange(len(m) * 9).reshape(-1, 9)
+            n_frames += len(m) * 9
+            stamp_ns = (done + m) * cfg.sample_every * step_ns  # m is non-decreasing
+            if procs is None:
+                add(rows, stamp_ns, keys)
+            else:
+                add(rows, stamp_ns, keys, b)
+            total["samples"] += int(keep.sum())
+            total["dropped"] += int((~keep).sum())
+            total["replans"] += n * cfg.sample_every * cfg.worlds
+            total["expert_replans"] += int(rec["expert_replans"].sum())
+            total["episodes"] += int(rec["episodes_ended"].sum())
+            total["success"] += int(rec["successes"].sum())
+            total["collision"] += int(rec["collisions"].sum())
+            done += n
+            secs = time.perf_counter() - t0
+            cli.progress_print(f"dagger round {cfg.round}: segment {segment + 1}/{cfg.segments}, "
+                               f"{total['samples']} samples, {secs:.0f} s")  # fmt: skip
+    except BaseException:
+        abort()
+        raise
+    close()
+
+
 def main(cfg: DaggerConfig) -> dict:
     from fpjax.mesh import local_world_mesh
     from train.policy import Policy
@@ -99,7 +198,7 @@ def main(cfg: DaggerConfig) -> dict:
     mesh = local_world_mesh(cfg.worlds, "DaggerConfig.worlds")
     pid = jax.process_index()
     generate.check_out_dir(cfg)
-    written = set(generate.segments_written(cfg.out_dir, pid))
+    written = set(generate.segments_written(cfg.out_dir, pid, cfg.write_procs))
     policy = Policy(cfg.policy_run, distill_run=cfg.distill_run)
     planner = policy.planner()
     consts = jax.device_put(planner.consts)
@@ -111,53 +210,23 @@ def main(cfg: DaggerConfig) -> dict:
     meta = {"config": generate.config_json(cfg), "seed": cfg.seed, "level": 0, "round": cfg.round}
     total = dict.fromkeys(("samples", "dropped", "replans", "expert_replans", "episodes", "success",
                            "collision"), 0)  # fmt: skip
+    todo = [j for j in range(cfg.segments) if j not in written]
+    procs = None
+    if cfg.write_procs > 1 and todo:
+        from fpjax.base.shard_procs import WriterProcesses
+
+        procs = WriterProcesses(cfg.write_procs)
     t0 = time.perf_counter()
-    for segment in (j for j in range(cfg.segments) if j not in written):
-        key = scenes.stream_key(cfg.seed, "train", cfg.round, pid, segment)
-        k_reset, k_run = jax.random.split(key)
-        state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
-        state = jax.device_put(state, NamedSharding(mesh, P("data")))
-        memory = planner.init(state)
-        seg_meta = {**meta, "segment": segment}
-        frame_ns = cfg.frame_stride * step_ns
-        writer = mcap_shards.ShardWriter(cfg.out_dir, 1 << 40, seg_meta, pid, frame_dt_ns=frame_ns,
-                                         shard_index=segment)  # fmt: skip
-        background = generate.Background(writer.add)
-        try:
-            done = n_frames = 0
-            # The next chunk is dispatched before this one's records are fetched and written.
-            nxt = fns[chunks[0]](consts, memory, state, jax.random.fold_in(k_run, 0), cfg.beta)
-            for c, n in enumerate(chunks):
-                (memory, state), rec_dev = nxt
-                if c + 1 < len(chunks):
-                    nxt = fns[chunks[c + 1]](
-                        consts, memory, state, jax.random.fold_in(k_run, c + 1), cfg.beta
-                    )
-                rec = jax.device_get(rec_dev)
-                keep = np.asarray(rec["keep"])
-                rows = rows_of(rec, keep, cfg, pid, segment)
-                m = np.nonzero(keep)[0]
-                # Every branch renders its own frames: no two samples share one, so each gets a new key.
-                keys = n_frames + np.arange(len(m) * 9).reshape(-1, 9)
-                n_frames += len(m) * 9
-                background(rows, (done + m) * cfg.sample_every * step_ns, keys)  # m is non-decreasing
-                total["samples"] += int(keep.sum())
-                total["dropped"] += int((~keep).sum())
-                total["replans"] += n * cfg.sample_every * cfg.worlds
-                total["expert_replans"] += int(rec["expert_replans"].sum())
-                total["episodes"] += int(rec["episodes_ended"].sum())
-                total["success"] += int(rec["successes"].sum())
-                total["collision"] += int(rec["collisions"].sum())
-                done += n
-                secs = time.perf_counter() - t0
-                cli.progress_print(f"dagger round {cfg.round}: segment {segment + 1}/{cfg.segments}, "
-                                   f"{total['samples']} samples, {secs:.0f} s")  # fmt: skip
-            background.join()
-        except BaseException:
-            background.join(raise_errors=False)
-            writer.abort()
-            raise
-        writer.close()
+    try:
+        for segment in todo:
+            _segment(cfg, segment, pid, mesh, planner, consts, fns, chunks, meta, step_ns, total, procs, t0)
+        if procs is not None:
+            procs.join()
+            procs.shutdown()
+    except BaseException:
+        if procs is not None:
+            procs.abort()  # open shards stay invisible; a rerun redoes their segment
+        raise
     cli.progress_close()
     wall = time.perf_counter() - t0
     episodes = max(total["episodes"], 1)

@@ -120,17 +120,27 @@ def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, enc, out_path: str, fi
     shape = jax.eval_shape(enc, frozen.params, frozen.stats, clip).shape[1:]
     out = np.lib.format.open_memmap(out_path, mode="w+", dtype=np.float32, shape=(n, *shape))
     tty = sys.stderr.isatty()
+
+    def store(start: int, size: int, lat):
+        out[start : start + size] = np.asarray(lat)[:size]
+        progress["done"] += size
+        now, done, todo = time.perf_counter(), progress["done"], progress["todo"]
+        if tty or now - progress["shown"] > 10.0 or done == todo:  # a log file: a line per 10 s at most
+            progress["shown"], rate = now, done / max(now - progress["t0"], 1e-9)
+            cli.progress_print(f"latent cache: {done}/{todo} samples encoded, {rate:,.0f}/s")
+
+    pending = None  # the batch on the device: its result is fetched after the next one is gathered
     for start in range(0, n, batch):
         rows = file_rows[start : start + batch]
         depth = ds.gather(rows)["depth"]
         if len(rows) < batch:  # one compiled shape: pad the last batch
             depth = np.concatenate([depth, np.zeros((batch - len(rows), *depth.shape[1:]), depth.dtype)])
-        out[start : start + len(rows)] = np.asarray(enc(frozen.params, frozen.stats, depth))[: len(rows)]
-        progress["done"] += len(rows)
-        now, done, todo = time.perf_counter(), progress["done"], progress["todo"]
-        if tty or now - progress["shown"] > 10.0 or done == todo:  # a log file: a line per 10 s at most
-            progress["shown"], rate = now, done / max(now - progress["t0"], 1e-9)
-            cli.progress_print(f"latent cache: {done}/{todo} samples encoded, {rate:,.0f}/s")
+        lat = enc(frozen.params, frozen.stats, depth)  # dispatched: the device encodes while we go on
+        if pending is not None:
+            store(*pending)
+        pending = (start, len(rows), lat)
+    if pending is not None:
+        store(*pending)
     out.flush()
 
 

@@ -252,6 +252,10 @@ class PipelineConfig:
     eval_rich: bool = False
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
     evaluate_timeout_s: float = 600.0
+    # JAX's persistent compilation cache in root/jax_cache (unless JAX_COMPILATION_CACHE_DIR names one):
+    # a resumed recipe, and a stage that compiles a program an earlier one did, load it instead of
+    # running XLA again.
+    compile_cache: bool = True
     bench: bool = False  # also run envs.bench, envs.bench_writer, train.bench and export.bench (root/bench)
     bench_timeout_s: float = 300.0
 
@@ -319,6 +323,7 @@ PRESETS = {
         segment_steps=150,
         sample_every=1,
         write_procs=1,
+        compile_cache=False,  # the CPU smoke run and the tests: nothing is resumed, the cache stays out
         dagger_rounds=1,
         dagger_worlds=4,
         dagger_samples=8,
@@ -426,6 +431,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
             distill_run=path("distill"), out_dir=path(f"data_agg{r}"), round=r,
             beta=cfg.dagger_beta * cfg.dagger_beta_decay ** (r - 1), worlds=cfg.dagger_worlds, segments=1,
             samples_per_segment=cfg.dagger_samples, expert=teacher,
+            write_procs=max(1, min(cfg.write_procs, cfg.dagger_worlds)),
         )  # fmt: skip
         if r >= cfg.dagger_speed_from:
             speeds = tuple(cfg.dagger_speed_range)
@@ -444,7 +450,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
             Stage(
                 f"latents_agg{r}",
                 f"the VAE's latents of round {r}'s samples in {agg_data.cache_dir}",
-                _latents,
+                functools.partial(_latents, workers=frames_workers(cfg.frames_workers)),
                 train_r,
                 cfg.latents_timeout_s,
             ),  # fmt: skip
@@ -491,7 +497,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
                 Stage(
                     "latents",
                     f"the VAE's latents of every sample in {data.cache_dir}",
-                    _latents,
+                    functools.partial(_latents, workers=frames_workers(cfg.frames_workers)),
                     p1,
                     cfg.latents_timeout_s,
                 )
@@ -615,17 +621,24 @@ def _frames(data_cfg: common.DataConfig, workers: int = 1) -> dict:
     return out
 
 
-def _latents(wam_cfg: WAMTrainConfig) -> dict:
+def _latents(wam_cfg: WAMTrainConfig, workers: int = 1) -> dict:
     """The `latents` stages: the frozen VAE's latents of every sample of a training stage's data
     (train.latent_cache), under their own time box rather than inside the training stage's. Each
-    input file is encoded once: Phase 1's stage encodes the base data, a round's only its new shards."""
-    from train import latent_cache
+    input file is encoded once: Phase 1's stage encodes the base data, a round's only its new shards,
+    which are first decoded into the data cache `workers` files at once (a round's samples carry 9
+    frames each: one process decodes 41k of them in minutes)."""
+    from train import data, latent_cache
 
+    t0 = time.perf_counter()
+    built = data.prebuild_entries(common.pyramid_config(wam_cfg.data), workers)
+    t_decode = time.perf_counter() - t0
     frozen = common.FrozenVAE(wam_cfg.vae_run)
     ds = common.build_dataset(wam_cfg.data, wam_cfg.loop.batch_size, wam_cfg.loop.seed)
-    t0 = time.perf_counter()
+    t1 = time.perf_counter()
     table = latent_cache.build(ds, frozen, wam_cfg.data.cache_dir)
-    out = {"samples": len(table), "files": len(ds.paths), "wall_s": round(time.perf_counter() - t0, 1)}
+    out = {"samples": len(table), "files": len(ds.paths), "decoded_files": built["built"],
+           "decode_s": round(t_decode, 1), "encode_s": round(time.perf_counter() - t1, 1),
+           "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
     print("latents: " + json.dumps(out), file=sys.stderr)
     return out
 
@@ -774,8 +787,22 @@ def _record_finished(root: str, st: Stage, wall_s: float, result) -> None:
     common.write_json_atomic(os.path.join(root, RECORDS_DIR, f"{st.name}.json"), rec)
 
 
+def use_compile_cache(cfg: PipelineConfig) -> str | None:
+    """Point JAX's persistent compilation cache at root/jax_cache (--compile_cache); -> its directory."""
+    import jax
+
+    if not cfg.compile_cache:
+        return None
+    if not jax.config.jax_compilation_cache_dir:  # a user's own cache directory (and settings) win
+        jax.config.update("jax_compilation_cache_dir", os.path.abspath(os.path.join(cfg.root, "jax_cache")))
+        if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)  # not the trivial ones
+    return jax.config.jax_compilation_cache_dir
+
+
 def main(cfg: PipelineConfig) -> dict:
     maybe_initialize_distributed()
+    use_compile_cache(cfg)
     stages = plan(cfg)
     validate(None, stages)
     spend = recipe_budget(cfg, stages)

@@ -76,9 +76,12 @@ def model_batch(frozen: common.FrozenVAE | None, vae_params, batch):
     return out
 
 
-def make_loss(cfg: WAMTrainConfig, frozen: common.FrozenVAE):
+def make_loss(cfg: WAMTrainConfig, frozen: common.FrozenVAE, vae_params=None):
+    """loss_fn(params, batch, key) of the phase. vae_params (default frozen.params) encode batches
+    without cached latents; pass them traced where the loss is jitted on such batches, else jit bakes
+    the VAE's weights into the program as constants."""
     phase1 = cfg.phase == 1
-    vae_params = frozen.params
+    vae_params = frozen.params if vae_params is None else vae_params
 
     def loss_fn(params, batch, key):
         fb = model_batch(frozen, vae_params, batch)
@@ -153,8 +156,10 @@ def plan_error(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, k
 
 def val_loss(params, cfg: WAMTrainConfig, frozen: common.FrozenVAE, batches, key) -> dict:
     """The training objective's terms on validation batches (the flow-matching noise drawn per batch)."""
-    loss_fn = jax.jit(make_loss(cfg, frozen))
-    rows = [jax.device_get(loss_fn(params, b, jax.random.fold_in(key, i))) for i, b in enumerate(batches)]
+    # Validation batches carry depth, not cached latents: the VAE's weights go in as an argument.
+    loss_fn = jax.jit(lambda p, vp, b, k: make_loss(cfg, frozen, vp)(p, b, k))
+    rows = [jax.device_get(loss_fn(params, frozen.params, b, jax.random.fold_in(key, i)))
+            for i, b in enumerate(batches)]  # fmt: skip
     out = {"val_loss": float(np.mean([float(r[0]) for r in rows]))}
     for k in ("loss_action", "loss_video"):
         if k in rows[0][1]:
