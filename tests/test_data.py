@@ -62,6 +62,13 @@ def test_dataset_reads_shards_and_bags_into_one_format(tmp_path):
     for key, (shape, dtype) in ms.SAMPLE_SPEC.items():
         assert got[key].dtype == dtype and got[key].shape == (len(ds), *shape)
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    # As stored (float16, cast on the consumer's device): the same values, shuffled rows of both files.
+    rows = np.random.default_rng(1).permutation(len(ds))
+    half = ds.gather(rows, depth_dtype=td.FRAME_DTYPE)["depth"]
+    assert half.dtype == np.float16
+    np.testing.assert_array_equal(half.astype(np.float32), want["depth"][rows])
+    with pytest.raises(ValueError, match="depth_dtype=int32 must be float32 or float16"):
+        ds.gather(rows, depth_dtype=np.int32)
 
 
 def test_cache_is_built_once_and_keyed_by_mtime(tmp_path, monkeypatch):

@@ -35,7 +35,9 @@ from train import common, loop
 HEADROOM = 4.0  # budgeted stages' steps: this many times the box's steps per minute, so the cap binds
 MIN_STAGE_S = 30.0  # a stage whose share is spent still trains this long, to leave a checkpoint
 ROUND_STAGES = ("dagger", "latents_agg", "phase2_agg")  # an aggregation round: collect, encode, train
-STAGE_MARGIN_S = 120.0  # hard wall limit of a budgeted stage past its cap (the checkpoint, the summary)
+# Hard wall limit of a budgeted stage past its cap: the checkpoint and the post-training summary, whose
+# validation loss and plan error compile cold in over 2 minutes on an H200 host (results/recipe_stages.json).
+STAGE_MARGIN_S = 300.0
 
 
 @dataclasses.dataclass(frozen=True)

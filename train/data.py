@@ -490,14 +490,20 @@ class PyramidDataset:
         n = self.batch_size // self.process_count
         return self.sample_rows(step)[self.process_index * n : (self.process_index + 1) * n]
 
-    def gather(self, rows: np.ndarray, depth: bool = True) -> dict[str, np.ndarray]:
-        """DESIGN arrays for the given rows (leading dim = len(rows)); depth=False leaves out the clips."""
+    def gather(self, rows: np.ndarray, depth: bool = True, depth_dtype=np.float32) -> dict[str, np.ndarray]:
+        """DESIGN arrays for the given rows (leading dim = len(rows)); depth=False leaves out the clips.
+        depth_dtype=FRAME_DTYPE hands the clips over as the cache stores them: the same values, which a
+        consumer casts on its device, without the host's float32 conversion (most of a gather's time:
+        about 30x the float16 gather itself) and at half the bytes to copy to the device."""
         rows = np.asarray(rows, np.int64)
         out = {k: v[rows] for k, v in self._fields.items()}
         if not depth:
             return out
+        if np.dtype(depth_dtype) not in (np.dtype(np.float32), np.dtype(FRAME_DTYPE)):
+            want = f"float32 or {np.dtype(FRAME_DTYPE)}"
+            raise ValueError(f"gather: depth_dtype={np.dtype(depth_dtype)} must be {want}")
         first = self._frames[0]
-        depth = np.empty((len(rows), 9) + first.shape[1:], np.float32)
+        depth = np.empty((len(rows), 9) + first.shape[1:], depth_dtype)
         fid = self.file_of_row[rows]
         order = np.argsort(fid, kind="stable")
         cuts = np.flatnonzero(np.diff(fid[order])) + 1
@@ -506,9 +512,9 @@ class PyramidDataset:
         out["depth"] = depth
         return out
 
-    def batch_at(self, step: int) -> dict[str, np.ndarray]:
+    def batch_at(self, step: int, depth_dtype=np.float32) -> dict[str, np.ndarray]:
         """This process's rows of the global batch for `step` (train.loop.run's batch_at)."""
-        return self.gather(self.process_rows(step))
+        return self.gather(self.process_rows(step), depth_dtype=depth_dtype)
 
     def loader(self, batch_at: Callable[[int], dict] | None = None) -> Prefetcher:
         """`batch_at` (default: this dataset's) with batches built ahead in a background thread."""

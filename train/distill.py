@@ -19,7 +19,7 @@ import numpy as np
 from fpjax import checkpoint, distill, optim, vae
 from fpjax.base import cli
 from fpjax.mesh import maybe_initialize_distributed
-from train import common, loop
+from train import common, data, loop
 from train.bench import call_seconds
 
 
@@ -85,9 +85,9 @@ def main(cfg: DistillTrainConfig) -> dict:
         return jax.lax.stop_gradient(vae.standardize(z, frozen.stats))
 
     def loss_fn(params, batch, key):
-        z = distill.apply(params, cfg.encoder, batch["frame"])
-        z = vae.standardize(z, frozen.stats)
-        mse = jnp.mean(jnp.square(z - target(batch["frame"])))
+        frame = batch["frame"].astype(jnp.float32)  # training frames arrive as the cache stores them
+        z = vae.standardize(distill.apply(params, cfg.encoder, frame), frozen.stats)
+        mse = jnp.mean(jnp.square(z - target(frame)))
         return mse, {"mse": mse}
 
     # Distil on every frame of the clip: all of them are conditioning frames of some sample.
@@ -96,7 +96,7 @@ def main(cfg: DistillTrainConfig) -> dict:
         return d[np.arange(len(d)), rng.integers(0, d.shape[1], len(d))]
 
     def batch_at(step):
-        return {"frame": frames_of(ds.batch_at(step)["depth"], step)}
+        return {"frame": frames_of(ds.batch_at(step, depth_dtype=data.FRAME_DTYPE)["depth"], step)}
 
     state = loop.run(
         cfg.run_dir, cfg.loop, cfg.optim, loss_fn,

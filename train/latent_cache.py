@@ -116,7 +116,7 @@ def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, enc, out_path: str, fi
             batch: int, progress: dict):  # fmt: skip
     """The latents of the dataset's `file_rows` (one file's) by the jitted `enc` into a new .npy."""
     n = len(file_rows)
-    clip = jax.ShapeDtypeStruct((batch, 9, 96, 160), jnp.float32)
+    clip = jax.ShapeDtypeStruct((batch, 9, 96, 160), data.FRAME_DTYPE)
     shape = jax.eval_shape(enc, frozen.params, frozen.stats, clip).shape[1:]
     out = np.lib.format.open_memmap(out_path, mode="w+", dtype=np.float32, shape=(n, *shape))
     tty = sys.stderr.isatty()
@@ -132,7 +132,7 @@ def _encode(ds: PyramidDataset, frozen: common.FrozenVAE, enc, out_path: str, fi
     pending = None  # the batch on the device: its result is fetched after the next one is gathered
     for start in range(0, n, batch):
         rows = file_rows[start : start + batch]
-        depth = ds.gather(rows)["depth"]
+        depth = ds.gather(rows, depth_dtype=data.FRAME_DTYPE)["depth"]  # cast on the device
         if len(rows) < batch:  # one compiled shape: pad the last batch
             depth = np.concatenate([depth, np.zeros((batch - len(rows), *depth.shape[1:]), depth.dtype)])
         lat = enc(frozen.params, frozen.stats, depth)  # dispatched: the device encodes while we go on
@@ -167,7 +167,7 @@ def build(ds: PyramidDataset, frozen: common.FrozenVAE, cache_dir: str, batch: i
     progress = {"done": 0, "todo": todo, "t0": time.perf_counter(), "shown": time.perf_counter()}
     # One compiled encoder for every file. Weights and statistics as arguments: closed over, jit would
     # bake them in as constants.
-    enc = jax.jit(lambda p, s, d: common.encode_clip(p, frozen.cfg, s, d))
+    enc = jax.jit(lambda p, s, d: common.encode_clip(p, frozen.cfg, s, d.astype(jnp.float32)))
     for i, (path, file_rows) in enumerate(zip(paths, rows, strict=True)):
         if parts[i] is not None:
             continue

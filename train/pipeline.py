@@ -199,7 +199,7 @@ class PipelineConfig:
     # expert's executed plan off course (its labels stay the expert's), so the base data show the
     # expert returning to its altitude and line; 0: plain expert flights.
     recovery_fraction: float = 0.0
-    write_procs: int = 4  # envs.generate: shard-writer processes (one cannot keep up with the GPU)
+    write_procs: int = 4  # envs.generate's and train.dagger's shard writers (one cannot keep up with the GPU)
     generate_timeout_s: float = 420.0
     # Level-1 data: envs.generate --level=1 --stereo=true (D455 stereo depth, matched on the host's
     # cores), mixed in by the pyramid's weights. The paper's 8 flight-hours: 1024 worlds x 3 segments.

@@ -21,7 +21,7 @@ import numpy as np
 
 from fpjax import optim, vae
 from fpjax.mesh import maybe_initialize_distributed
-from train import common, loop
+from train import common, data, loop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,10 +85,10 @@ def main(cfg: VAETrainConfig) -> dict:
     ds = common.build_dataset(cfg.data, cfg.loop.batch_size, cfg.loop.seed)
     vcfg = cfg.vae
 
-    def loss_fn(params, batch, key):
-        return vae.loss(params, vcfg, key, batch["depth"])
+    def loss_fn(params, batch, key):  # clips arrive as the cache stores them; the cast is the device's
+        return vae.loss(params, vcfg, key, batch["depth"].astype(jnp.float32))
 
-    loader = ds.loader(lambda step: {"depth": ds.batch_at(step)["depth"]})
+    loader = ds.loader(lambda step: {"depth": ds.batch_at(step, depth_dtype=data.FRAME_DTYPE)["depth"]})
     try:
         state = loop.run(
             cfg.run_dir,
