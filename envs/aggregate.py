@@ -75,11 +75,19 @@ def sample_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta,
             "keep": info["feasible"],
         }
         memory, state, use = mixed(memory, state, k_first, ctrl_exp)
-        tallies = [_tally(state, use)]
-        for k in jax.random.split(k_rest, sample_every - 1):
+        tally = jax.tree.map(lambda t: t.astype(jnp.int32), _tally(state, use))
+
+        # The other replans in a scan, not unrolled: one copy of the policy's sampler, the expert and
+        # the physics in the program instead of sample_every - 1 (the chunk's compile time).
+        def rest(carry, k):
+            memory, state, tally = carry
             memory, state, use = mixed(memory, state, k)
-            tallies.append(_tally(state, use))
-        rec.update(jax.tree.map(lambda *t: jnp.sum(jnp.stack(t), axis=0), *tallies))
+            tally = jax.tree.map(lambda a, t: a + t.astype(jnp.int32), tally, _tally(state, use))
+            return (memory, state, tally), None
+
+        keys = jax.random.split(k_rest, sample_every - 1)
+        (memory, state, tally), _ = jax.lax.scan(rest, (memory, state, tally), keys)
+        rec.update(tally)
         return (memory, state), rec
 
     return body

@@ -8,6 +8,9 @@ For each `fpjax.conv.causal_conv3d` impl, on the device at hand and in one run, 
     on `batch` clips of 9 frames, dispatched back to back as train.loop.run does,
   * the encoder's posterior mean of the same clips: the latent cache's work per sample,
 
+and, on the host, the latent cache's and the VAE loader's gather of the same number of clips from
+the data cache (train.data.PyramidDataset.gather), as float32 and as stored (float16, cast on the
+device): where the gather takes longer than the encoder, the latent stage is bound by the host. All
 beside the work counted first: the FLOPs of each program as lowered (backend-independent, so the
 same for both impls and countable where the device's own convolutions are opaque library calls), the
 bytes XLA's compiled program moves, and the floors these give at the rates measured in the same run
@@ -121,6 +124,38 @@ def time_impl(vcfg: vae.VAEConfig, dtype: str, batch: int, runs: int, hw=(96, 16
     }
 
 
+def gather_ms(batch: int, runs: int, samples: int = 64) -> dict:
+    """Host milliseconds of PyramidDataset.gather of `batch` random rows (their 9-frame clips) from a
+    data cache of `samples` synthetic samples, per depth dtype."""
+    import os
+    import tempfile
+
+    from fpjax.base import mcap_shards
+    from train import data
+
+    rng = np.random.default_rng(0)
+    b = {k: np.zeros((samples, *shape), dt) for k, (shape, dt) in mcap_shards.SAMPLE_SPEC.items()}
+    b["depth"] = rng.uniform(0.3, 6.0, b["depth"].shape).astype(np.float32)
+    b["episode_id"][:] = b["world_id"][:] = np.arange(samples)
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        shards = os.path.join(d, "shards")
+        with mcap_shards.ShardWriter(shards, 1 << 20, {"level": 0, "config": "{}", "seed": 0}) as w:
+            w.add(b)
+        cfg = data.PyramidConfig(sources=(data.Source((shards,), 0),), level_weights=(1, 0, 0),
+                                 cache_dir=os.path.join(d, "cache"))  # fmt: skip
+        ds = data.PyramidDataset(cfg, batch_size=1)
+        rows_B = rng.integers(0, len(ds), batch)
+        for name, dt in (("f32", np.float32), ("f16", data.FRAME_DTYPE)):
+            ds.gather(rows_B, depth_dtype=dt)  # pages in
+            t0 = time.perf_counter()
+            for _ in range(runs):
+                ds.gather(rows_B, depth_dtype=dt)
+            out[f"gather_{name}_ms"] = (time.perf_counter() - t0) / runs * 1e3
+    out["gather_f16_speedup"] = out["gather_f32_ms"] / out["gather_f16_ms"]
+    return out
+
+
 def rows(preset: str, dtype: str, batch: int, runs: int, ceiling_tflops: float) -> dict:
     """Every `vae_` row: each impl's times, the floors, measured over floor, and native over stacked."""
     base = vae.PRESETS[preset]
@@ -139,4 +174,10 @@ def rows(preset: str, dtype: str, batch: int, runs: int, ceiling_tflops: float) 
         print("train.bench: vae " + impl + " " + str({k: round(v, 4) for k, v in r.items()}), flush=True)
     for what in ("step", "encode"):
         out[f"vae_{what}_native_speedup"] = out[f"vae_stacked_{what}_ms"] / out[f"vae_native_{what}_ms"]
+    g = gather_ms(batch, runs)
+    out.update({f"vae_host_{k}": v for k, v in g.items()})
+    enc_ms = min(out[f"vae_{impl}_encode_ms"] for impl in conv.CONV3D_IMPLS)
+    out["vae_latent_stage_host_bound_f32"] = g["gather_f32_ms"] > enc_ms  # before: float32 off the host
+    out["vae_latent_stage_host_bound_f16"] = g["gather_f16_ms"] > enc_ms  # now
+    print("train.bench: vae host gather " + str({k: round(v, 3) for k, v in g.items()}), flush=True)
     return out
