@@ -104,7 +104,8 @@ def test_cpu_preset_budgets_every_training_stage_and_has_no_wall_limits(tmp_path
     assert "phase2_bc" not in st and st["evaluate"].cfg.sensing == ("ideal", "realistic")
     assert not any(s.timeout_s for s in stages)  # a CPU's speed varies: the budget's caps end stages
     spend = pipeline.recipe_budget(cfg, stages)  # raises where the hour cannot hold the stages
-    assert set(spend.boxes) == {"vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_agg2"}
+    rounds = {"phase2_agg1", "phase2_agg2", "phase2_agg3"}
+    assert set(spend.boxes) == {"vae", "distill", "phase1", "phase2", *rounds}
     # float32 on a CPU (bf16 matmuls are emulated there), the small WAM on the tiny VAE's latents
     p2 = st["phase2"].cfg
     assert p2.loop.compute_dtype == "float32" and p2.model.d_video == 128 and p2.loop.batch_size == 16

@@ -271,15 +271,16 @@ _QUICK_BOXES = dict(
 PRESETS = {
     "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
-    # 75 minutes of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
+    # 85 minutes of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
     # the tiny VAE and encoder, 1.07 flight-hours of expert flights, half the world slots flying
-    # recovery bursts, two aggregation rounds, and a test grid of 25 trials x 2 speeds x 2 sparsities
-    # under both sensing profiles. Phase 2 is shorter than the rounds' training together: on this
-    # preset's data behaviour cloning stops gaining after about 7,000 steps, while each round of
-    # 3,000 steps gains (results/dagger_ab_cpu.json).
+    # recovery bursts, three aggregation rounds (the second and third at 5-9 m/s), and a test grid of
+    # 25 trials x 2 speeds x 2 sparsities under both sensing profiles. Phase 2 is shorter than the
+    # rounds' training together: on this preset's data behaviour cloning stops gaining after about
+    # 7,000 steps, while each round of 3,000 steps gains, a third at 5-9 m/s by 13 points
+    # (results/dagger_ab_cpu.json).
     "cpu": PipelineConfig(
         root="runs/cpu",
-        minutes=75.0,
+        minutes=85.0,
         recovery_fraction=0.5,
         collect_minutes=3.7,  # measured: 219 s to collect and 155 s to encode 64 worlds x 40 states
         encode_minutes=2.6,
@@ -294,7 +295,7 @@ PRESETS = {
         distill=TrainBox(steps=2000, batch_size=16, minutes=3.0),
         phase1=TrainBox(steps=8000, batch_size=16, minutes=8.0),
         phase2=TrainBox(steps=16000, batch_size=16, minutes=11.0),
-        dagger_rounds=2,
+        dagger_rounds=3,
         dagger_worlds=64,
         dagger_timeout_s=0.0,
         dagger_train=TrainBox(steps=4000, batch_size=16, minutes=5.0),
