@@ -10,11 +10,11 @@ For each `fpjax.conv.causal_conv3d` impl, on the device at hand and in one run, 
 
 and, on the host, the latent cache's and the VAE loader's gather of the same number of clips from
 the data cache (train.data.PyramidDataset.gather), as float32 and as stored (float16, cast on the
-device): where the gather takes longer than the encoder, the latent stage is bound by the host. All
-beside the work counted first: the FLOPs of each program as lowered (backend-independent, so the
-same for both impls and countable where the device's own convolutions are opaque library calls), the
-bytes XLA's compiled program moves, and the floors these give at the rates measured in the same run
-(the matmul ceiling, a device copy's bandwidth). Rows are prefixed `vae_`.
+device): where the gather takes longer than the encoder, the latent stage is bound by the host. The
+device rows stand beside the work counted first: the FLOPs of each program as lowered
+(backend-independent, so the same for both impls and countable where the device's own convolutions
+are opaque library calls), the bytes XLA's compiled program moves, and the floors these give at the
+rates measured in the same run (the matmul ceiling, a device copy's bandwidth). Rows are prefixed `vae_`.
 
 Shape legend: B clips, T frames, H x W depth.
 """
@@ -177,7 +177,7 @@ def rows(preset: str, dtype: str, batch: int, runs: int, ceiling_tflops: float) 
     g = gather_ms(batch, runs)
     out.update({f"vae_host_{k}": v for k, v in g.items()})
     enc_ms = min(out[f"vae_{impl}_encode_ms"] for impl in conv.CONV3D_IMPLS)
-    out["vae_latent_stage_host_bound_f32"] = g["gather_f32_ms"] > enc_ms  # before: float32 off the host
-    out["vae_latent_stage_host_bound_f16"] = g["gather_f16_ms"] > enc_ms  # now
+    out["vae_latent_stage_host_bound_f32"] = g["gather_f32_ms"] > enc_ms  # were clips cast on the host
+    out["vae_latent_stage_host_bound_f16"] = g["gather_f16_ms"] > enc_ms  # as the latent cache gathers
     print("train.bench: vae host gather " + str({k: round(v, 3) for k, v in g.items()}), flush=True)
     return out

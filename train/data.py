@@ -493,8 +493,8 @@ class PyramidDataset:
     def gather(self, rows: np.ndarray, depth: bool = True, depth_dtype=np.float32) -> dict[str, np.ndarray]:
         """DESIGN arrays for the given rows (leading dim = len(rows)); depth=False leaves out the clips.
         depth_dtype=FRAME_DTYPE hands the clips over as the cache stores them: the same values, which a
-        consumer casts on its device, without the host's float32 conversion (most of a gather's time:
-        about 30x the float16 gather itself) and at half the bytes to copy to the device."""
+        consumer casts on its device, without the host's float32 conversion (most of a gather's time: a
+        float32 gather takes about 5x a float16 one, train.bench_vae) and at half the bytes to copy."""
         rows = np.asarray(rows, np.int64)
         out = {k: v[rows] for k, v in self._fields.items()}
         if not depth:
