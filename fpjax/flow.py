@@ -22,8 +22,10 @@ trained run records its own (train.wam.WAMTrainConfig.sample_steps, sample_shift
 export read them from there. ``mode="full"`` denoises action and future video jointly;
 ``mode="frozen"`` holds the video latents at their initial noise with t_v = 1 and integrates the action
 alone (the paper's depth-frozen ablation); its returned future latent is the one-step estimate
-eps - v_V of the last evaluation. The free points are denormalized and completed to all 8 control
-points through fpjax.bernstein.
+eps - v_V of the last evaluation. ``mode="video_first"`` (2 x steps evaluations) integrates the video
+alone first with the action at t_a = 1, then the action with the imagined future held clean at
+t_v = 0: the independent noise levels of training cover both regimes. The free points are
+denormalized and completed to all 8 control points through fpjax.bernstein.
 
 API:
     loss(params, cfg, key, batch, *, lam, mask_mode, action_loss, video_loss, p_drop_prev)
@@ -151,15 +153,20 @@ def loss(
     return total, metrics
 
 
+SAMPLE_MODES = ("full", "frozen", "video_first")
+
+
 def _step_times(steps: int, mode: str, shift: float):
-    """(sigma_i, t_v,i, sigma_{i+1} - sigma_i) of every Euler step of the static grid."""
-    if mode not in ("full", "frozen"):
-        raise ValueError(f"unknown sampler mode {mode!r}")
+    """(t_a, t_v, action step, video step) of every model evaluation of the static grid."""
+    if mode not in SAMPLE_MODES:
+        raise ValueError(f"unknown sampler mode {mode!r}; choose from {SAMPLE_MODES}")
     grid = sigma_grid(steps, shift)
-    return [
-        (float(grid[i]), 1.0 if mode == "frozen" else float(grid[i]), float(grid[i + 1] - grid[i]))
-        for i in range(steps)
-    ]
+    g = [(float(grid[i]), float(grid[i + 1] - grid[i])) for i in range(steps)]
+    if mode == "full":
+        return [(sig, sig, d, d) for sig, d in g]
+    if mode == "frozen":
+        return [(sig, 1.0, d, 0.0) for sig, d in g]
+    return [(1.0, sig, 0.0, d) for sig, d in g] + [(sig, 0.0, d, 0.0) for sig, d in g]
 
 
 def fold_schedule(
@@ -170,8 +177,8 @@ def fold_schedule(
     which a jitted call would take as its own argument buffer."""
     return Packed.pack(
         tuple(
-            M.modulations(params, cfg, jnp.full((1,), t_v), jnp.full((1,), sig))
-            for sig, t_v, _ in _step_times(steps, mode, shift)
+            M.modulations(params, cfg, jnp.full((1,), t_v), jnp.full((1,), t_a))
+            for t_a, t_v, _, _ in _step_times(steps, mode, shift)
         )
     )
 
@@ -201,8 +208,9 @@ def sample(
     ``folded``: `fold_schedule(params, cfg, steps, mode, shift)`, computed beforehand."""
     times = _step_times(steps, mode, shift)
     params, folded = unpacked(params), unpacked(folded)
-    if folded is not None and len(folded) != steps:
-        raise ValueError(f"folded holds {len(folded)} steps' modulations, the sampler takes {steps}")
+    if folded is not None and len(folded) != len(times):
+        n = len(times)
+        raise ValueError(f"folded holds {len(folded)} evaluations' modulations, the sampler takes {n}")
     apply_fn = M.apply if apply_fn is None else apply_fn
     B = state_goal.shape[0]
     k_a, k_v = jax.random.split(key)
@@ -214,7 +222,7 @@ def sample(
     eps_v = z_v
     cond = dict(cond_latent=cond_latent, state_goal=state_goal, speed_cmd=speed_cmd, prev_ctrl=prev_ctrl)
     v_v = None
-    for i, (sig, t_v, dsig) in enumerate(times):
+    for i, (t_a, t_v, d_a, d_v) in enumerate(times):
         extra = {} if folded is None else {"mods": folded[i]}
         v_v, v_a = apply_fn(
             params,
@@ -224,13 +232,14 @@ def sample(
             noisy_video=z_v,
             t_video=jnp.full((B,), t_v),
             noisy_action=z_a,
-            t_action=jnp.full((B,), sig),
+            t_action=jnp.full((B,), t_a),
             mask_mode="full",
             **extra,
         )
-        z_a = z_a + dsig * v_a
-        if cfg.video and mode == "full":
-            z_v = z_v + dsig * v_v
+        if d_a:
+            z_a = z_a + d_a * v_a
+        if cfg.video and d_v:
+            z_v = z_v + d_v * v_v
     if cfg.video and mode == "frozen":
         z_v = eps_v - v_v  # one-step clean estimate at sigma_V = 1, for diagnostics only
     p0, v0, a0 = _ego_state(state_goal)

@@ -130,6 +130,21 @@ def test_figures_are_turned_off_with_a_note_without_matplotlib(monkeypatch):
     assert not evaluate.figures_available(evaluate.EvalConfig(figures=False), evaluate.Progress(log)).figures
     with pytest.raises(ValueError, match="flights_mcap"):
         evaluate.EvalConfig(flights_mcap=-1)
+    with pytest.raises(ValueError, match="sample_mode='warm'"):
+        evaluate.EvalConfig(sample_mode="warm")
+
+
+def test_plan_latencies_compile_side_by_side_and_time_each_planner():
+    from envs import closed_loop
+    from envs import expert as expertlib
+    from envs.baselines import blind, yopo
+
+    planners = {"yopo": yopo.planner(), "blind": blind.planner(),
+                "expert": closed_loop.expert_planner(expertlib.ExpertConfig())}  # fmt: skip
+    lines = io.StringIO()
+    got = evaluate.plan_latencies_ms(planners, evaluate.envlib.EnvConfig(), 2, evaluate.Progress(lines))
+    assert list(got) == list(planners) and all(0.0 < ms < 60e3 for ms in got.values())
+    assert [ln.split(":")[1].strip() for ln in lines.getvalue().splitlines()] == list(planners)
 
 
 def test_grid_labels_name_each_episode_of_the_batch():

@@ -119,6 +119,25 @@ def test_depth_frozen_sampler_holds_video_noise_at_sigma_one():
         flow.sample(None, CFG, jax.random.PRNGKey(3), **cond, mode="warm", apply_fn=apply_fn)
 
 
+def test_video_first_sampler_imagines_the_future_then_plans_on_it_clean():
+    B, steps = 2, 3
+    cond = conditioning(CFG, B)
+    rng = np.random.default_rng(4)
+    c_a = jnp.asarray(rng.standard_normal((B, 5, 3)), jnp.float32)
+    c_v = jnp.asarray(rng.standard_normal((B, 2, 6, 10, 16)), jnp.float32)
+    calls = []
+    out = flow.sample(None, CFG, jax.random.PRNGKey(5), **cond, steps=steps, mode="video_first",
+                      apply_fn=point_mass_apply(c_a, c_v, calls))  # fmt: skip
+    np.testing.assert_allclose(out["free_norm"], c_a, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out["future_latent"], c_v, rtol=1e-5, atol=1e-5)
+    grid = flow.sigma_grid(steps)[:-1]
+    assert len(calls) == 2 * steps
+    np.testing.assert_allclose([c["t_video"][0] for c in calls], list(grid) + [0.0] * steps, rtol=1e-6)
+    # The action phase sees the finished future: the same clean latent in every evaluation.
+    for c in calls[steps:]:
+        np.testing.assert_allclose(c["noisy_video"], c_v, rtol=1e-5, atol=1e-5)
+
+
 def batch_for(cfg, B, seed=0):
     rng = np.random.default_rng(seed)
     b = conditioning(cfg, B, seed)
@@ -252,7 +271,7 @@ def train(loss_fn, steps=400, B=128):
     return params
 
 
-@pytest.mark.parametrize("mode", ["full", "frozen"])
+@pytest.mark.parametrize("mode", ["full", "frozen", "video_first"])
 def test_folded_modulations_give_the_same_plan(mode):
     """fold_schedule's precomputed AdaLN outputs (batch 1) reproduce the sampler at batch 3."""
     params = M.init(jax.random.PRNGKey(0), CFG)

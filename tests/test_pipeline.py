@@ -30,7 +30,8 @@ def test_quick_plans_every_stage_on_one_set_of_paths(tmp_path):
     # The latents stages encode exactly the next training stage's data, which then finds them cached.
     assert lat == p1 and lat_agg == p2_agg
     # The choice flies the runs on validation scenes only, never the test grid's.
-    assert choose.scene_set == "val" and ev.scene_set == "test" and choose.planners == ("flowpilot",)
+    assert choose.scene_set == "val" and ev.scene_set == "test"
+    assert choose.planners == ("flowpilot", "depth_frozen")  # the choice picks the sampler too
     data = vae.data
     assert data.sim == (gen.out_dir,) and gen.out_dir == str(tmp_path / "data")
     assert all(c.data == data for c in (enc, p1, p2, bc))
@@ -155,12 +156,37 @@ def test_a_validation_tie_goes_to_the_lower_action_loss(tmp_path, monkeypatch):
         with open(os.path.join(run, "summary.json"), "w") as f:
             json.dump({} if loss is None else {"val_loss_action": loss}, f)
     rates = {runs[0]: 0.0, runs[1]: 0.0, runs[2]: 0.0}
-    monkeypatch.setattr(evaluate, "success_of_runs", lambda c, cfg: dict(rates))
+    monkeypatch.setattr(evaluate, "success_of_runs", lambda c, cfg, mode: dict(rates))
     assert pipeline._chooser(runs)(None)["chosen"] == runs[0]  # tie: the lowest loss, not the latest
     rates[runs[2]] = 0.1
     out = pipeline._chooser(runs)(None)
     assert out["chosen"] == runs[2] and out["val_loss_action"][runs[2]] == float("inf")  # success first
+    assert out["sample_mode"] == "full" and list(out["val_success_by_mode"]) == ["full"]
     assert json.load(open(tmp_path / "choose.json"))["chosen"] == runs[2]
+    # Both samplers: the better (run, sampler) pair on validation wins; a tie keeps the full sampler.
+    both = evaluate.EvalConfig(planners=("flowpilot", "depth_frozen"))
+    frozen = {runs[0]: 0.3, runs[1]: 0.0, runs[2]: 0.1}
+    by_mode = {"full": rates, "frozen": frozen}
+    monkeypatch.setattr(evaluate, "success_of_runs", lambda c, cfg, mode: dict(by_mode[mode]))
+    out = pipeline._chooser(runs)(both)
+    assert (out["chosen"], out["sample_mode"]) == (runs[0], "frozen") and out["val_success"] == rates
+    frozen[runs[0]] = 0.0  # runs[2] ties with itself across samplers
+    assert (pipeline._chooser(runs)(both)["chosen"], pipeline._chooser(runs)(both)["sample_mode"]) == (
+        runs[2], "full")  # fmt: skip
+
+
+def test_the_grid_and_the_export_fly_the_chosen_sampler(tmp_path):
+    cfg = dataclasses.replace(pipeline.PRESETS["cpu"], root=str(tmp_path))
+    stages = pipeline.plan(cfg)
+    ev = next(st for st in stages if st.name == "evaluate")
+    run = str(tmp_path / "phase2_agg2")
+    got = pipeline.at_start(ev, stages, {}, {"chosen": run, "sample_mode": "frozen"}, None).cfg
+    assert (got.flowpilot_run, got.sample_mode) == (run, "frozen")
+    assert pipeline.at_start(ev, stages, {}, {"chosen": run}, None).cfg.sample_mode == "full"  # older runs
+    p2 = next(st.cfg for st in stages if st.name == "phase2")
+    lines = pipeline.next_steps(p2, quick=False, distill_run="d", mode="frozen")
+    assert "--sample_mode=frozen" in lines[0] and "--mode=frozen" in lines[1]
+    assert "-mode=" not in " ".join(pipeline.next_steps(p2, quick=False, distill_run="d"))
 
 
 def test_the_ablation_gets_the_rounds_measured_minutes(tmp_path):

@@ -58,6 +58,7 @@ import numpy as np
 from envs import closed_loop, forest, scenery, scenes
 from envs import env as envlib
 from envs import expert as expertlib
+from fpjax import flow
 from train import common, flight_mcap, rank, stats
 from train.bench import call_seconds
 
@@ -92,6 +93,10 @@ class EvalConfig:
     # (its config's sample_steps, sample_shift), as the policy and the export fly it.
     sample_steps: int = 0
     sample_shift: float = 0.0
+    # The flowpilot planner's fpjax.flow sampler mode: "full" (joint, the paper's), "frozen" (the video
+    # held at noise: what train.pipeline's choice picks where it flies better on validation scenes),
+    # "video_first" (the imagined future first, then the action on it); depth_frozen is always "frozen".
+    sample_mode: str = "full"
     prev_plan: bool = True  # False: the learned planners fly without their previous plan (null token)
     planners: tuple[str, ...] = DEFAULT_PLANNERS
     speeds: tuple[float, ...] = (3.0, 4.0, 5.0, 6.0, 7.0, 8.0)
@@ -130,6 +135,8 @@ class EvalConfig:
                 f"EvalConfig.sample_steps={self.sample_steps!r}, sample_shift={self.sample_shift!r}: "
                 "0 (the run's own) or positive"
             )
+        if self.sample_mode not in flow.SAMPLE_MODES:
+            raise ValueError(f"EvalConfig.sample_mode={self.sample_mode!r}: one of {flow.SAMPLE_MODES}")
         if self.rank_samples < 2:
             raise ValueError(f"EvalConfig.rank_samples={self.rank_samples}: ranking needs at least 2 plans")
         if self.flights_mcap < 0:
@@ -176,7 +183,7 @@ def make_planners(cfg: EvalConfig) -> dict:
         if name in ("flowpilot", "depth_frozen"):
             if not cfg.flowpilot_run:
                 continue
-            pol = Policy(cfg.flowpilot_run, mode="full" if name == "flowpilot" else "frozen",
+            pol = Policy(cfg.flowpilot_run, mode=cfg.sample_mode if name == "flowpilot" else "frozen",
                          distill_run=cfg.distill_run, **sampler)  # fmt: skip
             if name == "depth_frozen" and not pol.cfg.video:
                 continue
@@ -397,16 +404,31 @@ def _rows(tree, sl: slice):
     return jax.tree.map(lambda a: a[sl], tree)
 
 
-def plan_latency_ms(planner, ecfg: envlib.EnvConfig, runs: int) -> float:
-    """Median wall time of one jitted replan at batch 1 (observation already on the device)."""
+def plan_latencies_ms(planners: dict, ecfg: envlib.EnvConfig, runs: int, progress=None) -> dict:
+    """name -> median wall time (ms) of one jitted replan at batch 1, observation already on the device.
+    The replans compile side by side in threads (each takes seconds to tens of seconds, mostly XLA's
+    single-threaded passes); the timing runs one planner at a time on a quiet device."""
     state = closed_loop.reset_episodes(jax.random.key(0)[None], jnp.array([5.0]), ecfg)
-    memory = planner.init(state)
-    fn = jax.jit(lambda c, m, s, k: closed_loop.bind(planner, c).plan(m, s, k))
-    c = planner.consts  # weights as arguments, on the device, as onboard
-    jax.block_until_ready(fn(c, memory, state, jax.random.key(1)))
-    keys = iter(range(runs))  # a fresh key per timed call, as a replan gets
-    t = call_seconds(lambda: fn(c, memory, state, jax.random.key(next(keys))), runs)
-    return float(np.median(t) * 1e3)
+
+    def compile_one(planner):
+        memory = planner.init(state)
+        fn = jax.jit(lambda c, m, s, k: closed_loop.bind(planner, c).plan(m, s, k))
+        return fn.lower(planner.consts, memory, state, jax.random.key(1)).compile(), memory
+
+    workers = max(1, min(len(planners), os.cpu_count() or 1))
+    with ThreadPoolExecutor(workers) as pool:
+        compiled = dict(zip(planners, pool.map(compile_one, planners.values()), strict=True))
+    out = {}
+    for name, planner in planners.items():
+        fn, memory = compiled[name]
+        c = planner.consts  # weights as arguments, on the device, as onboard
+        jax.block_until_ready(fn(c, memory, state, jax.random.key(1)))
+        keys = iter(range(runs))  # a fresh key per timed call, as a replan gets
+        t = call_seconds(lambda f=fn, c=c, m=memory, ks=keys: f(c, m, state, jax.random.key(next(ks))), runs)
+        out[name] = float(np.median(t) * 1e3)
+        if progress is not None:
+            progress.line(f"{name}: planning latency {out[name]:.2f} ms")
+    return out
 
 
 def grid_labels(cfg: EvalConfig) -> list[tuple[str, int, dict]]:
@@ -462,8 +484,8 @@ def figures_available(cfg: EvalConfig, progress: Progress) -> EvalConfig:
     return cfg
 
 
-def success_of_runs(runs: list[str], cfg: EvalConfig) -> dict[str, float]:
-    """Pooled success of each train.phase2 run, flown as `flowpilot` on cfg's grid (choose
+def success_of_runs(runs: list[str], cfg: EvalConfig, mode: str = "full") -> dict[str, float]:
+    """Pooled success of each train.phase2 run, flown with sampler `mode` on cfg's grid (choose
     ``scene_set="val"`` for choosing among them): one compiled closed loop serves every run of the
     same model, the weights being its arguments."""
     from train.policy import Policy
@@ -473,10 +495,10 @@ def success_of_runs(runs: list[str], cfg: EvalConfig) -> dict[str, float]:
     state, speeds = grid_states(cfg)
     out = {}
     for run in runs:
-        pol = Policy(run, distill_run=cfg.distill_run, **sampler_of(cfg))
-        final, _ = fly("flowpilot", pol.planner(), state, False)
+        pol = Policy(run, mode=mode, distill_run=cfg.distill_run, **sampler_of(cfg))
+        final, _ = fly(f"flowpilot@{mode}", pol.planner(), state, False)
         out[run] = float(np.mean(closed_loop.episode_metrics(final, speeds)["success"]))
-        progress.line(f"{run}: success {out[run]:.3f} over {len(speeds)} {cfg.scene_set} episodes")
+        progress.line(f"{run} ({mode}): success {out[run]:.3f} over {len(speeds)} {cfg.scene_set} episodes")
     return out
 
 
@@ -580,10 +602,11 @@ def main(cfg: EvalConfig) -> dict:
         indoor_planners["expert"] = closed_loop.expert_planner(expertlib.ExpertConfig(guide=True))
     # Latencies first: the realistic profile applies each planner's plan that late.
     ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
-    for name, (planner, _) in planners.items():
-        progress.status(f"{name}: planning latency ({cfg.latency_runs} runs, compiling first)")
-        results.setdefault("latency_ms", {})[name] = plan_latency_ms(planner, ecfg, cfg.latency_runs)
-        progress.line(f"{name}: planning latency {results['latency_ms'][name]:.2f} ms")
+    progress.status(f"planning latencies ({cfg.latency_runs} runs each, compiling first)")
+    t0 = time.perf_counter()
+    by_name = {name: planner for name, (planner, _) in planners.items()}
+    results["latency_ms"] = plan_latencies_ms(by_name, ecfg, cfg.latency_runs, progress)
+    results["latency_wall_s"] = time.perf_counter() - t0
     jobs = []
     for name, (planner, _) in planners.items():
         jobs.append((name, planner, state, flights or name == fig_planner))

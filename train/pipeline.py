@@ -147,18 +147,21 @@ def say_resuming(wam: WAMTrainConfig, prog: str = "phase2") -> None:
         )
 
 
-def next_steps(wam: WAMTrainConfig, quick: bool, distill_run: str = "") -> list[str]:
+def next_steps(wam: WAMTrainConfig, quick: bool, distill_run: str = "", mode: str = "full") -> list[str]:
     """The commands that take the run just written further: closed-loop evaluation and export, both
-    with the distilled encoder when there is one (so the evaluated planner is the exported one)."""
+    with the distilled encoder when there is one and with sampler `mode` (so the evaluated planner is
+    the exported one)."""
     root = os.path.dirname(os.path.normpath(wam.run_dir)) or "."
     eval_dir, model_file = os.path.join(root, "eval"), os.path.join(root, "flowpilot.pt")
     preset = " --preset=quick" if quick else ""
     enc_eval = f" --distill_run={distill_run}" if distill_run else ""
     enc_export = f" --distill={distill_run}" if distill_run else " --distill=DISTILL_RUN"
     onnx_file = os.path.splitext(model_file)[0] + ".onnx"
+    ev_mode, ex_mode = ("", "") if mode == "full" else (f" --sample_mode={mode}", f" --mode={mode}")
     return [
-        f"python -m train.evaluate --flowpilot_run={wam.run_dir}{enc_eval} --out_dir={eval_dir}{preset}",
-        f"python -m export.torch --ckpt={wam.run_dir}{enc_export} --out={model_file}",
+        f"python -m train.evaluate --flowpilot_run={wam.run_dir}{enc_eval}{ev_mode} "
+        f"--out_dir={eval_dir}{preset}",
+        f"python -m export.torch --ckpt={wam.run_dir}{enc_export}{ex_mode} --out={model_file}",
         f"python -m export.onnx --model={model_file} --out={onnx_file}",
     ]
 
@@ -236,6 +239,10 @@ class PipelineConfig:
     dagger_train: TrainBox = TrainBox(steps=4000, batch_size=128, minutes=1.5, timeout_s=600)  # per round
     bc_ablation: bool = True  # also continue Phase 2 on the base data alone for the rounds' GPU minutes
     choose_trials: int = 10  # trials per cell on val scenes to pick among Phase 2 and the rounds; 0: last
+    # The choice also flies every candidate depth-frozen (fpjax.flow mode "frozen": video held at noise)
+    # and keeps the better sampler for the grid and the export: at CPU scale frozen flew 18 points
+    # better on validation scenes and 14 on the test grid (results/sampler_cpu.json, "sampler_mode").
+    choose_sampler: bool = True
     with_action_only: bool = False  # also train the action-only variant (no video stream, no Phase 1)
     warmup_steps: int | None = 300  # every training stage's LR warmup; None: each stage preset's own
     compute_dtype: str = "bfloat16"
@@ -520,7 +527,8 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     if cfg.choose_trials > 0 and len(candidates) > 1:
         val = dataclasses.replace(
             ev, scene_set="val", trials=cfg.choose_trials, generalisation=(), indoor=False, figures=False,
-            flights_mcap=0, planners=("flowpilot",), sensing=("ideal",),
+            flights_mcap=0, planners=("flowpilot",) + (("depth_frozen",) if cfg.choose_sampler else ()),
+            sensing=("ideal",),
         )  # fmt: skip
         what = f"the checkpoint to evaluate: {len(candidates)} runs on validation scenes"
         stages.append(Stage("choose", what, _chooser(candidates), val, cfg.evaluate_timeout_s))
@@ -580,19 +588,33 @@ def val_loss_action(run_dir: str) -> float:
     return float(value) if isinstance(value, (int, float)) else float("inf")
 
 
+CHOICE_MODES = {"flowpilot": "full", "depth_frozen": "frozen"}  # the choice's planners -> sampler
+
+
 def _chooser(candidates: list[str]) -> Callable:
-    """The `choose` stage: validation success of each candidate run (train.evaluate.success_of_runs);
-    returns {"chosen": the best run, "val_success": {run: rate}, "val_loss_action": {run: loss}}. A tie
-    in success goes to the lower validation action loss (summary.json), then to the later run: a round
-    trained a few steps on mixed data can tie at a few trials while predicting worse."""
+    """The `choose` stage: validation success of each candidate run under each sampler its config's
+    planners name (train.evaluate.success_of_runs; "flowpilot" full, "depth_frozen" frozen); returns
+    {"chosen": the best run, "sample_mode": its better sampler, "val_success": {run: rate} (full),
+    "val_success_by_mode": {mode: {run: rate}}, "val_loss_action": {run: loss}}. A tie in success goes
+    to the lower validation action loss (summary.json), then to the later run (a round trained a few
+    steps on mixed data can tie at a few trials while predicting worse), then to the full sampler."""
 
     def run(val_cfg) -> dict:
         from train import evaluate
 
-        rates = evaluate.success_of_runs(candidates, val_cfg)
+        planners = ("flowpilot",) if val_cfg is None else val_cfg.planners
+        modes = [CHOICE_MODES[p] for p in planners if p in CHOICE_MODES]
+        by_mode = {m: evaluate.success_of_runs(candidates, val_cfg, mode=m) for m in modes}
         losses = {c: val_loss_action(c) for c in candidates}
-        best = max(range(len(candidates)), key=lambda i: (rates[candidates[i]], -losses[candidates[i]], i))
-        out = {"chosen": candidates[best], "val_success": rates, "val_loss_action": losses}
+        pairs = [(i, j) for j in range(len(modes)) for i in range(len(candidates))]
+
+        def order(pair):
+            i, j = pair
+            return by_mode[modes[j]][candidates[i]], -losses[candidates[i]], i, -j
+
+        best, mode = max(pairs, key=order)
+        out = {"chosen": candidates[best], "sample_mode": modes[mode], "val_success": by_mode[modes[0]],
+               "val_success_by_mode": by_mode, "val_loss_action": losses}  # fmt: skip
         common.write_json_atomic(os.path.join(os.path.dirname(candidates[0]), "choose.json"), out)
         return out
 
@@ -756,7 +778,8 @@ def at_start(st: Stage, stages: list, done: dict, chosen: dict, spend: budget.Bu
             planners = tuple(x for x in ev.planners if x != "action_only")
             ev = dataclasses.replace(ev, planners=planners, action_only_run="")
         if chosen:
-            ev = dataclasses.replace(ev, flowpilot_run=chosen["chosen"])
+            mode = chosen.get("sample_mode", "full")  # an older run's choice: the full sampler
+            ev = dataclasses.replace(ev, flowpilot_run=chosen["chosen"], sample_mode=mode)
         st = st._replace(cfg=ev)
     return st
 
@@ -863,7 +886,9 @@ def main(cfg: PipelineConfig) -> dict:
     evaluated = chosen["chosen"] if chosen else ev.flowpilot_run
     p2 = next(st.cfg for st in stages if getattr(st.cfg, "run_dir", None) == evaluated)
     print("next (export the planner evaluated above):")
-    for line in next_steps(p2, quick=cfg.presets == "quick", distill_run=distill_dir(cfg.root))[1:]:
+    mode = chosen.get("sample_mode", "full") if chosen else "full"
+    quick = cfg.presets == "quick"
+    for line in next_steps(p2, quick=quick, distill_run=distill_dir(cfg.root), mode=mode)[1:]:
         print(f"  {line}")
     return summary
 
