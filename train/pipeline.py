@@ -278,7 +278,7 @@ _QUICK_BOXES = dict(
 PRESETS = {
     "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
-    # 85 minutes of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
+    # 88 minutes of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
     # the tiny VAE and encoder, 1.07 flight-hours of expert flights, half the world slots flying
     # recovery bursts, three aggregation rounds (the second and third at 5-9 m/s), and a test grid of
     # 25 trials x 2 speeds x 2 sparsities under both sensing profiles. Phase 2 is shorter than the
@@ -287,11 +287,11 @@ PRESETS = {
     # (results/dagger_ab_cpu.json).
     "cpu": PipelineConfig(
         root="runs/cpu",
-        minutes=85.0,
+        minutes=88.0,
         recovery_fraction=0.5,
         collect_minutes=3.7,  # measured: 219 s to collect and 155 s to encode 64 worlds x 40 states
         encode_minutes=2.6,
-        eval_minutes=14.0,
+        eval_minutes=17.0,  # measured: the choice 5 and the grid 16 minutes (2.7 of them compiling)
         model="small",
         vae_model="tiny",
         encoder="tiny",
@@ -307,7 +307,7 @@ PRESETS = {
         dagger_timeout_s=0.0,
         dagger_train=TrainBox(steps=4000, batch_size=16, minutes=5.0),
         bc_ablation=False,
-        choose_trials=4,
+        choose_trials=12,  # 48 validation episodes per run and sampler: at 16 the choice was noise
         compute_dtype="float32",
         log_every=25,
         ckpt_every=500,
