@@ -182,7 +182,9 @@ def test_the_grid_and_the_export_fly_the_chosen_sampler(tmp_path):
     run = str(tmp_path / "phase2_agg2")
     got = pipeline.at_start(ev, stages, {}, {"chosen": run, "sample_mode": "frozen"}, None).cfg
     assert (got.flowpilot_run, got.sample_mode) == (run, "frozen")
-    assert pipeline.at_start(ev, stages, {}, {"chosen": run}, None).cfg.sample_mode == "full"  # older runs
+    assert got.planners[:3] == ("flowpilot", "flowpilot_joint", "depth_frozen")  # the ablation's row
+    older = pipeline.at_start(ev, stages, {}, {"chosen": run}, None).cfg  # an older run: no sampler
+    assert older.sample_mode == "full" and "flowpilot_joint" not in older.planners
     p2 = next(st.cfg for st in stages if st.name == "phase2")
     lines = pipeline.next_steps(p2, quick=False, distill_run="d", mode="frozen")
     assert "--sample_mode=frozen" in lines[0] and "--mode=frozen" in lines[1]

@@ -74,6 +74,12 @@ def test_policy_and_evaluate_use_the_runs_sampler(tmp_path, vae_run, model_param
         "flowpilot": (2, 2.0, "full"),
         "depth_frozen": (2, 2.0, "frozen"),
     }
+    # The pipeline's frozen choice: flowpilot flies frozen, flowpilot_joint keeps the joint sampler.
+    chosen = dataclasses.replace(cfg, sample_mode="frozen", planners=("flowpilot", "flowpilot_joint"))
+    assert {n: p.mode for n, (_, p) in evaluate.make_planners(chosen).items()} == {
+        "flowpilot": "frozen",
+        "flowpilot_joint": "full",
+    }
 
 
 def test_an_older_run_directory_still_loads(tmp_path, vae_run, model_params):

@@ -54,6 +54,17 @@ def test_each_target_is_met_or_missed_by_how_much():
     json.dumps(list(rows.values()), allow_nan=False)
 
 
+def test_a_frozen_choice_measures_the_ablation_against_the_joint_sampler():
+    flight = _flight()
+    planners = flight["test_grid"]["planners"]
+    planners["depth_frozen"] = dict(planners["flowpilot"])  # the choice flew FlowPilot frozen
+    planners["flowpilot_joint"] = _planner(0.80, planners["flowpilot"]["cells"])
+    flight["test_grid"]["paired"]["flowpilot vs depth_frozen"] = {"pooled": {"verdict": "equal"}}
+    rows = {r["target"]: r for r in targets.check(flight)}
+    row = rows["depth_frozen below full FlowPilot (pooled success)"]
+    assert row["met"] is False and row["short_by"] == pytest.approx(0.09) and row["paired"] is None
+
+
 def test_planners_not_flown_leave_their_targets_unchecked():
     flight = _flight()
     for name in ("ego", "action_only", "expert"):

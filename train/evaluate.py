@@ -9,7 +9,10 @@ forests (`GENERALISATION`) differ from every training world in density or trunk 
 bushes, rocks, mounds), on trials of its own: that scene kind's test grid. A planner replans every
 0.1 s; the controller tracks the latest plan at 100 Hz (envs.env). Planners:
 
-  flowpilot       a train.phase2 run, full joint denoising (the run's sample_steps Euler steps)
+  flowpilot       a train.phase2 run with `sample_mode`'s sampler (default: joint denoising, the run's
+                  sample_steps Euler steps; train.pipeline flies the sampler its choice picked)
+  flowpilot_joint the same run with the joint sampler whatever `sample_mode` says (the pipeline adds it
+                  when its choice picked another, so the full-vs-frozen ablation stays in the grid)
   flowpilot_bc    a second FlowPilot run (`bc_run`), flown the same way: behaviour cloning alone at the
                   GPU minutes the first spent on aggregation rounds (train.pipeline's ablation)
   depth_frozen    the same run, video latents held at noise, t_v = 1 (paper Table I ablation)
@@ -67,7 +70,7 @@ DEFAULT_PLANNERS = (
 )  # fmt: skip
 # expert_fov: the expert planning on the obstacles its camera could see (envs.visibility), the
 # teacher of `envs.generate --expert.sensing_limited=true`.
-ALL_PLANNERS = DEFAULT_PLANNERS + ("expert_fov", "flowpilot_ranked")
+ALL_PLANNERS = DEFAULT_PLANNERS + ("expert_fov", "flowpilot_ranked", "flowpilot_joint")
 SENSING = ("ideal", "realistic")
 PRIVILEGED = ("expert", "expert_fov")  # read the world itself: flown on ideal sensing only
 # Forests unlike any training world (envs.generate flies sparsity 10, trunk radius 0.15-0.30 m): denser
@@ -180,11 +183,11 @@ def make_planners(cfg: EvalConfig) -> dict:
     sampler = sampler_of(cfg)
     out = {}
     for name in cfg.planners:
-        if name in ("flowpilot", "depth_frozen"):
+        if name in ("flowpilot", "depth_frozen", "flowpilot_joint"):
             if not cfg.flowpilot_run:
                 continue
-            pol = Policy(cfg.flowpilot_run, mode=cfg.sample_mode if name == "flowpilot" else "frozen",
-                         distill_run=cfg.distill_run, **sampler)  # fmt: skip
+            mode = {"flowpilot": cfg.sample_mode, "depth_frozen": "frozen", "flowpilot_joint": "full"}[name]
+            pol = Policy(cfg.flowpilot_run, mode=mode, distill_run=cfg.distill_run, **sampler)
             if name == "depth_frozen" and not pol.cfg.video:
                 continue
             out[name] = (pol.planner(), pol)

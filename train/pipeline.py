@@ -780,6 +780,10 @@ def at_start(st: Stage, stages: list, done: dict, chosen: dict, spend: budget.Bu
         if chosen:
             mode = chosen.get("sample_mode", "full")  # an older run's choice: the full sampler
             ev = dataclasses.replace(ev, flowpilot_run=chosen["chosen"], sample_mode=mode)
+            if mode != "full" and "flowpilot" in ev.planners and "flowpilot_joint" not in ev.planners:
+                at = ev.planners.index("flowpilot") + 1  # the joint sampler's row: the paper's ablation
+                planners = ev.planners[:at] + ("flowpilot_joint",) + ev.planners[at:]
+                ev = dataclasses.replace(ev, planners=planners)
         st = st._replace(cfg=ev)
     return st
 

@@ -87,8 +87,13 @@ def check(flight: dict) -> list[dict]:
         if variant not in planners:
             rows.append(_missing(name, f"the grid did not fly {variant}"))
             continue
-        gap = fp["pooled_success"] - planners[variant]["pooled_success"]
-        verdict = paired.get(f"flowpilot vs {variant}", {}).get("pooled", {}).get("verdict")
+        # Where FlowPilot flew another sampler (the pipeline's choice), "full" is its joint-sampler row;
+        # the pairing is with FlowPilot's own row only, so that comparison goes unpaired.
+        joint = variant == "depth_frozen" and "flowpilot_joint" in planners
+        full = planners["flowpilot_joint"] if joint else fp
+        gap = full["pooled_success"] - planners[variant]["pooled_success"]
+        pair = {} if joint else paired.get(f"flowpilot vs {variant}", {})
+        verdict = pair.get("pooled", {}).get("verdict")
         rows.append(_row(name, gap, 0.0, strictly=True, paired=verdict))
     expert = planners.get("expert")
     if expert is None:
