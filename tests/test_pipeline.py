@@ -157,9 +157,10 @@ def test_a_validation_tie_goes_to_the_lower_action_loss(tmp_path, monkeypatch):
             json.dump({} if loss is None else {"val_loss_action": loss}, f)
     rates = {runs[0]: 0.0, runs[1]: 0.0, runs[2]: 0.0}
     monkeypatch.setattr(evaluate, "success_of_runs", lambda c, cfg, mode: dict(rates))
-    assert pipeline._chooser(runs)(None)["chosen"] == runs[0]  # tie: the lowest loss, not the latest
+    joint = evaluate.EvalConfig(planners=("flowpilot",))  # the choice without the sampler
+    assert pipeline._chooser(runs)(joint)["chosen"] == runs[0]  # tie: the lowest loss, not the latest
     rates[runs[2]] = 0.1
-    out = pipeline._chooser(runs)(None)
+    out = pipeline._chooser(runs)(joint)
     assert out["chosen"] == runs[2] and out["val_loss_action"][runs[2]] == float("inf")  # success first
     assert out["sample_mode"] == "full" and list(out["val_success_by_mode"]) == ["full"]
     assert json.load(open(tmp_path / "choose.json"))["chosen"] == runs[2]

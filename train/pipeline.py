@@ -240,8 +240,8 @@ class PipelineConfig:
     bc_ablation: bool = True  # also continue Phase 2 on the base data alone for the rounds' GPU minutes
     choose_trials: int = 10  # trials per cell on val scenes to pick among Phase 2 and the rounds; 0: last
     # The choice also flies every candidate depth-frozen (fpjax.flow mode "frozen": video held at noise)
-    # and keeps the better sampler for the grid and the export: at CPU scale frozen flew 18 points
-    # better on validation scenes and 14 on the test grid (results/sampler_cpu.json, "sampler_mode").
+    # and keeps the better sampler for the grid and the export: at CPU scale frozen flew 3 to 21 points
+    # better than joint on every checkpoint tried (results/sampler_cpu.json, "sampler_mode").
     choose_sampler: bool = True
     with_action_only: bool = False  # also train the action-only variant (no video stream, no Phase 1)
     warmup_steps: int | None = 300  # every training stage's LR warmup; None: each stage preset's own
@@ -307,7 +307,7 @@ PRESETS = {
         dagger_timeout_s=0.0,
         dagger_train=TrainBox(steps=4000, batch_size=16, minutes=5.0),
         bc_ablation=False,
-        choose_trials=12,  # 48 validation episodes per run and sampler: at 16 the choice was noise
+        choose_trials=12,  # 48 validation episodes per run and sampler: 16 could not rank the samplers
         compute_dtype="float32",
         log_every=25,
         ckpt_every=500,
@@ -602,8 +602,7 @@ def _chooser(candidates: list[str]) -> Callable:
     def run(val_cfg) -> dict:
         from train import evaluate
 
-        planners = ("flowpilot",) if val_cfg is None else val_cfg.planners
-        modes = [CHOICE_MODES[p] for p in planners if p in CHOICE_MODES]
+        modes = [CHOICE_MODES[p] for p in val_cfg.planners if p in CHOICE_MODES]
         by_mode = {m: evaluate.success_of_runs(candidates, val_cfg, mode=m) for m in modes}
         losses = {c: val_loss_action(c) for c in candidates}
         pairs = [(i, j) for j in range(len(modes)) for i in range(len(candidates))]
