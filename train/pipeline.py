@@ -278,6 +278,34 @@ _QUICK_BOXES = dict(
 PRESETS = {
     "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
+    # 20 minutes of one GPU, sized to fit a 30-minute GPU lease from an empty machine: the cpu recipe's
+    # small WAM at GPU data scale (1024 worlds: 8.5 flight-hours, half the slots flying recovery
+    # bursts), the small VAE and encoder, two aggregation rounds of 1024 worlds x 40 labelled states
+    # (the second at 5-9 m/s), and the headline grid (50 trials x 3-8 m/s x sparsity 10, 15) under
+    # both sensing profiles; no behaviour-cloning ablation (measured at CPU scale:
+    # results/dagger_ab_cpu.json), no indoor or generalisation forests.
+    "gpu_small": PipelineConfig(
+        root="runs/gpu_small",
+        minutes=20.0,
+        recovery_fraction=0.5,
+        collect_minutes=2.0,
+        encode_minutes=0.7,
+        eval_minutes=5.0,
+        model="small",
+        vae_model="small",
+        encoder="small",
+        segments=1,
+        vae=TrainBox(steps=6000, batch_size=32, minutes=2.0, timeout_s=600),
+        distill=TrainBox(steps=4000, batch_size=64, minutes=1.0, timeout_s=300),
+        phase1=TrainBox(steps=8000, batch_size=64, minutes=1.5, timeout_s=600),
+        phase2=TrainBox(steps=16000, batch_size=64, minutes=3.0, timeout_s=900),
+        dagger_train=TrainBox(steps=4000, batch_size=64, minutes=1.5, timeout_s=600),
+        bc_ablation=False,
+        compute_dtype="float32",
+        eval_indoor=False,
+        eval_generalisation=False,
+        sensing=("ideal", "realistic"),
+    ),
     # 88 minutes of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
     # the tiny VAE and encoder, 1.07 flight-hours of expert flights, half the world slots flying
     # recovery bursts, three aggregation rounds (the second and third at 5-9 m/s), and a test grid of
