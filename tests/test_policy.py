@@ -75,11 +75,34 @@ def test_policy_and_evaluate_use_the_runs_sampler(tmp_path, vae_run, model_param
         "depth_frozen": (2, 2.0, "frozen"),
     }
     # The pipeline's frozen choice: flowpilot flies frozen, flowpilot_joint keeps the joint sampler.
-    chosen = dataclasses.replace(cfg, sample_mode="frozen", planners=("flowpilot", "flowpilot_joint"))
+    # depth_frozen then equals flowpilot: flown once, reported under both names.
+    chosen = dataclasses.replace(
+        cfg, sample_mode="frozen", planners=("flowpilot", "flowpilot_joint", "depth_frozen")
+    )
     assert {n: p.mode for n, (_, p) in evaluate.make_planners(chosen).items()} == {
         "flowpilot": "frozen",
         "flowpilot_joint": "full",
     }
+    assert evaluate.aliases_of(chosen) == {"depth_frozen": "flowpilot"}
+    assert evaluate.aliases_of(cfg) == {}
+
+
+def test_aliased_planners_are_reported_under_each_name():
+    results = {
+        "config": {"planners": ["flowpilot", "depth_frozen"], "flowpilot": {"x": 1}},
+        "grid": {"flowpilot": {"10": {"pooled": {"success_rate": 0.9}}}, "yopo": {"10": {}}},
+        "episodes": {"grid": {"10": {"success": {"flowpilot": "1101", "yopo": "1111"}}}},
+        "realistic": {"grid": {"flowpilot": {"10": 0.8}}, "latency_ms": {"flowpilot": 16.3}},
+    }
+    out = evaluate.copy_aliases(results, {"depth_frozen": "flowpilot"})
+    assert out["grid"]["depth_frozen"] == out["grid"]["flowpilot"]
+    assert out["grid"]["depth_frozen"] is not out["grid"]["flowpilot"]  # a copy, not a shared dict
+    assert out["episodes"]["grid"]["10"]["success"]["depth_frozen"] == "1101"
+    assert out["realistic"]["grid"]["depth_frozen"] == {"10": 0.8}
+    assert out["realistic"]["latency_ms"]["depth_frozen"] == 16.3
+    assert "depth_frozen" not in out["config"] and "depth_frozen" not in out["grid"]["yopo"]
+    assert out["aliases"] == {"depth_frozen": "flowpilot"}
+    assert evaluate.copy_aliases({"grid": {}}, {}) == {"grid": {}}
 
 
 def test_an_older_run_directory_still_loads(tmp_path, vae_run, model_params):

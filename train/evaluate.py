@@ -45,6 +45,7 @@ planner's per-episode success ("episodes") for such comparisons.
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import importlib.util
 import os
@@ -175,18 +176,55 @@ def sampler_of(cfg: EvalConfig) -> dict:
     return dict(steps=cfg.sample_steps or None, shift=cfg.sample_shift or None, prev_plan=cfg.prev_plan)
 
 
+def _run_mode(cfg: EvalConfig, name: str) -> str:
+    """The sampler mode a planner of the flowpilot run flies."""
+    return {"flowpilot": cfg.sample_mode, "depth_frozen": "frozen", "flowpilot_joint": "full"}[name]
+
+
+def aliases_of(cfg: EvalConfig) -> dict:
+    """{planner: the earlier planner it equals}: the flowpilot run's planners that fly the same sampler
+    (with `sample_mode` frozen, depth_frozen is flowpilot) are flown once and reported under each name."""
+    first, out = {}, {}
+    for name in cfg.planners:
+        if name in ("flowpilot", "depth_frozen", "flowpilot_joint") and cfg.flowpilot_run:
+            out.update({name: first[m]} if (m := _run_mode(cfg, name)) in first else {})
+            first.setdefault(m, name)
+    return out
+
+
+def copy_aliases(results: dict, aliases: dict) -> dict:
+    """Every planner-keyed entry of `results` (but its config) copied from each alias's source."""
+
+    def walk(d):
+        for alias, src in aliases.items():
+            if src in d and alias not in d:
+                d[alias] = copy.deepcopy(d[src])
+        for k, v in d.items():
+            if isinstance(v, dict) and k != "config":
+                walk(v)
+
+    if aliases:
+        walk(results)
+        results["aliases"] = dict(aliases)
+    return results
+
+
 def make_planners(cfg: EvalConfig) -> dict:
-    """name -> (closed_loop.Planner, policy or None); planners whose inputs are missing are skipped."""
+    """name -> (closed_loop.Planner, policy or None); planners whose inputs are missing are skipped, and
+    so are `aliases_of`'s (flown once, under the name they equal)."""
     from envs.baselines import blind, ego, yopo
     from train.policy import Policy
 
     sampler = sampler_of(cfg)
+    aliases = aliases_of(cfg)
     out = {}
     for name in cfg.planners:
+        if name in aliases:
+            continue
         if name in ("flowpilot", "depth_frozen", "flowpilot_joint"):
             if not cfg.flowpilot_run:
                 continue
-            mode = {"flowpilot": cfg.sample_mode, "depth_frozen": "frozen", "flowpilot_joint": "full"}[name]
+            mode = _run_mode(cfg, name)
             pol = Policy(cfg.flowpilot_run, mode=mode, distill_run=cfg.distill_run, **sampler)
             if name == "depth_frozen" and not pol.cfg.video:
                 continue
@@ -582,7 +620,8 @@ def main(cfg: EvalConfig) -> dict:
     os.makedirs(cfg.out_dir, exist_ok=True)
     progress.status("loading planners")
     planners = make_planners(cfg)
-    progress.line(f"planners: {', '.join(planners)}")
+    same = "".join(f"; {a} is {src} (flown once)" for a, src in aliases_of(cfg).items())
+    progress.line(f"planners: {', '.join(planners)}{same}")
     shown = {g: GENERALISATION[g] for g in cfg.generalisation}
     config = {**dataclasses.asdict(cfg), "generalisation_forests": shown}
     results = {"config": config, "device": jax.devices()[0].device_kind, "grid": {}}
@@ -657,6 +696,7 @@ def main(cfg: EvalConfig) -> dict:
                                         indoor_labels(cfg))  # fmt: skip
                 results.setdefault("flights", []).extend(written)
     results["wall_s"] = time.perf_counter() - t_all
+    copy_aliases(results, aliases_of(cfg))
     common.write_json_atomic(results_path, results)
     if "realistic" in results:
         both = eval_report.sensing_json(results)
