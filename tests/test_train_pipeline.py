@@ -369,3 +369,13 @@ def test_evaluate_flies_the_learned_planners_with_the_sampler_it_is_given(runs, 
     own.plan(key, depth, sg, speed, prev, np.ones(B, bool))
     assert [np.asarray(v).tolist() for v in seen] == [[False, False], [False, False], [True, True]]
     np.testing.assert_allclose(np.asarray(got), np.asarray(none), rtol=1e-5, atol=1e-5)
+
+
+def test_rounds_fly_the_configured_sampler():
+    from train import dagger, pipeline
+
+    cfg = dataclasses.replace(pipeline.PRESETS["quick"], dagger_sample_mode="frozen", root="/nonexistent")
+    (collect,) = [s.cfg for s in pipeline.plan(cfg) if s.name == "dagger1"]
+    assert collect.sample_mode == "frozen"
+    with pytest.raises(ValueError, match="sample_mode='joint'"):
+        dagger.DaggerConfig(sample_mode="joint")

@@ -1,10 +1,11 @@
 """`python -m train.dagger`: one round of on-policy data aggregation for a train.phase2 run.
 
-The run's policy (its own sampler, V_c from the distilled encoder when given, as onboard) flies mixed
-with the privileged expert (`beta`: the chance that a replan executes the expert's plan); the states it
-visits are labelled with the expert's plan and the labelled plan's own future depth (envs.aggregate).
-The samples are written as level-0 shards in the format of envs.generate, so a later train.phase2 run
-trains on the base data and every round's together (`--data.sim=BASE,ROUND1,...`).
+The run's policy (its own steps, in `sample_mode`; V_c from the distilled encoder when given, as
+onboard) flies mixed with the privileged expert (`beta`: the chance that a replan executes the
+expert's plan); the states it visits are labelled with the expert's plan and the labelled plan's own
+future depth (envs.aggregate). The samples are written as level-0 shards in the format of
+envs.generate, so a later train.phase2 run trains on the base data and every round's
+together (`--data.sim=BASE,ROUND1,...`).
 
 Worlds come from the training scene set's stream `round` (envs.scenes; envs.generate's expert flights
 are stream 0), so a round never repeats the base data's worlds or another round's, and the episode
@@ -46,6 +47,9 @@ class DaggerConfig:
     chunk_samples: int = 10  # labelled states per world per jitted call
     sample_every: int = 4  # replans between labelled states (0.1 s each)
     seed: int = 0
+    # The sampler the policy flies (fpjax.flow.SAMPLE_MODES): the one the evaluation will fly, so the
+    # states a round labels are those its errors lead to.
+    sample_mode: str = "full"
     # >1: each segment becomes write_procs shards written by processes of their own (world slot b's
     # samples in shard segment * write_procs + b % write_procs), so writing, and the later decode
     # into the data cache, scale with cores: every labelled sample carries 9 frames of its own.
@@ -67,6 +71,10 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig.round={self.round!r} must be in 1..255 (0 is envs.generate's)")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"DaggerConfig.beta={self.beta!r} must be in [0, 1]")
+        from fpjax import flow
+
+        if self.sample_mode not in flow.SAMPLE_MODES:
+            raise ValueError(f"DaggerConfig.sample_mode={self.sample_mode!r}: one of {flow.SAMPLE_MODES}")
         if not self.env.auto_reset:
             raise ValueError("DaggerConfig.env.auto_reset must be True: finished episodes restart")
 
@@ -199,7 +207,7 @@ def main(cfg: DaggerConfig) -> dict:
     pid = jax.process_index()
     generate.check_out_dir(cfg)
     written = set(generate.segments_written(cfg.out_dir, pid, cfg.write_procs))
-    policy = Policy(cfg.policy_run, distill_run=cfg.distill_run)
+    policy = Policy(cfg.policy_run, mode=cfg.sample_mode, distill_run=cfg.distill_run)
     planner = policy.planner()
     consts = jax.device_put(planner.consts)
     chunks = [min(cfg.chunk_samples, cfg.samples_per_segment - s)

@@ -236,6 +236,7 @@ class PipelineConfig:
     dagger_speed_range: tuple[float, float] = (5.0, 9.0)
     dagger_speed_from: int = 2
     dagger_timeout_s: float = 300.0
+    dagger_sample_mode: str = "full"  # the sampler the rounds' policy flies (fpjax.flow.SAMPLE_MODES)
     dagger_train: TrainBox = TrainBox(steps=4000, batch_size=128, minutes=1.5, timeout_s=600)  # per round
     bc_ablation: bool = True  # also continue Phase 2 on the base data alone for the rounds' GPU minutes
     choose_trials: int = 10  # trials per cell on val scenes to pick among Phase 2 and the rounds; 0: last
@@ -466,7 +467,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
             dagger.PRESETS["quick" if p == "quick" else "base"], policy_run=policy_run,
             distill_run=path("distill"), out_dir=path(f"data_agg{r}"), round=r,
             beta=cfg.dagger_beta * cfg.dagger_beta_decay ** (r - 1), worlds=cfg.dagger_worlds, segments=1,
-            samples_per_segment=cfg.dagger_samples, expert=teacher,
+            samples_per_segment=cfg.dagger_samples, expert=teacher, sample_mode=cfg.dagger_sample_mode,
             write_procs=max(1, min(cfg.write_procs, cfg.dagger_worlds)),
         )  # fmt: skip
         if r >= cfg.dagger_speed_from:
