@@ -164,7 +164,7 @@ def test_a_validation_tie_goes_to_the_lower_action_loss(tmp_path, monkeypatch):
     assert out["chosen"] == runs[2] and out["val_loss_action"][runs[2]] == float("inf")  # success first
     assert out["sample_mode"] == "full" and list(out["val_success_by_mode"]) == ["full"]
     assert json.load(open(tmp_path / "choose.json"))["chosen"] == runs[2]
-    # Both samplers: the better (run, sampler) pair on validation wins; a tie keeps the full sampler.
+    # Both samplers: the better (run, sampler) pair on validation wins; a tie goes to depth-frozen.
     both = evaluate.EvalConfig(planners=("flowpilot", "depth_frozen"))
     frozen = {runs[0]: 0.3, runs[1]: 0.0, runs[2]: 0.1}
     by_mode = {"full": rates, "frozen": frozen}
@@ -173,7 +173,7 @@ def test_a_validation_tie_goes_to_the_lower_action_loss(tmp_path, monkeypatch):
     assert (out["chosen"], out["sample_mode"]) == (runs[0], "frozen") and out["val_success"] == rates
     frozen[runs[0]] = 0.0  # runs[2] ties with itself across samplers
     assert (pipeline._chooser(runs)(both)["chosen"], pipeline._chooser(runs)(both)["sample_mode"]) == (
-        runs[2], "full")  # fmt: skip
+        runs[2], "frozen")  # fmt: skip
 
 
 def test_the_grid_and_the_export_fly_the_chosen_sampler(tmp_path):

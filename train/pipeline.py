@@ -279,7 +279,7 @@ _QUICK_BOXES = dict(
 PRESETS = {
     "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
-    # 20 minutes of one GPU, sized to fit a 30-minute GPU lease from an empty machine: the cpu recipe's
+    # 22 minutes of one GPU, sized to fit a 30-minute GPU lease from an empty machine: the cpu recipe's
     # small WAM at GPU data scale (1024 worlds: 8.5 flight-hours, half the slots flying recovery
     # bursts), the small VAE and encoder, two aggregation rounds of 1024 worlds x 40 labelled states
     # (the second at 5-9 m/s), and the headline grid (50 trials x 3-8 m/s x sparsity 10, 15) under
@@ -287,11 +287,13 @@ PRESETS = {
     # results/dagger_ab_cpu.json), no indoor or generalisation forests.
     "gpu_small": PipelineConfig(
         root="runs/gpu_small",
-        minutes=20.0,
+        minutes=22.0,
         recovery_fraction=0.5,
-        collect_minutes=2.0,
-        encode_minutes=0.7,
-        eval_minutes=5.0,
+        # Measured on an H100 (results/flight.json): collections 159 and 148 s, their latents 44 and
+        # 45 s; the choice 104 s and the grid under both profiles 249 s, compilation included.
+        collect_minutes=2.6,
+        encode_minutes=0.75,
+        eval_minutes=6.0,
         model="small",
         vae_model="small",
         encoder="small",
@@ -302,6 +304,9 @@ PRESETS = {
         phase2=TrainBox(steps=16000, batch_size=64, minutes=3.0, timeout_s=900),
         dagger_train=TrainBox(steps=4000, batch_size=64, minutes=1.5, timeout_s=600),
         bc_ablation=False,
+        # 300 validation episodes per run and sampler: at 120 the two samplers tied (116/120) where the
+        # test grid separated them (results/flight.json); flying is seconds, compiling the same.
+        choose_trials=25,
         compute_dtype="float32",
         eval_indoor=False,
         eval_generalisation=False,
@@ -618,6 +623,10 @@ def val_loss_action(run_dir: str) -> float:
 
 
 CHOICE_MODES = {"flowpilot": "full", "depth_frozen": "frozen"}  # the choice's planners -> sampler
+# A tie on validation goes to the higher: depth-frozen flew at or above joint in every paired comparison
+# made (CPU validation +11 and +18 points, the H100 recipe's test grid +2.3; results/sampler_cpu.json,
+# results/flight.json), and that run's 120 validation episodes tied the two.
+SAMPLER_TIE_ORDER = {"full": 0, "frozen": 1, "video_first": -1}
 
 
 def _chooser(candidates: list[str]) -> Callable:
@@ -626,7 +635,8 @@ def _chooser(candidates: list[str]) -> Callable:
     {"chosen": the best run, "sample_mode": its better sampler, "val_success": {run: rate} (full),
     "val_success_by_mode": {mode: {run: rate}}, "val_loss_action": {run: loss}}. A tie in success goes
     to the lower validation action loss (summary.json), then to the later run (a round trained a few
-    steps on mixed data can tie at a few trials while predicting worse), then to the full sampler."""
+    steps on mixed data can tie at a few trials while predicting worse), then to the depth-frozen
+    sampler (SAMPLER_TIE_ORDER)."""
 
     def run(val_cfg) -> dict:
         from train import evaluate
@@ -638,7 +648,7 @@ def _chooser(candidates: list[str]) -> Callable:
 
         def order(pair):
             i, j = pair
-            return by_mode[modes[j]][candidates[i]], -losses[candidates[i]], i, -j
+            return by_mode[modes[j]][candidates[i]], -losses[candidates[i]], i, SAMPLER_TIE_ORDER[modes[j]]
 
         best, mode = max(pairs, key=order)
         out = {"chosen": candidates[best], "sample_mode": modes[mode], "val_success": by_mode[modes[0]],
