@@ -4,10 +4,11 @@ Expert data -> its decoded depth frames (the data cache) -> VAE -> distilled V_c
 -> Phase 2 (behaviour cloning) -> on-policy aggregation rounds (train.dagger: fly the latest run
 mixed with the expert, label what it visits, train on everything so far) -> behaviour cloning alone
 for the same GPU minutes, the ablation (-> the action-only variant) -> the closed-loop grid (-> the
-benchmarks), each stage's `main(cfg)` in this process. The `gpu` preset (also `base`) sizes it for
-one GPU, `quick` smoke-tests it on a CPU in minutes. Training stages resume (a rerun continues or
-skips what is done) and stop at their step count or their `*.minutes` cap (loop.max_minutes),
-whichever comes first; every stage also has a hard `*.timeout_s` wall limit.
+benchmarks), each stage's `main(cfg)` in this process. The `gpu_small` preset (the default) fits
+22 minutes of one GPU, `gpu` (also `base`) is the base model's longer recipe, `cpu` runs on a CPU
+workstation in 88 minutes and `quick` smoke-tests it on a CPU in minutes. Training stages resume (a
+rerun continues or skips what is done) and stop at their step count or their `*.minutes` cap
+(loop.max_minutes), whichever comes first; every stage also has a hard `*.timeout_s` wall limit.
 Every stage's config is checked before the first one starts.
 
 train.phase2's quick end-to-end job builds its missing upstream runs here too (`upstream_stages`).
@@ -277,13 +278,11 @@ _QUICK_BOXES = dict(
 )
 
 PRESETS = {
-    "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
-    "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
-    # 22 minutes of one GPU, sized to fit a 30-minute GPU lease from an empty machine: the cpu recipe's
-    # small WAM at GPU data scale (1024 worlds: 8.5 flight-hours, half the slots flying recovery
-    # bursts), the small VAE and encoder, two aggregation rounds of 1024 worlds x 40 labelled states
-    # (the second at 5-9 m/s), and the headline grid (50 trials x 3-8 m/s x sparsity 10, 15) under
-    # both sensing profiles; no behaviour-cloning ablation (measured at CPU scale:
+    # The default. 22 minutes of one GPU, sized to fit a 30-minute GPU lease from an empty machine:
+    # the cpu recipe's small WAM at GPU data scale (1024 worlds: 8.5 flight-hours, half the slots
+    # flying recovery bursts), the small VAE and encoder, two aggregation rounds of 1024 worlds x 40
+    # labelled states (the second at 5-9 m/s), and the headline grid (50 trials x 3-8 m/s x sparsity
+    # 10, 15) under both sensing profiles; no behaviour-cloning ablation (measured at CPU scale:
     # results/dagger_ab_cpu.json), no indoor or generalisation forests.
     "gpu_small": PipelineConfig(
         root="runs/gpu_small",
@@ -312,6 +311,11 @@ PRESETS = {
         eval_generalisation=False,
         sensing=("ideal", "realistic"),
     ),
+    # The base model (62.3 M parameters), 17 flight-hours, rich forests and both ablations: on an H200
+    # its fixed stages and compiles alone take 15-23 minutes (results/recipe_stages.json), so it needs
+    # --minutes=40 or more to train.
+    "gpu": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
+    "base": PipelineConfig(minutes=24.0, rich_segments=1, eval_rich=True),
     # 88 minutes of a CPU workstation (sized on 2 cores): the base hyperparameters on the small WAM and
     # the tiny VAE and encoder, 1.07 flight-hours of expert flights, half the world slots flying
     # recovery bursts, three aggregation rounds (the second and third at 5-9 m/s), and a test grid of
