@@ -31,6 +31,7 @@ from jax.sharding import PartitionSpec as P
 from envs import aggregate, generate, scenes
 from envs import env as envlib
 from envs import expert as expertlib
+from fpjax import flow
 from fpjax.base import cli, mcap_shards
 
 
@@ -71,8 +72,6 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig.round={self.round!r} must be in 1..255 (0 is envs.generate's)")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"DaggerConfig.beta={self.beta!r} must be in [0, 1]")
-        from fpjax import flow
-
         if self.sample_mode not in flow.SAMPLE_MODES:
             raise ValueError(f"DaggerConfig.sample_mode={self.sample_mode!r}: one of {flow.SAMPLE_MODES}")
         if not self.env.auto_reset:

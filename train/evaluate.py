@@ -187,8 +187,11 @@ def aliases_of(cfg: EvalConfig) -> dict:
     first, out = {}, {}
     for name in cfg.planners:
         if name in ("flowpilot", "depth_frozen", "flowpilot_joint") and cfg.flowpilot_run:
-            out.update({name: first[m]} if (m := _run_mode(cfg, name)) in first else {})
-            first.setdefault(m, name)
+            mode = _run_mode(cfg, name)
+            if mode in first:
+                out[name] = first[mode]
+            else:
+                first[mode] = name
     return out
 
 
@@ -620,7 +623,8 @@ def main(cfg: EvalConfig) -> dict:
     os.makedirs(cfg.out_dir, exist_ok=True)
     progress.status("loading planners")
     planners = make_planners(cfg)
-    same = "".join(f"; {a} is {src} (flown once)" for a, src in aliases_of(cfg).items())
+    aliases = aliases_of(cfg)
+    same = "".join(f"; {a} is {src} (flown once)" for a, src in aliases.items())
     progress.line(f"planners: {', '.join(planners)}{same}")
     shown = {g: GENERALISATION[g] for g in cfg.generalisation}
     config = {**dataclasses.asdict(cfg), "generalisation_forests": shown}
@@ -696,7 +700,7 @@ def main(cfg: EvalConfig) -> dict:
                                         indoor_labels(cfg))  # fmt: skip
                 results.setdefault("flights", []).extend(written)
     results["wall_s"] = time.perf_counter() - t_all
-    copy_aliases(results, aliases_of(cfg))
+    copy_aliases(results, aliases)
     common.write_json_atomic(results_path, results)
     if "realistic" in results:
         both = eval_report.sensing_json(results)

@@ -630,7 +630,7 @@ CHOICE_MODES = {"flowpilot": "full", "depth_frozen": "frozen"}  # the choice's p
 # A tie on validation goes to the higher: depth-frozen flew at or above joint in every paired comparison
 # made (CPU validation +11 and +18 points, the H100 recipe's test grid +2.3; results/sampler_cpu.json,
 # results/flight.json), and that run's 120 validation episodes tied the two.
-SAMPLER_TIE_ORDER = {"full": 0, "frozen": 1, "video_first": -1}
+SAMPLER_TIE_ORDER = {"full": 0, "frozen": 1}
 
 
 def _chooser(candidates: list[str]) -> Callable:
