@@ -288,8 +288,8 @@ PRESETS = {
         root="runs/gpu_small",
         minutes=22.0,
         recovery_fraction=0.5,
-        # Measured on an H100 (results/flight.json): collections 159 and 148 s, their latents 44 and
-        # 45 s; the choice 104 s and the grid under both profiles 249 s, compilation included.
+        # The walls of these stages as measured on an H100 (results/flight.json, stages_wall_s),
+        # compilation included: the training stages get what the budget leaves after them.
         collect_minutes=2.6,
         encode_minutes=0.75,
         eval_minutes=6.0,
@@ -303,8 +303,8 @@ PRESETS = {
         phase2=TrainBox(steps=16000, batch_size=64, minutes=3.0, timeout_s=900),
         dagger_train=TrainBox(steps=4000, batch_size=64, minutes=1.5, timeout_s=600),
         bc_ablation=False,
-        # 300 validation episodes per run and sampler: at 120 the two samplers tied (116/120) where the
-        # test grid separated them (results/flight.json); flying is seconds, compiling the same.
+        # 300 validation episodes per run and sampler: at 120 the two samplers tied where the test
+        # grid separated them (results/flight.json, sampler_choice); flying more costs seconds.
         choose_trials=25,
         compute_dtype="float32",
         eval_indoor=False,
@@ -628,8 +628,8 @@ def val_loss_action(run_dir: str) -> float:
 
 CHOICE_MODES = {"flowpilot": "full", "depth_frozen": "frozen"}  # the choice's planners -> sampler
 # A tie on validation goes to the higher: depth-frozen flew at or above joint in every paired comparison
-# made (CPU validation +11 and +18 points, the H100 recipe's test grid +2.3; results/sampler_cpu.json,
-# results/flight.json), and that run's 120 validation episodes tied the two.
+# made, on CPU validation scenes and on the H100 recipe's test grid (results/sampler_cpu.json,
+# results/flight.json), where that run's validation episodes had tied the two.
 SAMPLER_TIE_ORDER = {"full": 0, "frozen": 1}
 
 
