@@ -59,10 +59,16 @@ def test_a_frozen_choice_measures_the_ablation_against_the_joint_sampler():
     planners = flight["test_grid"]["planners"]
     planners["depth_frozen"] = dict(planners["flowpilot"])  # the choice flew FlowPilot frozen
     planners["flowpilot_joint"] = _planner(0.80, planners["flowpilot"]["cells"])
-    flight["test_grid"]["paired"]["flowpilot vs depth_frozen"] = {"pooled": {"verdict": "equal"}}
+    flight["test_grid"]["paired"]["flowpilot vs depth_frozen"] = {"pooled": {"verdict": "not separated"}}
+    # FlowPilot (frozen) above its joint sampler, paired: the full model is the lower one.
+    flight["test_grid"]["paired"]["flowpilot vs flowpilot_joint"] = {"pooled": {"verdict": "higher"}}
     rows = {r["target"]: r for r in targets.check(flight)}
     row = rows["depth_frozen below full FlowPilot (pooled success)"]
-    assert row["met"] is False and row["short_by"] == pytest.approx(0.09) and row["paired"] is None
+    assert row["met"] is False and row["short_by"] == pytest.approx(0.09) and row["paired"] == "lower"
+    del flight["test_grid"]["paired"]["flowpilot vs flowpilot_joint"]
+    rows = {r["target"]: r for r in targets.check(flight)}
+    # Never the pairing of FlowPilot with depth_frozen, its own alias here.
+    assert rows["depth_frozen below full FlowPilot (pooled success)"]["paired"] is None
 
 
 def test_planners_not_flown_leave_their_targets_unchecked():

@@ -18,6 +18,7 @@ CELLS_AT_OR_ABOVE = 10 / 12  # of the grid's cells, FlowPilot at or above both c
 SPEED_MARGIN = 0.10  # mean speed and v_cmd ratio at or above the expert's minus 10 %
 RECIPE_MINUTES = 25.0
 BASELINES = ("yopo", "ego")
+_REVERSED = {"higher": "lower", "lower": "higher"}  # a paired verdict read from the other side
 SENSING_LOSS = 0.05  # FlowPilot loses at most 5 points of pooled success on realistic sensing
 SENSING_LEAD = 0.10  # and leads both classical baselines there by at least 10 points
 
@@ -44,6 +45,11 @@ def _missing(name: str, why: str) -> dict:
     return {"target": name, "value": None, "threshold": None, "met": None, "why": why}
 
 
+def _verdict(paired: dict, pair: str):
+    """The pooled paired verdict of `pair` ("flowpilot vs <name>"), or None where it was not paired."""
+    return paired.get(pair, {}).get("pooled", {}).get("verdict")
+
+
 def _lead_rows(template: str, planners: dict, paired: dict, threshold: float, grid: str) -> list[dict]:
     """FlowPilot's pooled success minus each classical baseline's, against `threshold`."""
     rows = []
@@ -52,7 +58,7 @@ def _lead_rows(template: str, planners: dict, paired: dict, threshold: float, gr
         if b not in planners:
             rows.append(_missing(name, f"the {grid} did not fly {b}"))
             continue
-        verdict = paired.get(f"flowpilot vs {b}", {}).get("pooled", {}).get("verdict")
+        verdict = _verdict(paired, f"flowpilot vs {b}")
         lead = planners["flowpilot"]["pooled_success"] - planners[b]["pooled_success"]
         rows.append(_row(name, lead, threshold, paired=verdict))
     return rows
@@ -87,13 +93,15 @@ def check(flight: dict) -> list[dict]:
         if variant not in planners:
             rows.append(_missing(name, f"the grid did not fly {variant}"))
             continue
-        # Where FlowPilot flew another sampler (the pipeline's choice), "full" is its joint-sampler row;
-        # the pairing is with FlowPilot's own row only, so that comparison goes unpaired.
+        # Where FlowPilot flew the frozen sampler (the pipeline's choice), "full" is its joint-sampler
+        # row and FlowPilot's own row is the variant, so the pairing is FlowPilot's with flowpilot_joint,
+        # read the other way round. The verdict is always the full model's against the variant.
         joint = variant == "depth_frozen" and "flowpilot_joint" in planners
         full = planners["flowpilot_joint"] if joint else fp
         gap = full["pooled_success"] - planners[variant]["pooled_success"]
-        pair = {} if joint else paired.get(f"flowpilot vs {variant}", {})
-        verdict = pair.get("pooled", {}).get("verdict")
+        verdict = _verdict(paired, "flowpilot vs flowpilot_joint" if joint else f"flowpilot vs {variant}")
+        if joint:
+            verdict = _REVERSED.get(verdict, verdict)
         rows.append(_row(name, gap, 0.0, strictly=True, paired=verdict))
     expert = planners.get("expert")
     if expert is None:
