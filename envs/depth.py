@@ -211,5 +211,9 @@ def render(world: World, cam_pos_x3, cam_R_3x3, cfg: camera.CameraConfig):
 
 def render_body(world: World, pos_x3, quat_x4, cfg: camera.CameraConfig):
     """Depth seen from a drone at pos with attitude quat (body to world)."""
+    # XLA's CPU compiler miscompiles this render fused into envs.env.step under a vmap over one world
+    # (obstacles missing from the image; tests/test_env.py): the barrier keeps the render's inputs
+    # computed apart from it, which costs nothing measurable.
+    world, pos_x3, quat_x4 = jax.lax.optimization_barrier((world, pos_x3, quat_x4))
     cam_pos, cam_r = camera.camera_pose(pos_x3, quat_x4, cfg)
     return render(world, cam_pos, cam_r, cfg)

@@ -188,3 +188,19 @@ def test_state_goal_vector_is_in_the_yaw_only_ego_frame():
     ego = sv.world_to_ego_points(pts, p, jnp.float32(yaw))
     np.testing.assert_allclose(ego, bz.to_ego_frame(pts, p, yaw), atol=1e-5)
     np.testing.assert_allclose(sv.ego_to_world_points(ego, p, jnp.float32(yaw)), pts, atol=1e-5)
+
+
+def test_a_batch_of_one_world_observes_what_its_camera_sees():
+    """vmap(step) over a single world, jitted, renders the depth of the pose it reached (XLA's CPU
+    compiler once fused the render into the physics step there and dropped obstacles from it)."""
+    state = env.reset_batch(jax.random.split(jax.random.PRNGKey(3), 1), CFG)
+    step = jax.jit(jax.vmap(env.step))
+    render = jax.jit(depth.render_body, static_argnums=3)
+    w0 = jax.tree.map(lambda x: x[0], state.world)
+    for _ in range(3):
+        state = step(state, jax.vmap(_goto)(state.obs))
+        qpos = np.asarray(state.data.qpos[0])
+        want = np.asarray(render(w0, jnp.asarray(qpos[:3]), jnp.asarray(qpos[3:7]), CFG.camera))
+        got = np.asarray(state.obs.depth_HxW[0])
+        assert (want > 0).mean() > 0.3
+        assert np.mean(np.abs(got - want) > 1e-2) < 1e-3  # rounding may move a silhouette pixel
