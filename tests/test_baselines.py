@@ -238,8 +238,9 @@ def _straight_context(speed=4.0):
     v0, a0 = jnp.array([7.0 / T, 0.0, 0.0]), jnp.zeros(3)
     free = jnp.array([[float(k), 0.0, 0.0] for k in range(3, 8)])
     field = jnp.full((ECFG.cells, ECFG.cells, ECFG.layers), ECFG.trunc_m)  # free everywhere
-    ctx = (field, jnp.array([-50, -50], jnp.int32), jnp.array([0.0, 0.0, 1.5]), jnp.float32(0.0), v0, a0,
-           jnp.array([30.0, 0.0, 0.0]), jnp.float32(speed))  # fmt: skip
+    origin, pos = jnp.array([-50, -50], jnp.int32), jnp.array([0.0, 0.0, 1.5])
+    goal = jnp.array([30.0, 0.0, 0.0])
+    ctx = ego.Context(field, origin, pos, jnp.float32(0.0), v0, a0, goal, jnp.float32(speed))
     return free, ctx
 
 

@@ -20,10 +20,14 @@ positive outside obstacles, negative inside; it jits and vmaps.
 
 Optimization: the five free control points b3..b7 (ego frame) minimise smoothness (jerk) + collision
 (hinge on the trilinearly interpolated signed distance) + feasibility (speed and acceleration limits)
-+ goal (end point near the goal-directed local target, speed tracking) + altitude bounds, by Adam on
-`jax.grad`. Several starts run in parallel: the straight goal-directed min-jerk guess, guesses fanned
-a few degrees off it and up or down (a stand-in for EGO's collision-free guide paths), and the
-previous plan shifted by one replan interval (EGO's warm start); the lowest final cost wins.
++ goal + altitude bounds, by Adam on `jax.grad`. The goal term asks the end point to progress one
+horizon at the commanded speed along a guide field, the path distance to the goal over the fused map
+(``envs.baselines.ego_guide``, standing in for EGO-Planner's A* guide paths), and toward the goal's
+altitude; the speed term tracks the commanded speed. Several starts run in parallel: the straight
+goal-directed min-jerk guess, guesses fanned a few degrees off it and up or down, the guide path
+traced downhill from the drone, and the previous plan shifted by one replan interval (EGO's warm
+start); the lowest final cost wins. With ``guide=None`` the goal term is the straight-line distance
+to a local target toward the goal, and no guide start runs (the planner's earlier form).
 
 Shape legend: B worlds, N grid side, L layers, ``logodds_NxNxL`` indexed [x, y, z], P points, K starts,
 I iterations, M samples, ``free_5x3`` b3..b7, ``ctrl_8x3`` ego-frame control points, H x W image.
@@ -40,6 +44,7 @@ import jax.numpy as jnp
 
 from envs import camera, closed_loop, quadrotor
 from envs import expert as expertlib
+from envs.baselines import ego_guide
 from fpjax import bernstein as bz
 from fpjax import statevec as sv
 from fpjax.base import geometry as geo
@@ -82,6 +87,7 @@ class EgoConfig:
     w_speed: float = 1.0
     w_altitude: float = 10.0
     w_infeasible: float = 100.0  # added after optimization when the distance field is hit
+    guide: ego_guide.GuideConfig | None = ego_guide.GuideConfig()  # None: straight-line goal term
 
     def __post_init__(self):
         for name in ("horizon_s", "cell", "layer_h", "trunc_m", "lr", "drone_radius", "a_max", "brake_acc"):
@@ -94,6 +100,25 @@ class EgoConfig:
     def half_voxel(self) -> float:
         """m an obstacle may lie from its voxel's centre along the coarser axis."""
         return 0.5 * max(self.cell, self.layer_h)
+
+    @property
+    def clearance(self) -> float:
+        """m of distance field under which the collision cost is active."""
+        return self.drone_radius + self.margin + self.half_voxel  # an obstacle lies anywhere in its voxel
+
+
+class Context(NamedTuple):
+    """What one replan's cost reads; ego frame unless named world."""
+
+    field_NxNxL: jnp.ndarray
+    origin_x2: jnp.ndarray  # the map's (Map.origin_x2)
+    pos_x3: jnp.ndarray  # world
+    yaw: jnp.ndarray
+    v0_x3: jnp.ndarray
+    a0_x3: jnp.ndarray
+    goal_x3: jnp.ndarray
+    speed: jnp.ndarray
+    guide: ego_guide.Guide | None = None  # world frame; None: the straight-line goal term
 
 
 class Map(NamedTuple):
@@ -228,10 +253,9 @@ def _shifted_prev(prev_8x3, v0_x3, a0_x3, cfg: EgoConfig):
     return bz.fit_free_points(t_N, path, jnp.zeros(3), v0_x3, a0_x3, T)
 
 
-def cost(free_5x3, ctx, cfg: EgoConfig):
-    """(smooth cost, min clearance over the samples) of one trajectory; ctx = (field, origin, pos, yaw,
-    v0, a0, goal_ego, speed)."""
-    field, origin, pos, yaw, v0, a0, goal, speed = ctx
+def cost(free_5x3, ctx: Context, cfg: EgoConfig):
+    """(smooth cost, min clearance over the samples) of one trajectory."""
+    field, origin, pos, yaw, v0, a0, goal, speed = ctx[:8]
     T = cfg.horizon_s
     ctrl = bz.full_points(jnp.zeros(3), v0, a0, free_5x3, T)
     t_M = jnp.linspace(T / cfg.n_samples, T, cfg.n_samples)
@@ -241,8 +265,7 @@ def cost(free_5x3, ctx, cfg: EgoConfig):
     j = bz.jerk(ctrl, t_M, T)
     pw = sv.ego_to_world_points(p, pos, yaw)
     clear = sample_field(field, origin, pw, cfg)
-    safe = cfg.drone_radius + cfg.margin + cfg.half_voxel  # an obstacle lies anywhere in its voxel
-    c_col = jnp.mean(jnp.maximum(safe - clear, 0.0) ** 2) / cfg.margin**2
+    c_col = jnp.mean(jnp.maximum(cfg.clearance - clear, 0.0) ** 2) / cfg.margin**2
     vn, an = expertlib.safe_norm(v), expertlib.safe_norm(a)
     c_feas = jnp.mean(
         jnp.maximum(vn - cfg.v_max_factor * speed, 0.0) ** 2 + jnp.maximum(an - cfg.a_max, 0.0) ** 2
@@ -250,7 +273,14 @@ def cost(free_5x3, ctx, cfg: EgoConfig):
     c_smooth = jnp.mean(jnp.sum(j**2, -1)) * (T**2 / speed) ** 2
     dist = jnp.linalg.norm(goal)
     target = goal * jnp.minimum(speed * T / jnp.maximum(dist, 1e-6), 1.0)
-    c_goal = jnp.sum((p[-1] - target) ** 2) / (speed * T) ** 2
+    if ctx.guide is None:
+        c_goal = jnp.sum((p[-1] - target) ** 2) / (speed * T) ** 2
+    else:
+        # Progress of one horizon at the commanded speed along the guide field (path distance to the
+        # goal), so a detour around a blocked gap scores its progress and hovering scores none.
+        g_start, g_end = ego_guide.value(ctx.guide, jnp.stack([pos[:2], pw[-1, :2]]))
+        want = jnp.maximum(g_start - speed * T, 0.0)
+        c_goal = ((g_end - want) ** 2 + (p[-1, 2] - target[2]) ** 2) / (speed * T) ** 2
     v_des = jnp.minimum(speed, expertlib.safe_sqrt(2.0 * cfg.brake_acc * expertlib.safe_norm(goal - p)))
     c_speed = jnp.mean((vn - v_des) ** 2) / speed**2
     z = pw[:, 2]
@@ -287,6 +317,22 @@ def optimize(free_Kx5x3, ctx, cfg: EgoConfig):
     return jnp.where(ok[best], x[best], free_Kx5x3[0]), jnp.where(ok[best], total[best], jnp.inf)
 
 
+def _guide(field, m: Map, pos_x3, yaw, v0, a0, goal_x3, speed, straight_5x3, cfg: EgoConfig):
+    """The guide field over this map and the start that follows its downhill path at the commanded
+    speed (its altitude as the straight start's) -> (Guide, free_5x3)."""
+    gcfg = cfg.guide
+    blocked = ego_guide.blocked_columns(field, pos_x3[2], cfg.clearance, cfg.z0, cfg.layer_h, gcfg.band_m)
+    goal_w = sv.ego_to_world_points(goal_x3[None], pos_x3, yaw)[0]
+    guide = ego_guide.build(blocked, m.origin_x2, cfg.cell, goal_w[:2], gcfg)
+    pts = ego_guide.path(guide, pos_x3[:2], gcfg)
+    T = cfg.horizon_s
+    t_N = jnp.linspace(T / 8, T, 8)
+    xy = ego_guide.along(pts, speed * t_N, gcfg.path_step_m)
+    z = pos_x3[2] + straight_5x3[-1, 2] * t_N / T
+    path_ego = sv.world_to_ego_points(jnp.concatenate([xy, z[:, None]], -1), pos_x3, yaw)
+    return guide, bz.fit_free_points(t_N, path_ego, jnp.zeros(3), v0, a0, T)
+
+
 def plan_one(m: Map, obs, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoConfig):
     """Fuse this frame, then optimize -> (map, ctrl_8x3 ego frame)."""
     m = fuse(m, obs.depth_HxW, pos_x3, quat_x4, cam, cfg)
@@ -302,7 +348,12 @@ def plan_one(m: Map, obs, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoCon
     straight = (cfg.n_fan // 2) * len(cfg.fan_dz) + len(cfg.fan_dz) // 2  # middle bearing, middle dz
     warm = jnp.where(obs.prev_valid, _shifted_prev(obs.prev_ctrl_8x3, v0, a0, cfg), starts[straight])
     starts = jnp.concatenate([starts, warm[None]], 0)
-    ctx = (field, m.origin_x2, pos_x3, sv.yaw_of_quat(quat_x4), v0, a0, goal, speed)
+    yaw = sv.yaw_of_quat(quat_x4)
+    guide = None
+    if cfg.guide is not None:
+        guide, guide_start = _guide(field, m, pos_x3, yaw, v0, a0, goal, speed, starts[straight], cfg)
+        starts = jnp.concatenate([starts, guide_start[None]], 0)
+    ctx = Context(field, m.origin_x2, pos_x3, yaw, v0, a0, goal, speed, guide)
     free, _ = optimize(starts, ctx, cfg)
     return m, bz.full_points(jnp.zeros(3), v0, a0, free, cfg.horizon_s)
 
