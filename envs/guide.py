@@ -14,7 +14,8 @@ cells hold the largest reachable value plus ``BLOCKED_EXTRA`` m, so the field st
 bilinear interpolation stays differentiable for the expert's gradient refinement.
 
 API: ``build(world, cfg) -> Field`` once per world (vmap over worlds); ``cost_at(field, xy_x2, cfg)``
-and ``downhill(field, xy_2, cfg)`` per query. Shapes: X, Y grid cells along x and y.
+and ``downhill(field, xy_2, cfg)`` per query; ``relax``, one sweep of the grid distance, also serves
+envs.baselines.ego_guide. Shapes: X, Y grid cells along x and y.
 """
 
 from __future__ import annotations
@@ -70,6 +71,15 @@ def _shift(d_XxY, dx: int, dy: int):
     return p[1 + dx : 1 + dx + nx, 1 + dy : 1 + dy + ny]
 
 
+def relax(d_XxY, cell: float, weight_XxY=1.0):
+    """One Bellman-Ford sweep of an 8-connected grid distance: each cell's value or, if lower, a
+    neighbour's plus the step (one or sqrt(2) cells of `cell` m) times the cell's weight."""
+    best = d_XxY
+    for dx, dy in _STEPS:
+        best = jnp.minimum(best, _shift(d_XxY, dx, dy) + weight_XxY * (cell * math.hypot(dx, dy)))
+    return best
+
+
 def build(world: forest.World, cfg: GuideConfig) -> Field:
     """The field of one world (see the module docstring)."""
     nx, ny = cfg.shape
@@ -84,15 +94,9 @@ def build(world: forest.World, cfg: GuideConfig) -> Field:
     d0 = jnp.full((nx, ny), jnp.inf).at[g[0], g[1]].set(0.0)
     free = free.at[g[0], g[1]].set(True)  # the goal is where the path ends, whatever its cell holds
 
-    def relax(d):
-        best = d
-        for dx, dy in _STEPS:
-            best = jnp.minimum(best, _shift(d, dx, dy) + cfg.cell * math.hypot(dx, dy))
-        return jnp.where(free, best, jnp.inf)
-
     def body(carry):
         d, _ = carry
-        new = relax(d)
+        new = jnp.where(free, relax(d, cfg.cell), jnp.inf)
         return new, jnp.any(new < d)
 
     d, _ = jax.lax.while_loop(lambda c: c[1], body, (d0, jnp.array(True)))

@@ -27,13 +27,12 @@ P query points, S path steps.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-_STEPS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+from envs import guide as navigation
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,13 +59,6 @@ class Guide(NamedTuple):
     origin_x2: jax.Array  # world xy of coarse cell (0, 0)'s centre
     goal_x2: jax.Array  # world xy of the goal
     cell: jax.Array  # m, coarse cell side (a scalar array, so a Guide is a pytree of arrays)
-
-
-def _shift(d_CxC, dx: int, dy: int):
-    """out[i, j] = d[i + dx, j + dy], inf outside the grid."""
-    p = jnp.pad(d_CxC, 1, constant_values=jnp.inf)
-    n0, n1 = d_CxC.shape
-    return p[1 + dx : 1 + dx + n0, 1 + dy : 1 + dy + n1]
 
 
 def blocked_columns(field_NxNxL, z_m, clearance_m: float, z0: float, layer_h: float, band_m: float):
@@ -97,15 +89,9 @@ def build(blocked_NxN, origin_cells_x2, cell_m: float, goal_x2, cfg: GuideConfig
     d0 = jnp.where(at_goal, 0.0, d0)
     weight = jnp.where(blocked, cfg.blocked_cost, 1.0)
 
-    def relax(d):
-        best = d
-        for dx, dy in _STEPS:
-            best = jnp.minimum(best, _shift(d, dx, dy) + weight * (coarse * math.hypot(dx, dy)))
-        return best
-
     def body(carry):
         d, _, i = carry
-        new = relax(d)
+        new = navigation.relax(d, coarse, weight)
         return new, jnp.any(new < d), i + 1
 
     d, _, _ = jax.lax.while_loop(lambda s: s[1] & (s[2] < cfg.max_iters), body, (d0, jnp.array(True), 0))
