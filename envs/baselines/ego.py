@@ -27,7 +27,7 @@ altitude; the speed term tracks the commanded speed. Several starts run in paral
 goal-directed min-jerk guess, guesses fanned a few degrees off it and up or down, the guide path
 traced downhill from the drone, and the previous plan shifted by one replan interval (EGO's warm
 start); the lowest final cost wins. With ``guide=None`` the goal term is the straight-line distance
-to a local target toward the goal, and no guide start runs (the planner's earlier form).
+to a local target toward the goal, and no guide start runs.
 
 Shape legend: B worlds, N grid side, L layers, ``logodds_NxNxL`` indexed [x, y, z], P points, K starts,
 I iterations, M samples, ``free_5x3`` b3..b7, ``ctrl_8x3`` ego-frame control points, H x W image.
