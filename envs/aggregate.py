@@ -29,22 +29,6 @@ from fpjax import bernstein as bz
 FUTURE = 8  # future frames per sample (DESIGN.md), 0.2 s apart
 
 
-def _mixed_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta):
-    """One replan of the mixture -> (memory, state, executed-by-expert); `ctrl_exp`, when given, is
-    the expert's plan at this state already."""
-
-    def step(memory, state, key, ctrl_exp=None):
-        k_exp, k_pol, k_mix = jax.random.split(key, 3)
-        if ctrl_exp is None:
-            ctrl_exp, _ = closed_loop.expert_plan_batch(state, k_exp, ecfg)
-        memory, ctrl_pol = policy.plan(memory, state, k_pol)
-        use_exp = jax.random.uniform(k_mix, state.speed_cmd.shape) < beta
-        ctrl = jnp.where(use_exp[:, None, None], ctrl_exp, ctrl_pol)
-        return memory, jax.vmap(envlib.step)(state, ctrl), use_exp
-
-    return step
-
-
 def _tally(state, use_exp) -> dict:
     """What one replan of the mixture adds to a record's counts, per world."""
     done = state.status.done  # an episode ended at this replan
@@ -52,43 +36,62 @@ def _tally(state, use_exp) -> dict:
             "collisions": done & state.status.collision, "expert_replans": use_exp}  # fmt: skip
 
 
+def _label(state, ctrl_exp, info, frame_stride: int) -> dict:
+    """The record of a labelled state: its observation, the expert's plan and that plan's future."""
+    future = jax.vmap(lambda s, c: envlib.plan_future(s, c, FUTURE, frame_stride)[0])(state, ctrl_exp)
+    obs = state.obs
+    return {
+        "depth": jnp.concatenate([obs.depth_HxW[:, None], future], axis=1),
+        "state_goal": obs.state_goal_25,
+        "speed_cmd": obs.speed_cmd,
+        "prev_ctrl": obs.prev_ctrl_8x3,
+        "prev_valid": obs.prev_valid,
+        "label_free": ctrl_exp[:, bz.NUM_FIXED :],
+        "episode": state.episode,
+        "keep": info["feasible"],
+    }
+
+
 def sample_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta, sample_every: int,
                 frame_stride: int):  # fmt: skip
     """(memory, state), key -> (memory, state), record: one labelled sample per world, then
-    `sample_every` replans of the mixture (the first at the sampled state)."""
-    mixed = _mixed_step(policy, ecfg, beta)
+    `sample_every` replans of the mixture (the first at the sampled state).
+
+    Key k splits into (label, first, rest): the sampled state's expert plan (the label, which its first
+    replan executes where the coin says so) draws on `label`; replan j's policy and coin on the 2nd and
+    3rd of split(first, 3) for j = 0, else of split(split(rest, sample_every - 1)[j - 1], 3), whose
+    1st is that replan's expert key."""
+
+    def replan(carry, xs):
+        memory, state, rec, tally = carry
+        j, k_exp, k_pol, k_mix = xs
+        ctrl_exp, info = closed_loop.expert_plan_batch(state, k_exp, ecfg)
+        # The label is taken at the first replan only: one copy of the expert, the policy's sampler and
+        # the physics in the program (its compile time), the branch's future frames only where taken.
+        rec = jax.lax.cond(j == 0, lambda: _label(state, ctrl_exp, info, frame_stride), lambda: rec)
+        memory, ctrl_pol = policy.plan(memory, state, k_pol)
+        use_exp = jax.random.uniform(k_mix, state.speed_cmd.shape) < beta
+        ctrl = jnp.where(use_exp[:, None, None], ctrl_exp, ctrl_pol)
+        state = jax.vmap(envlib.step)(state, ctrl)
+        tally = jax.tree.map(lambda a, t: a + t.astype(jnp.int32), tally, _tally(state, use_exp))
+        return (memory, state, rec, tally), None
 
     def body(carry, key):
         memory, state = carry
         k_label, k_first, k_rest = jax.random.split(key, 3)
-        ctrl_exp, info = closed_loop.expert_plan_batch(state, k_label, ecfg)
-        future = jax.vmap(lambda s, c: envlib.plan_future(s, c, FUTURE, frame_stride)[0])(state, ctrl_exp)
-        obs = state.obs
-        rec = {
-            "depth": jnp.concatenate([obs.depth_HxW[:, None], future], axis=1),
-            "state_goal": obs.state_goal_25,
-            "speed_cmd": obs.speed_cmd,
-            "prev_ctrl": obs.prev_ctrl_8x3,
-            "prev_valid": obs.prev_valid,
-            "label_free": ctrl_exp[:, bz.NUM_FIXED :],
-            "episode": state.episode,
-            "keep": info["feasible"],
-        }
-        memory, state, use = mixed(memory, state, k_first, ctrl_exp)
-        tally = jax.tree.map(lambda t: t.astype(jnp.int32), _tally(state, use))
-
-        # The other replans in a scan, not unrolled: one copy of the policy's sampler, the expert and
-        # the physics in the program instead of sample_every - 1 (the chunk's compile time).
-        def rest(carry, k):
-            memory, state, tally = carry
-            memory, state, use = mixed(memory, state, k)
-            tally = jax.tree.map(lambda a, t: a + t.astype(jnp.int32), tally, _tally(state, use))
-            return (memory, state, tally), None
-
-        keys = jax.random.split(k_rest, sample_every - 1)
-        (memory, state, tally), _ = jax.lax.scan(rest, (memory, state, tally), keys)
-        rec.update(tally)
-        return (memory, state), rec
+        k_Sx3 = jax.vmap(lambda k: jax.random.split(k, 3))(
+            jnp.concatenate([k_first[None], jax.random.split(k_rest, sample_every - 1)])
+        )
+        k_exp = jnp.concatenate([k_label[None], k_Sx3[1:, 0]])
+        shapes = jax.eval_shape(
+            lambda s, k: _label(s, *closed_loop.expert_plan_batch(s, k, ecfg), frame_stride), state, k_label
+        )
+        rec = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), shapes)
+        zeros = jnp.zeros(state.speed_cmd.shape, jnp.int32)
+        tally = dict.fromkeys(("episodes_ended", "successes", "collisions", "expert_replans"), zeros)
+        xs = (jnp.arange(sample_every), k_exp, k_Sx3[:, 1], k_Sx3[:, 2])
+        (memory, state, rec, tally), _ = jax.lax.scan(replan, (memory, state, rec, tally), xs)
+        return (memory, state), {**rec, **tally}
 
     return body
 

@@ -163,6 +163,14 @@ def _segment(cfg, segment, pid, mesh, planner, consts, fns, chunks, meta, step_n
     add, close, abort = _open_sink(cfg, segment, pid, meta, step_ns, procs)
     try:
         done = n_frames = 0
+        if not total["compile_s"]:
+            # Compiled ahead of the first flight (jit's cache keeps the executable), so the summary
+            # can tell the compile from the flight.
+            t = time.perf_counter()
+            k0 = jax.random.fold_in(k_run, 0)
+            for f in fns.values():
+                f.lower(consts, memory, state, k0, cfg.beta).compile()
+            total["compile_s"] = time.perf_counter() - t
         # The next chunk is dispatched before this one's records are fetched and written.
         nxt = fns[chunks[0]](consts, memory, state, jax.random.fold_in(k_run, 0), cfg.beta)
         for c, n in enumerate(chunks):
@@ -202,6 +210,7 @@ def main(cfg: DaggerConfig) -> dict:
     from fpjax.mesh import local_world_mesh
     from train.policy import Policy
 
+    t_start = time.perf_counter()
     mesh = local_world_mesh(cfg.worlds, "DaggerConfig.worlds")
     pid = jax.process_index()
     generate.check_out_dir(cfg)
@@ -216,7 +225,7 @@ def main(cfg: DaggerConfig) -> dict:
     step_ns = round(cfg.env.replan_dt * 1e9)
     meta = {"config": generate.config_json(cfg), "seed": cfg.seed, "level": 0, "round": cfg.round}
     total = dict.fromkeys(("samples", "dropped", "replans", "expert_replans", "episodes", "success",
-                           "collision"), 0)  # fmt: skip
+                           "collision", "compile_s"), 0)  # fmt: skip
     todo = [j for j in range(cfg.segments) if j not in written]
     procs = None
     if cfg.write_procs > 1 and todo:
@@ -224,6 +233,7 @@ def main(cfg: DaggerConfig) -> dict:
 
         procs = WriterProcesses(cfg.write_procs)
     t0 = time.perf_counter()
+    setup_s = t0 - t_start  # the policy's checkpoints and the writers' start
     try:
         for segment in todo:
             _segment(cfg, segment, pid, mesh, planner, consts, fns, chunks, meta, step_ns, total, procs, t0)
@@ -248,6 +258,11 @@ def main(cfg: DaggerConfig) -> dict:
         "mixture_success_rate": total["success"] / episodes,
         "mixture_collision_rate": total["collision"] / episodes,
         "wall_s": wall,
+        # Where the wall goes: loading before the flight, XLA's compile of the chunk program, and the
+        # flight itself (resets, chunks and writing; the last shards' wait included).
+        "setup_s": setup_s,
+        "compile_s": total["compile_s"],
+        "fly_s": wall - total["compile_s"],
         "out_dir": cfg.out_dir,
     }
     print("dagger: " + json.dumps(summary))

@@ -622,13 +622,15 @@ def main(cfg: EvalConfig) -> dict:
     cfg = figures_available(cfg, progress)
     os.makedirs(cfg.out_dir, exist_ok=True)
     progress.status("loading planners")
+    t_load = time.perf_counter()
     planners = make_planners(cfg)
+    load_s = time.perf_counter() - t_load
     aliases = aliases_of(cfg)
     same = "".join(f"; {a} is {src} (flown once)" for a, src in aliases.items())
     progress.line(f"planners: {', '.join(planners)}{same}")
     shown = {g: GENERALISATION[g] for g in cfg.generalisation}
     config = {**dataclasses.asdict(cfg), "generalisation_forests": shown}
-    results = {"config": config, "device": jax.devices()[0].device_kind, "grid": {}}
+    results = {"config": config, "device": jax.devices()[0].device_kind, "grid": {}, "load_s": load_s}
     traces = {}
     fly = Flyer(cfg)
     fly.progress = progress  # one live line shared with main's (Flyer(cfg) keeps subclasses working)
@@ -709,7 +711,10 @@ def main(cfg: EvalConfig) -> dict:
         f.write(eval_report.markdown(results))
     if cfg.figures:
         progress.status("drawing figures")
+        t0 = time.perf_counter()
         eval_report.figures(results, traces, planners, cfg)
+        results["figures_s"] = time.perf_counter() - t0
+        common.write_json_atomic(results_path, results)
     print(eval_report.console_table(results), flush=True)
     wrote = ["results.json", "table.md"] + (["figures"] if cfg.figures else [])
     wrote += [f"{len(results['flights'])} flights (flights/*.mcap)"] if flights else []
