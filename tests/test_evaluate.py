@@ -232,6 +232,11 @@ def test_evaluate_reports_progress_skips_figures_and_writes_flights(tmp_path, mo
     np.testing.assert_allclose([xyz(p.pose.position) for p in path.poses], want, rtol=1e-6)
     check_markers(topics[fm.TOPIC_OBSTACLES][0][2].markers, jax.tree.map(lambda a: a[0], state.world), 1.0)
     assert len(topics[fm.TOPIC_DEPTH]) == n + 1 and len(topics[fm.TOPIC_PLAN]) == n
+    # The future-depth figure's replay of episode 0 (its recorded plans, no planner) flies that flight.
+    states = eval_report.replay_first(state, tr["ctrl_ego"][:, 0], n)
+    flew = np.stack([np.asarray(s.data.qpos[0, :3]) for s in states[1:]])
+    np.testing.assert_allclose(flew, tr["pos"][: n - 1, 0], atol=1e-4)
+    assert np.linalg.norm(flew[-1] - flew[0]) > 0.1  # and it moved
 
 
 def test_the_rich_grid_flies_rich_forests_on_trials_of_its_own():

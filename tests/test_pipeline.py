@@ -270,6 +270,33 @@ def test_the_gpu_preset_spends_its_minutes_on_the_training_stages(tmp_path):
         pipeline.recipe_budget(dataclasses.replace(cfg, minutes=5.0), stages)
 
 
+def test_the_gpu_small_preset_reserves_each_training_stages_overhead(tmp_path):
+    cfg = dataclasses.replace(pipeline.PRESETS["gpu_small"], root=str(tmp_path))
+    stages = pipeline.plan(cfg)
+    spend = pipeline.recipe_budget(cfg, stages)
+    trains = {"vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_agg2"}
+    assert set(spend.boxes) == trains
+    assert {n: spend.reserve_s[n] for n in trains} == dict.fromkeys(
+        trains, cfg.train_overhead_s
+    ) and cfg.train_overhead_s > 0
+    st = {s.name: s for s in stages}
+    vae = pipeline.at_start(st["vae"], stages, {"generate": {"wall_s": 0.0}}, {}, spend)
+    # The VAE's share: the minutes less every reserve (its own overhead and the later stages'), by weight.
+    left = 60 * cfg.minutes - sum(spend.reserve_s.values())
+    weights = sum(b.minutes for b in spend.boxes.values())
+    assert 60 * vae.cfg.loop.max_minutes == pytest.approx(left * cfg.vae.minutes / weights, abs=0.5)
+    # Without it nothing is held back for the training stages, and the VAE's share grows by its part.
+    loose = dataclasses.replace(cfg, train_overhead_s=0.0, root=str(tmp_path / "loose"))
+    stages0 = pipeline.plan(loose)
+    spend0 = pipeline.recipe_budget(loose, stages0)
+    assert not set(spend0.reserve_s) & trains
+    vae0 = pipeline.at_start(
+        {s.name: s for s in stages0}["vae"], stages0, {"generate": {"wall_s": 0.0}}, {}, spend0
+    )
+    more = 6 * cfg.train_overhead_s * cfg.vae.minutes / weights
+    assert 60 * (vae0.cfg.loop.max_minutes - vae.cfg.loop.max_minutes) == pytest.approx(more, abs=0.5)
+
+
 def test_action_only_gets_the_full_models_steps_and_minutes(tmp_path, monkeypatch):
     cfg = dataclasses.replace(pipeline.PRESETS["gpu"], root=str(tmp_path), with_action_only=True)
     stages = pipeline.plan(cfg)

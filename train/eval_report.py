@@ -318,7 +318,9 @@ def markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figures(results: dict, traces: dict, planners: dict, cfg) -> None:
+def figures(results: dict, traces: dict, planners: dict, cfg, state0=None) -> None:
+    """success_vs_speed.png, flight.png (the first trace) and future_depth.png; `state0`: the grid's
+    reset states, whose first episode the future-depth strip replays from the first trace when given."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -380,31 +382,47 @@ def figures(results: dict, traces: dict, planners: dict, cfg) -> None:
         and planners["flowpilot"][1] is not None
         and planners["flowpilot"][1].cfg.video
     ):
-        future_depth_strip(planners["flowpilot"][1], cfg, plt)
+        flown = None
+        if state0 is not None and traces and next(iter(traces))[0] == "flowpilot":
+            flown = next(iter(traces.values()))[1]["ctrl_ego"][:, 0]  # the batch's first episode
+        future_depth_strip(planners["flowpilot"][1], cfg, plt, state0=state0, ctrl_Sx8x3=flown)
 
 
-def future_depth_strip(policy, cfg, plt, at_step: int = 6) -> None:
-    """Fig. 6: predicted (VAE-decoded) against observed future depth along one closed-loop flight."""
-    ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=cfg.sparsities[0]))
-    state = closed_loop.reset_episodes(jax.random.key(cfg.seed)[None], jnp.array([cfg.speeds[0]]), ecfg)
-    planner = policy.planner()
-    step_fn = jax.jit(
-        lambda c, s, k: jax.vmap(envlib.step)(s, closed_loop.bind(planner, c).plan((), s, k)[1])
-    )
+def replay_first(state0_B: envlib.State, ctrl_Sx8x3, n: int) -> list:
+    """The batch's first episode flown again with the plans it flew (ego frame, a trace's ctrl_ego)
+    -> its states at replans 0..n-1, each a batch of one."""
+    state = jax.tree.map(lambda a: a[:1], state0_B)
+    step = jax.jit(jax.vmap(envlib.step))
+    out = []
+    for i in range(n):
+        out.append(state)
+        state = step(state, jnp.asarray(ctrl_Sx8x3[i])[None])
+    return out
 
-    def step(s, k):
-        return step_fn(planner.consts, s, k)
 
-    frames, pred = [], None
-    for i in range(at_step + 17):
-        if i == at_step:
-            o = state.obs
-            out = policy.plan(jax.random.key(3), o.depth_HxW, o.state_goal_25, o.speed_cmd,
-                              o.prev_ctrl_8x3, o.prev_valid)  # fmt: skip
-            cond = policy.cond_latent(o.depth_HxW)
-            pred = np.asarray(policy.decode_future(cond, out["future_latent"])[0])
-        frames.append(np.asarray(state.obs.depth_HxW[0]))
-        state = step(state, jax.random.key(100 + i))
+def future_depth_strip(policy, cfg, plt, at_step: int = 6, state0=None, ctrl_Sx8x3=None) -> None:
+    """Fig. 6: predicted (VAE-decoded) against observed future depth along one closed-loop flight.
+    Given the grid's reset states and the plans FlowPilot flew in its first episode, that flight is
+    replayed (no planner in the program: one compile less); else a fresh episode flies."""
+    n = at_step + 17
+    if ctrl_Sx8x3 is not None:
+        states = replay_first(state0, ctrl_Sx8x3, n)
+    else:
+        ecfg = envlib.EnvConfig(world=forest.WorldConfig(sparsity=cfg.sparsities[0]))
+        state = closed_loop.reset_episodes(jax.random.key(cfg.seed)[None], jnp.array([cfg.speeds[0]]), ecfg)
+        planner = policy.planner()
+        plan_step = jax.jit(
+            lambda c, s, k: jax.vmap(envlib.step)(s, closed_loop.bind(planner, c).plan((), s, k)[1])
+        )
+        states = []
+        for i in range(n):
+            states.append(state)
+            state = plan_step(planner.consts, state, jax.random.key(100 + i))
+    o = states[at_step].obs
+    out = policy.plan(jax.random.key(3), o.depth_HxW, o.state_goal_25, o.speed_cmd, o.prev_ctrl_8x3,
+                      o.prev_valid)  # fmt: skip
+    pred = np.asarray(policy.decode_future(policy.cond_latent(o.depth_HxW), out["future_latent"])[0])
+    frames = [np.asarray(s.obs.depth_HxW[0]) for s in states]
     real = np.stack(frames[at_step : at_step + 17 : 2])
     fig, axes = plt.subplots(2, 9, figsize=(18, 3.2))
     for k in range(9):

@@ -712,7 +712,7 @@ def main(cfg: EvalConfig) -> dict:
     if cfg.figures:
         progress.status("drawing figures")
         t0 = time.perf_counter()
-        eval_report.figures(results, traces, planners, cfg)
+        eval_report.figures(results, traces, planners, cfg, state0=state)
         results["figures_s"] = time.perf_counter() - t0
         common.write_json_atomic(results_path, results)
     print(eval_report.console_table(results), flush=True)

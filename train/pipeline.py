@@ -188,6 +188,9 @@ class PipelineConfig:
     collect_minutes: float = 3.8
     encode_minutes: float = 2.5
     eval_minutes: float = 5.0  # with --minutes: the checkpoint choice's and the test grid's expected wall
+    # With --minutes: each training stage's expected wall past its time cap (data loading, the
+    # checkpoint, the post-training summary's cold compiles), reserved so the recipe ends at --minutes.
+    train_overhead_s: float = 0.0
     presets: str = "base"  # which preset of each stage module the hyperparameters start from
     model: str = "base"  # fpjax.model preset
     vae_model: str = "base"  # fpjax.vae preset
@@ -286,13 +289,20 @@ PRESETS = {
     # results/dagger_ab_cpu.json), no indoor or generalisation forests.
     "gpu_small": PipelineConfig(
         root="runs/gpu_small",
-        minutes=22.0,
+        # At 21 minutes the training stages got 3.4 minutes, most at their 30 s floor, and the planner
+        # flew 93.5 % (results/flight.json); the run before, with 4.3, flew 98.0. 24 leaves about 5
+        # inside the 25-minute lease target.
+        minutes=24.0,
         recovery_fraction=0.5,
         # The walls of these stages as measured on an H100 (results/flight.json, stages_wall_s),
         # compilation included: the training stages get what the budget leaves after them.
-        collect_minutes=2.6,
-        encode_minutes=0.75,
-        eval_minutes=7.5,  # the choice and the grid, whose frozen choice also flies the joint sampler
+        collect_minutes=2.3,
+        encode_minutes=0.8,
+        # The choice and the grid (whose frozen choice also flies the joint sampler): 8.25 minutes
+        # measured, 110 s of it figures, whose future-depth strip now replays the grid's flight
+        # instead of compiling a closed loop of its own (half the strip's time on a CPU).
+        eval_minutes=7.5,
+        train_overhead_s=30.0,  # measured: 30, 29, 34 and 71 s (VAE, distill, Phase 1, 2), rounds 8-9
         model="small",
         vae_model="small",
         encoder="small",
@@ -798,6 +808,8 @@ def recipe_budget(cfg: PipelineConfig, stages: list) -> budget.Budget | None:
     # then trained 350 steps, too few to move its plans).
     reserve.update({n: 60 * cfg.encode_minutes for n in names if n.startswith("latents_agg")})
     reserve["evaluate"] = 60 * cfg.eval_minutes  # the choice and the grid, both after the last training
+    # Keyed by the training stage: its share leaves room for its own overhead and the later ones'.
+    reserve.update(dict.fromkeys(boxes, cfg.train_overhead_s) if cfg.train_overhead_s else {})
     try:
         return budget.Budget(cfg.minutes, boxes, reserve, os.path.join(cfg.root, "budget.json"))
     except ValueError as err:
