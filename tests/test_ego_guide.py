@@ -1,6 +1,7 @@
 """envs.baselines.ego_guide: the EGO-style planner's guide field against scipy's Dijkstra on the same
 weighted grid graph, its continuation beyond the grid, its downhill path through the one gap in a
-wall, and the guided planner flying around a row of trunks whose gaps are narrower than its margins."""
+wall, its blocked columns against scipy's distance transform (blind to noise at ground level), and the
+guided planner flying around a row of trunks whose gaps are narrower than its margins."""
 
 import dataclasses
 import math
@@ -9,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.ndimage import distance_transform_edt
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
@@ -91,6 +93,35 @@ def test_value_is_bilinear_inside_and_straight_line_beyond():
     v_edge, v_out = np.asarray(ego_guide.value(guide, jnp.asarray(np.stack([edge, out]), jnp.float32)))
     extra = np.hypot(*(out - [30.0, 0.0])) - np.hypot(*(edge - [30.0, 0.0]))
     assert abs(v_out - (v_edge + extra)) < 1e-4
+
+
+def test_blocked_columns_need_no_room_at_any_altitude_of_the_band():
+    """A column is blocked only where every slab within band_m of the altitude is under the clearance,
+    against scipy's exact Euclidean distance transform: full-height trunks block, a branch at the
+    drone's altitude with room above it does not, and neither do depth-noise voxels just above the
+    unmapped ground (slabs 0 and 1), as realistic sensing leaves them under every column it has seen."""
+    cfg = ego.EgoConfig(cells=24)
+    n, nl = cfg.cells, cfg.layers
+    rng = np.random.default_rng(3)
+    occ = np.zeros((n, n, nl), bool)
+    occ[..., :2] = rng.random((n, n, 2)) < 0.15  # ground-level noise returns
+    occ[4:6, 4:6, :] = True  # a trunk
+    occ[14:16, 3:7, 10:] = True  # a high branch: nothing at the altitude
+    occ[8:10, 16:20, 3:6] = True  # a branch at the altitude (z 0.85-1.6 m), room above it
+    z = 1.5
+    field = ego.distance_field(jnp.asarray(occ), cfg)
+    got = np.asarray(ego_guide.blocked_columns(field, z, cfg.clearance, cfg.z0, cfg.layer_h, GCFG.band_m))
+    sampling = (cfg.cell, cfg.cell, cfg.layer_h)
+    lo = cfg.z0 + cfg.layer_h * np.arange(nl)
+    band = (lo + cfg.layer_h > z - GCFG.band_m) & (lo < z + GCFG.band_m)
+    dist = distance_transform_edt(~occ, sampling=sampling)[..., band]
+    np.testing.assert_array_equal(got, ~np.any(dist >= cfg.clearance, axis=-1))
+    assert got[4:6, 4:6].all() and not got[8:10, 16:20].any()
+    # Columns the clearance keeps clear of the trunk and branches: open, whatever the noise under them.
+    solid = occ.copy()
+    solid[..., :2] = False
+    clear = np.all(distance_transform_edt(~solid, sampling=sampling)[..., band] >= cfg.clearance, axis=-1)
+    assert clear.sum() > n * n // 2 and occ[clear][:, :2].any(-1).mean() > 0.2 and not got[clear].any()
 
 
 def _wall_blocked(n, gap_y):

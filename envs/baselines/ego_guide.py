@@ -7,9 +7,13 @@ escapes them with A* guide paths through its map. This module gives the planner 
 in a batched, jittable form: a navigation field over the map it fused from depth (never the world).
 
 Field: the planner's signed distance field (``envs.baselines.ego.distance_field``) is read at the
-slabs within ``band_m`` of the drone's altitude; a column is blocked where its smallest distance there
-is under the collision cost's clearance (drone radius + margin + half a voxel), so the guide goes
-where the cost lets a trajectory go, and over a rock or under a branch where those leave room. Columns
+slabs within ``band_m`` of the drone's altitude; a column is blocked where its distance is under the
+collision cost's clearance (drone radius + margin + half a voxel) at every one of them, so the guide
+goes where the cost lets a trajectory go at some altitude of the band, over a rock or under a branch
+where those leave room (EGO-Planner's A* searches in 3-D). The largest distance, not the smallest, is
+read because the smallest reaches about 1.5 m below the drone, to the ground that the map does not
+hold: on realistic depth a few noisy ground returns land just above z0 every frame and would block
+every column the camera has seen. Columns
 are pooled ``pool`` x ``pool`` (a coarse cell is free if any of its columns is) and the 8-connected
 path distance to the goal (edges of one and sqrt(2) cells) is relaxed by Bellman-Ford, seeded at the
 goal's cell when it lies inside the grid and at every border cell with its straight-line distance to
@@ -62,12 +66,13 @@ class Guide(NamedTuple):
 
 
 def blocked_columns(field_NxNxL, z_m, clearance_m: float, z0: float, layer_h: float, band_m: float):
-    """Columns whose distance at some slab within band_m of altitude z_m is under clearance_m, (N, N)."""
+    """Columns whose distance is under clearance_m at every slab within band_m of altitude z_m, (N, N):
+    a column is open where a trajectory could pass it at some altitude of the band."""
     n_layers = field_NxNxL.shape[-1]
     lo = z0 + layer_h * jnp.arange(n_layers)
     in_band = (lo + layer_h > z_m - band_m) & (lo < z_m + band_m)
-    nearest = jnp.min(jnp.where(in_band, field_NxNxL, jnp.inf), axis=-1)
-    return nearest < clearance_m
+    roomiest = jnp.max(jnp.where(in_band, field_NxNxL, -jnp.inf), axis=-1)
+    return (roomiest < clearance_m) & jnp.any(in_band)  # no slab in the band: nothing known, open
 
 
 def build(blocked_NxN, origin_cells_x2, cell_m: float, goal_x2, cfg: GuideConfig) -> Guide:
