@@ -119,6 +119,7 @@ class Context(NamedTuple):
     goal_x3: jnp.ndarray
     speed: jnp.ndarray
     guide: ego_guide.Guide | None = None  # world frame; None: the straight-line goal term
+    guide_here: jnp.ndarray | None = None  # the guide field at the drone, m (constant over a replan)
 
 
 class Map(NamedTuple):
@@ -255,7 +256,8 @@ def _shifted_prev(prev_8x3, v0_x3, a0_x3, cfg: EgoConfig):
 
 def cost(free_5x3, ctx: Context, cfg: EgoConfig):
     """(smooth cost, min clearance over the samples) of one trajectory."""
-    field, origin, pos, yaw, v0, a0, goal, speed = ctx[:8]
+    field, origin, pos, yaw = ctx.field_NxNxL, ctx.origin_x2, ctx.pos_x3, ctx.yaw
+    v0, a0, goal, speed = ctx.v0_x3, ctx.a0_x3, ctx.goal_x3, ctx.speed
     T = cfg.horizon_s
     ctrl = bz.full_points(jnp.zeros(3), v0, a0, free_5x3, T)
     t_M = jnp.linspace(T / cfg.n_samples, T, cfg.n_samples)
@@ -278,8 +280,8 @@ def cost(free_5x3, ctx: Context, cfg: EgoConfig):
     else:
         # Progress of one horizon at the commanded speed along the guide field (path distance to the
         # goal), so a detour around a blocked gap scores its progress and hovering scores none.
-        g_start, g_end = ego_guide.value(ctx.guide, jnp.stack([pos[:2], pw[-1, :2]]))
-        want = jnp.maximum(g_start - speed * T, 0.0)
+        g_end = ego_guide.value(ctx.guide, pw[-1:, :2])[0]
+        want = jnp.maximum(ctx.guide_here - speed * T, 0.0)
         c_goal = ((g_end - want) ** 2 + (p[-1, 2] - target[2]) ** 2) / (speed * T) ** 2
     v_des = jnp.minimum(speed, expertlib.safe_sqrt(2.0 * cfg.brake_acc * expertlib.safe_norm(goal - p)))
     c_speed = jnp.mean((vn - v_des) ** 2) / speed**2
@@ -349,11 +351,12 @@ def plan_one(m: Map, obs, pos_x3, quat_x4, cam: camera.CameraConfig, cfg: EgoCon
     warm = jnp.where(obs.prev_valid, _shifted_prev(obs.prev_ctrl_8x3, v0, a0, cfg), starts[straight])
     starts = jnp.concatenate([starts, warm[None]], 0)
     yaw = sv.yaw_of_quat(quat_x4)
-    guide = None
+    guide = here = None
     if cfg.guide is not None:
         guide, guide_start = _guide(field, m, pos_x3, yaw, v0, a0, goal, speed, starts[straight], cfg)
         starts = jnp.concatenate([starts, guide_start[None]], 0)
-    ctx = Context(field, m.origin_x2, pos_x3, yaw, v0, a0, goal, speed, guide)
+        here = ego_guide.value(guide, pos_x3[None, :2])[0]
+    ctx = Context(field, m.origin_x2, pos_x3, yaw, v0, a0, goal, speed, guide, here)
     free, _ = optimize(starts, ctx, cfg)
     return m, bz.full_points(jnp.zeros(3), v0, a0, free, cfg.horizon_s)
 
