@@ -289,9 +289,8 @@ PRESETS = {
     # results/dagger_ab_cpu.json), no indoor or generalisation forests.
     "gpu_small": PipelineConfig(
         root="runs/gpu_small",
-        # At 21 minutes the training stages got 3.4 minutes, most at their 30 s floor, and the planner
-        # flew 93.5 % (results/flight.json); the run before, with 4.3, flew 98.0. 24 leaves about 5
-        # inside the 25-minute lease target.
+        # 24 leaves the training stages about 5 minutes inside the 25-minute target; success rises with
+        # them (results/flight.json, success_vs_training_minutes).
         minutes=24.0,
         recovery_fraction=0.5,
         # The walls of these stages as measured on an H100 (results/flight.json, stages_wall_s),
@@ -299,8 +298,8 @@ PRESETS = {
         collect_minutes=2.3,
         encode_minutes=0.8,
         # The choice and the grid (whose frozen choice also flies the joint sampler): 8.25 minutes
-        # measured, 110 s of it figures, whose future-depth strip now replays the grid's flight
-        # instead of compiling a closed loop of its own (half the strip's time on a CPU).
+        # measured with 110 s of figures, whose future-depth strip replays the grid's flight (half
+        # the strip's time of a closed loop of its own, on a CPU).
         eval_minutes=7.5,
         train_overhead_s=30.0,  # measured: 30, 29, 34 and 71 s (VAE, distill, Phase 1, 2), rounds 8-9
         model="small",
