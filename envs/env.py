@@ -44,7 +44,9 @@ class EnvConfig:
     control: controller.ControllerConfig = controller.ControllerConfig()
     replan_dt: float = 0.1  # s per step
     horizon_s: float = bz.HORIZON_S
-    speed_range: tuple[float, float] = (3.0, 8.0)  # m/s, commanded cruise speed ~ U per episode
+    # m/s, commanded cruise speed ~ U per episode: reset's range unless it is given one (the state then
+    # carries it as data, State.speed_range, which auto-reset draws from).
+    speed_range: tuple[float, float] = (3.0, 8.0)
     drone_radius: float = 0.2  # m
     goal_radius: float = 1.0  # m
     bounds_margin: float = 5.0  # m beyond the world's extent (and above its obstacles) ends the episode
@@ -112,7 +114,7 @@ class Metrics(NamedTuple):
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=[
-        "data", "world", "key", "speed_cmd", "plan_8x3", "plan_valid", "obs", "status",
+        "data", "world", "key", "speed_cmd", "speed_range", "plan_8x3", "plan_valid", "obs", "status",
         "metrics", "episode",
     ],
     meta_fields=["cfg"],
@@ -123,6 +125,9 @@ class State:
     world: forest.World
     key: jnp.ndarray
     speed_cmd: jnp.ndarray
+    # (lo, hi) m/s this slot's episodes draw speed_cmd from (auto-reset's too): data, not config, so
+    # states flying different ranges share one compiled program
+    speed_range: jnp.ndarray
     plan_8x3: jnp.ndarray  # executing plan, world frame, started at the last step
     plan_valid: jnp.ndarray
     obs: Obs | None  # None only inside step, between physics and rendering
@@ -170,25 +175,27 @@ def _with_obs(state: State) -> State:
     return dataclasses.replace(state, obs=obs)
 
 
-def reset(key, cfg: EnvConfig, episode=0, world: forest.World | None = None) -> State:
-    """A new world (or the given one) and a hovering vehicle at its start, heading to the goal."""
-    return _with_obs(_start(key, cfg, episode, world))
+def reset(key, cfg: EnvConfig, episode=0, world: forest.World | None = None, speed_range=None) -> State:
+    """A new world (or the given one) and a hovering vehicle at its start, heading to the goal, at a
+    commanded speed drawn from `speed_range` ((lo, hi) m/s; None: cfg.speed_range)."""
+    if speed_range is None:
+        speed_range = cfg.speed_range
+    return _with_obs(_start(key, cfg, episode, world, jnp.asarray(speed_range, jnp.float32)))
 
 
-def _start(key, cfg: EnvConfig, episode, world) -> State:
+def _start(key, cfg: EnvConfig, episode, world, speed_range) -> State:
     """`reset` without the observation (obs=None), so auto-reset renders once per step."""
     k_world, k_speed, k_next = jax.random.split(key, 3)
     world = forest.generate(k_world, cfg.world) if world is None else world
     to_goal = world.goal_x3 - world.start_x3
     quat = sv.yaw_quat(jnp.arctan2(to_goal[1], to_goal[0]))
     data = quadrotor.init_data(_model(cfg.quad), world.start_x3, quat)
-    lo, hi = cfg.speed_range
-    speed = jax.random.uniform(k_speed, (), minval=lo, maxval=hi)
+    speed = jax.random.uniform(k_speed, (), minval=speed_range[0], maxval=speed_range[1])
     plan = jnp.broadcast_to(world.start_x3, (bz.NUM_POINTS, 3))
     valid = jnp.array(False)
     metrics = _zero_metrics(forest.clearance(world, world.start_x3))
     return State(
-        data, world, k_next, speed, plan, valid, None, _zero_status(), metrics,
+        data, world, k_next, speed, speed_range, plan, valid, None, _zero_status(), metrics,
         jnp.asarray(episode, jnp.int32), cfg,
     )  # fmt: skip
 
@@ -274,7 +281,7 @@ def step(state: State, ctrl_8x3) -> State:
         )
         nxt = _advance(state, ctrl_8x3)
         k_reset, k_keep = jax.random.split(state.key)
-        fresh = _start(k_reset, cfg, state.episode + 1, None)
+        fresh = _start(k_reset, cfg, state.episode + 1, None, state.speed_range)
         fresh = dataclasses.replace(fresh, status=nxt.status, metrics=nxt.metrics)
         nxt = dataclasses.replace(nxt, key=k_keep)
         return _with_obs(_select(nxt.status.done, fresh, nxt))
@@ -306,9 +313,9 @@ def plan_future(state: State, ctrl_8x3, n_frames: int, stride: int):
 
 
 @functools.partial(jax.jit, static_argnums=1)
-def reset_batch(keys_B, cfg: EnvConfig) -> State:
-    """Batched reset: one world per key."""
-    return jax.vmap(lambda k: reset(k, cfg))(keys_B)
+def reset_batch(keys_B, cfg: EnvConfig, speed_range=None) -> State:
+    """Batched reset: one world per key (`reset`'s speed range for all)."""
+    return jax.vmap(lambda k: reset(k, cfg, speed_range=speed_range))(keys_B)
 
 
 @jax.jit

@@ -159,6 +159,26 @@ def test_auto_reset_and_timeout():
     np.testing.assert_allclose(np.asarray(s3.metrics.time), 0.1, atol=1e-5)
 
 
+def test_auto_reset_draws_from_the_states_speed_range_in_one_program():
+    """A state's speed range is data: auto-reset's new episodes draw from it, and states of another
+    range step in the program already compiled (the aggregation rounds' shared chunk)."""
+    keys = jax.random.split(jax.random.PRNGKey(5), 64)
+    step = jax.jit(jax.vmap(env.step))
+    hold = jnp.zeros((64, 8, 3))
+    for lo, hi in ((3.0, 4.0), (7.0, 9.0)):
+        state = env.reset_batch(keys, AUTO, (lo, hi))
+        speeds = [np.asarray(state.speed_cmd)]
+        for _ in range(4):  # two episodes end (0.2 s each): two fresh draws per slot
+            state = step(state, hold)
+            speeds.append(np.asarray(state.speed_cmd))
+        v = np.concatenate(speeds)
+        assert lo <= v.min() and v.max() <= hi and v.max() - v.min() > 0.5 * (hi - lo)
+        np.testing.assert_array_equal(np.asarray(state.episode), 2)
+    assert step._cache_size() == 1
+    default = np.asarray(env.reset_batch(keys, AUTO).speed_cmd)  # the config's 3-8 m/s
+    assert 3.0 <= default.min() and default.max() <= 8.0 and default.max() > 6.0
+
+
 def test_bad_config_names_field_and_value():
     with pytest.raises(ValueError, match="replan_dt=0.105"):
         env.EnvConfig(replan_dt=0.105)

@@ -206,7 +206,13 @@ def test_evaluate_reports_progress_skips_figures_and_writes_flights(tmp_path, mo
     # Progress: which closed loop compiles and how long it took, as plain lines (stderr is no terminal).
     assert "evaluate: compiling yopo grid (5 steps, recorded) (traced in" in err
     assert "evaluate: compiled yopo grid (5 steps, recorded) in " in err
-    assert "evaluate: compiled yopo@realistic grid (5 steps) in " in err and "(2/2)" in err  # one pool
+    # The ideal loop compiles beside the latency's replan and before its timing; the realistic one
+    # (late by that latency) after it.
+    assert "evaluate: compiled yopo@realistic grid (5 steps) in " in err and "(0 of its batch left)" in err
+    lines = err.splitlines()
+    at = {k: next(i for i, ln in enumerate(lines) if k in ln)
+          for k in ("compiled yopo grid", "yopo: planning latency", "compiling yopo@realistic")}  # fmt: skip
+    assert at["compiled yopo grid"] < at["yopo: planning latency"] < at["compiling yopo@realistic"]
     assert "\r" not in err
     assert "figures skipped: matplotlib is not installed" in err.splitlines()[0]
     assert not [f for f in os.listdir(tmp_path / "eval") if f.endswith(".png")]

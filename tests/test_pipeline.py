@@ -124,11 +124,12 @@ def test_the_sensing_limited_teacher_labels_every_level_and_round_and_is_flown(t
     )
     assert "expert_fov" not in plain["evaluate"].cfg.planners
     # Rounds from the second on fly their own commanded speeds (biased high), the base data and the
-    # first round the env's 3-8 m/s.
-    assert [plain[n].cfg.env.speed_range for n in ("generate", "dagger1", "dagger2")] == [
-        (3.0, 8.0), (3.0, 8.0), (5.0, 9.0)]  # fmt: skip
+    # first round the env's 3-8 m/s; the rounds' env configs (compiled into their program) are one.
+    assert plain["generate"].cfg.env.speed_range == (3.0, 8.0)
+    assert [plain[n].cfg.speed_range for n in ("dagger1", "dagger2")] == [None, (5.0, 9.0)]
+    assert plain["dagger1"].cfg.env == plain["dagger2"].cfg.env
     slow = _stages(dataclasses.replace(cfg, dagger_speed_range=(3.0, 4.0), dagger_speed_from=1))
-    assert [slow[n].cfg.env.speed_range for n in ("dagger1", "dagger2")] == [(3.0, 4.0)] * 2
+    assert [slow[n].cfg.speed_range for n in ("dagger1", "dagger2")] == [(3.0, 4.0)] * 2
     with pytest.raises(ValueError, match="speed_range"):
         _stages(dataclasses.replace(cfg, dagger_speed_range=(6.0, 4.0)))
     assert "flowpilot_ranked" not in plain["evaluate"].cfg.planners
@@ -156,7 +157,7 @@ def test_a_validation_tie_goes_to_the_lower_action_loss(tmp_path, monkeypatch):
         with open(os.path.join(run, "summary.json"), "w") as f:
             json.dump({} if loss is None else {"val_loss_action": loss}, f)
     rates = {runs[0]: 0.0, runs[1]: 0.0, runs[2]: 0.0}
-    monkeypatch.setattr(evaluate, "success_of_runs", lambda c, cfg, mode: dict(rates))
+    monkeypatch.setattr(evaluate, "success_by_mode", lambda c, cfg, modes: {m: dict(rates) for m in modes})
     joint = evaluate.EvalConfig(planners=("flowpilot",))  # the choice without the sampler
     assert pipeline._chooser(runs)(joint)["chosen"] == runs[0]  # tie: the lowest loss, not the latest
     rates[runs[2]] = 0.1
@@ -168,7 +169,9 @@ def test_a_validation_tie_goes_to_the_lower_action_loss(tmp_path, monkeypatch):
     both = evaluate.EvalConfig(planners=("flowpilot", "depth_frozen"))
     frozen = {runs[0]: 0.3, runs[1]: 0.0, runs[2]: 0.1}
     by_mode = {"full": rates, "frozen": frozen}
-    monkeypatch.setattr(evaluate, "success_of_runs", lambda c, cfg, mode: dict(by_mode[mode]))
+    monkeypatch.setattr(
+        evaluate, "success_by_mode", lambda c, cfg, modes: {m: dict(by_mode[m]) for m in modes}
+    )
     out = pipeline._chooser(runs)(both)
     assert (out["chosen"], out["sample_mode"]) == (runs[0], "frozen") and out["val_success"] == rates
     frozen[runs[0]] = 0.0  # runs[2] ties with itself across samplers

@@ -280,7 +280,7 @@ def test_dagger_round_writes_shards_training_reads_and_resumes(runs, tmp_path):
 
 
 @pytest.mark.slow
-def test_success_of_runs_flies_each_run_through_one_compiled_loop(runs, monkeypatch):
+def test_success_by_mode_flies_each_run_through_one_compiled_loop_per_mode(runs, monkeypatch):
     from train import evaluate
 
     root = runs[0]
@@ -300,10 +300,12 @@ def test_success_of_runs_flies_each_run_through_one_compiled_loop(runs, monkeypa
         import shutil
 
         shutil.copytree(root / "p2", twin, ignore=shutil.ignore_patterns(".lock"))
-    rates = evaluate.success_of_runs([p2, str(twin)], cfg)
-    assert set(rates) == {p2, str(twin)} and rates[p2] == rates[str(twin)]  # same weights, same scenes
+    by_mode = evaluate.success_by_mode([p2, str(twin)], cfg, ("full", "frozen"))
+    for rates in by_mode.values():
+        assert set(rates) == {p2, str(twin)} and rates[p2] == rates[str(twin)]  # same weights, same scenes
     (fly,) = flyers
-    assert len(fly._fns) == 1  # one compile served both runs
+    assert len(fly._fns) == 2 and not fly._pending  # one compile per sampler served both runs
+    assert by_mode["full"] == evaluate.success_of_runs([p2, str(twin)], cfg)  # the one-mode form
 
 
 def test_plan_error_from_another_rows_depth_changes_with_the_image_only(runs):

@@ -56,6 +56,10 @@ class DaggerConfig:
     # into the data cache, scale with cores: every labelled sample carries 9 frames of its own.
     write_procs: int = 1
     env: envlib.EnvConfig = envlib.EnvConfig(auto_reset=True)
+    # m/s, the commanded speeds this round's episodes fly (uniform per episode); None: env.speed_range.
+    # State data, not the env's static config, so rounds of different ranges run one compiled chunk
+    # program (JAX's persistent cache serves the later rounds).
+    speed_range: tuple[float, float] | None = None
     expert: expertlib.ExpertConfig = expertlib.ExpertConfig()
 
     def __post_init__(self):
@@ -74,6 +78,9 @@ class DaggerConfig:
             raise ValueError(f"DaggerConfig.beta={self.beta!r} must be in [0, 1]")
         if self.sample_mode not in flow.SAMPLE_MODES:
             raise ValueError(f"DaggerConfig.sample_mode={self.sample_mode!r}: one of {flow.SAMPLE_MODES}")
+        lo, hi = self.speed_range or self.env.speed_range
+        if not 0 < lo <= hi:
+            raise ValueError(f"DaggerConfig.speed_range={self.speed_range!r} must satisfy 0 < lo <= hi")
         if not self.env.auto_reset:
             raise ValueError("DaggerConfig.env.auto_reset must be True: finished episodes restart")
 
@@ -157,7 +164,7 @@ def _segment(cfg, segment, pid, mesh, planner, consts, fns, chunks, meta, step_n
     """Fly and write one segment (its labelled states), adding its counts to `total`."""
     key = scenes.stream_key(cfg.seed, "train", cfg.round, pid, segment)
     k_reset, k_run = jax.random.split(key)
-    state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env)
+    state = envlib.reset_batch(jax.random.split(k_reset, cfg.worlds), cfg.env, cfg.speed_range)
     state = jax.device_put(state, NamedSharding(mesh, P("data")))
     memory = planner.init(state)
     add, close, abort = _open_sink(cfg, segment, pid, meta, step_ns, procs)

@@ -357,14 +357,21 @@ class Flyer:
 
     `compile_all` lowers every job (tracing holds the GIL) and then compiles them on a thread pool:
     XLA's compiler runs outside the GIL, so on a many-core host the planners compile side by side.
-    ``compile_s[name]`` is each planner's compile time (summed over its jobs); ``compile_wall_s`` the
-    pool's wall time. Each compile's start and end go to `progress`."""
+    With ``wait=False`` the compiles go on in the background and a call waits for its own loop only,
+    so the host compiles some loops while the device flies others. ``compile_s[name]`` is each
+    planner's compile time (summed over its jobs); ``compile_wall_s`` the pools' wall time (each
+    batch's submission to its last compile). Each compile's start and end go to `progress`."""
 
     def __init__(self, cfg: EvalConfig, progress: Progress | None = None):
-        self.cfg, self._fns, self.compile_s, self.compile_wall_s = cfg, {}, {}, 0.0
+        self.cfg, self._fns, self.compile_s, self._walls = cfg, {}, {}, []
+        self._pending = {}  # sig -> (label, future, batch index)
         self.progress = Progress() if progress is None else progress
         # The closed loops' replan keys: the same for every planner.
         self.key = scenes.stream_key(cfg.seed, cfg.scene_set, _REPLAN_STREAM)
+
+    @property
+    def compile_wall_s(self) -> float:
+        return float(sum(end - start for start, end in self._walls))
 
     def _sig(self, name, state, record):
         steps = int(round(state.cfg.max_time / state.cfg.replan_dt))  # the episodes' own time limit
@@ -372,11 +379,11 @@ class Flyer:
         return (name, record, steps, tree, tuple((a.shape, a.dtype) for a in leaves)), steps
 
     def _lower(self, jobs) -> dict:
-        """sig -> (label, lowered) of the jobs not compiled yet."""
+        """sig -> (label, lowered) of the jobs not compiled or compiling yet."""
         lowered = {}
         for name, planner, state, record in jobs:
             sig, steps = self._sig(name, state, record)
-            if sig not in self._fns and sig not in lowered:
+            if sig not in self._fns and sig not in self._pending and sig not in lowered:
                 label = _job_label(name, state, steps, record)
                 self.progress.status(f"tracing {label}")
                 t0 = time.perf_counter()
@@ -385,40 +392,57 @@ class Flyer:
                 self.progress.line(f"compiling {label} (traced in {time.perf_counter() - t0:.1f} s)")
         return lowered
 
-    def compile_all(self, jobs) -> None:
-        """jobs: (name, planner, state, record) tuples; those already compiled are skipped."""
+    def compile_all(self, jobs, wait: bool = True) -> None:
+        """jobs: (name, planner, state, record) tuples; those already compiled (or compiling) are
+        skipped. wait=False returns once they are submitted."""
         lowered = self._lower(jobs)
         if not lowered:
             return
 
         def compile_one(low):
             t0 = time.perf_counter()
-            return low.compile(), time.perf_counter() - t0
+            exe = low.compile()
+            t1 = time.perf_counter()
+            return exe, t1 - t0, t1
 
+        batch = len(self._walls)
         t0 = time.perf_counter()
-        left = {sig: label for sig, (label, _) in lowered.items()}
+        self._walls.append((t0, t0))
+        pool = ThreadPoolExecutor(max(1, min(len(lowered), os.cpu_count() or 1)))
+        for sig, (label, low) in lowered.items():
+            self._pending[sig] = label, pool.submit(compile_one, low), batch
+        pool.shutdown(wait=False)  # its threads end with their compiles
+        if wait:
+            self.wait(list(lowered))
+
+    def wait(self, sigs=None) -> None:
+        """Waits for the compiles of `sigs` (None: every one pending), each reported as it ends."""
+        sigs = [s for s in (list(self._pending) if sigs is None else sigs) if s in self._pending]
+        if not sigs:
+            return
+        t0 = time.perf_counter()
 
         def waiting() -> str:
-            names = ", ".join(list(left.values()))  # list(): one step under the GIL while main pops
-            secs = time.perf_counter() - t0
-            return f"compiling, {len(left)} of {len(lowered)} left ({secs:.0f} s): {names}"
+            names = ", ".join(self._pending[s][0] for s in list(sigs) if s in self._pending)
+            return f"compiling, {len(sigs)} waited for ({time.perf_counter() - t0:.0f} s): {names}"
 
-        workers = max(1, min(len(lowered), os.cpu_count() or 1))
-        with ThreadPoolExecutor(workers) as pool, self.progress.ticker(waiting):
-            futures = {pool.submit(compile_one, low): sig for sig, (_, low) in lowered.items()}
+        futures = {self._pending[s][1]: s for s in sigs}
+        with self.progress.ticker(waiting):
             for fut in as_completed(futures):
                 sig = futures[fut]
-                self._fns[sig], secs = fut.result()
+                label, _, batch = self._pending.pop(sig)
+                self._fns[sig], secs, ended = fut.result()
                 self.compile_s[sig[0]] = self.compile_s.get(sig[0], 0.0) + secs
-                label = left.pop(sig)
-                done = len(lowered) - len(left)
-                self.progress.line(f"compiled {label} in {secs:.1f} s ({done}/{len(lowered)})")
-        self.compile_wall_s += time.perf_counter() - t0
+                start, end = self._walls[batch]
+                self._walls[batch] = start, max(end, ended)
+                left = sum(1 for s in self._pending.values() if s[2] == batch)
+                self.progress.line(f"compiled {label} in {secs:.1f} s ({left} of its batch left)")
 
     def __call__(self, name, planner, state: envlib.State, record: bool):
         sig, _ = self._sig(name, state, record)
         if sig not in self._fns:
             self.compile_all([(name, planner, state, record)])
+            self.wait([sig])
         return self._fns[sig](planner.consts, state, self.key)
 
 
@@ -448,10 +472,11 @@ def _rows(tree, sl: slice):
     return jax.tree.map(lambda a: a[sl], tree)
 
 
-def plan_latencies_ms(planners: dict, ecfg: envlib.EnvConfig, runs: int, progress=None) -> dict:
+def plan_latencies_ms(planners: dict, ecfg: envlib.EnvConfig, runs: int, progress=None, quiet=None) -> dict:
     """name -> median wall time (ms) of one jitted replan at batch 1, observation already on the device.
     The replans compile side by side in threads (each takes seconds to tens of seconds, mostly XLA's
-    single-threaded passes); the timing runs one planner at a time on a quiet device."""
+    single-threaded passes); then `quiet()` (where given: whatever else is compiling must end first)
+    and the timing, one planner at a time on a quiet host and device."""
     state = closed_loop.reset_episodes(jax.random.key(0)[None], jnp.array([5.0]), ecfg)
 
     def compile_one(planner):
@@ -462,6 +487,8 @@ def plan_latencies_ms(planners: dict, ecfg: envlib.EnvConfig, runs: int, progres
     workers = max(1, min(len(planners), os.cpu_count() or 1))
     with ThreadPoolExecutor(workers) as pool:
         compiled = dict(zip(planners, pool.map(compile_one, planners.values()), strict=True))
+    if quiet is not None:
+        quiet()
     out = {}
     for name, planner in planners.items():
         fn, memory = compiled[name]
@@ -530,19 +557,29 @@ def figures_available(cfg: EvalConfig, progress: Progress) -> EvalConfig:
 
 def success_of_runs(runs: list[str], cfg: EvalConfig, mode: str = "full") -> dict[str, float]:
     """Pooled success of each train.phase2 run, flown with sampler `mode` on cfg's grid (choose
-    ``scene_set="val"`` for choosing among them): one compiled closed loop serves every run of the
-    same model, the weights being its arguments."""
+    ``scene_set="val"`` for choosing among them): `success_by_mode` for one mode."""
+    return success_by_mode(runs, cfg, (mode,))[mode]
+
+
+def success_by_mode(runs: list[str], cfg: EvalConfig, modes=("full",)) -> dict[str, dict[str, float]]:
+    """{mode: {run: pooled success}} of each train.phase2 run under each sampler mode on cfg's grid:
+    one compiled closed loop per mode serves every run of the same model (the weights are its
+    arguments), and the modes' loops compile side by side."""
     from train.policy import Policy
 
     progress = Progress()
     fly = Flyer(cfg, progress)
     state, speeds = grid_states(cfg)
+    planners = {(m, run): Policy(run, mode=m, distill_run=cfg.distill_run, **sampler_of(cfg)).planner()
+                for m in modes for run in runs}  # fmt: skip
+    fly.compile_all([(f"flowpilot@{m}", planners[m, runs[0]], state, False) for m in modes])
     out = {}
-    for run in runs:
-        pol = Policy(run, mode=mode, distill_run=cfg.distill_run, **sampler_of(cfg))
-        final, _ = fly(f"flowpilot@{mode}", pol.planner(), state, False)
-        out[run] = float(np.mean(closed_loop.episode_metrics(final, speeds)["success"]))
-        progress.line(f"{run} ({mode}): success {out[run]:.3f} over {len(speeds)} {cfg.scene_set} episodes")
+    for m in modes:
+        for run in runs:
+            final, _ = fly(f"flowpilot@{m}", planners[m, run], state, False)
+            rate = float(np.mean(closed_loop.episode_metrics(final, speeds)["success"]))
+            out.setdefault(m, {})[run] = rate
+            progress.line(f"{run} ({m}): success {rate:.3f} over {len(speeds)} {cfg.scene_set} episodes")
     return out
 
 
@@ -648,25 +685,29 @@ def main(cfg: EvalConfig) -> dict:
     indoor_planners = {name: planner for name, (planner, _) in planners.items()}
     if "expert" in planners and cfg.indoor_guided_expert:
         indoor_planners["expert"] = closed_loop.expert_planner(expertlib.ExpertConfig(guide=True))
-    # Latencies first: the realistic profile applies each planner's plan that late.
-    ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
-    progress.status(f"planning latencies ({cfg.latency_runs} runs each, compiling first)")
-    t0 = time.perf_counter()
-    by_name = {name: planner for name, (planner, _) in planners.items()}
-    results["latency_ms"] = plan_latencies_ms(by_name, ecfg, cfg.latency_runs, progress)
-    results["latency_wall_s"] = time.perf_counter() - t0
     jobs = []
     for name, (planner, _) in planners.items():
         jobs.append((name, planner, state, flights or name == fig_planner))
         if indoor is not None:
             jobs.append((name, indoor_planners[name], indoor, flights))
+    # The loops on ideal sensing compile while the latencies' replans do; the realistic profile
+    # applies each planner's plan as late as its latency, so its loops compile after the timing,
+    # in the background of the ideal flights.
+    fly.compile_all(jobs, wait=False)
+    ecfg = envlib.EnvConfig(max_time=cfg.max_time_s)
+    progress.status(f"planning latencies ({cfg.latency_runs} runs each, compiling first)")
+    t0 = time.perf_counter()
+    by_name = {name: planner for name, (planner, _) in planners.items()}
+    results["latency_ms"] = plan_latencies_ms(by_name, ecfg, cfg.latency_runs, progress, quiet=fly.wait)
+    results["latency_wall_s"] = time.perf_counter() - t0  # the ideal loops' compiles included
     real_jobs, real_info = [], {}
     if "realistic" in cfg.sensing:
         real_jobs, real_info = realistic_jobs(cfg, planners, state, results["latency_ms"])
-    fly.compile_all(jobs + real_jobs)
+        fly.compile_all(real_jobs, wait=False)
     results["compile_wall_s"] = fly.compile_wall_s
-    progress.line(f"{len(jobs) + len(real_jobs)} closed loops compiled in {fly.compile_wall_s:.1f} s "
-                  f"(summed {sum(fly.compile_s.values()):.1f} s)")  # fmt: skip
+    real = f"; {len(real_jobs)} on realistic sensing compiling" if real_jobs else ""
+    progress.line(f"{len(jobs)} closed loops compiled beside the latencies' replans in "
+                  f"{fly.compile_wall_s:.1f} s{real}")  # fmt: skip
     for name, (planner, _) in planners.items():
         t0 = time.perf_counter()
         progress.status(f"{name}: flying {len(speeds)} episodes")
@@ -690,6 +731,8 @@ def main(cfg: EvalConfig) -> dict:
         common.write_json_atomic(results_path, results)  # partial results survive an interruption
     if "realistic" in cfg.sensing:
         results["realistic"] = fly_realistic(cfg, fly, real_jobs, real_info, speeds, progress)
+        results["compile_wall_s"] = fly.compile_wall_s
+        results["compile_s"] = dict(fly.compile_s)
         common.write_json_atomic(results_path, results)
     if indoor is not None:
         for name, planner in indoor_planners.items():

@@ -298,9 +298,11 @@ PRESETS = {
         collect_minutes=2.3,
         encode_minutes=0.8,
         # The choice and the grid (whose frozen choice also flies the joint sampler): 8.25 minutes
-        # measured with 110 s of figures, whose future-depth strip replays the grid's flight (half
-        # the strip's time of a closed loop of its own, on a CPU).
-        eval_minutes=7.5,
+        # measured (121 s and 374 s) when the choice compiled its samplers' loops one after the
+        # other, the grid's loops waited for the latencies' compiles and the figures (110 s) flew a
+        # closed loop of their own; each of those now runs side by side or replays the grid's flight
+        # (on a CPU: the strip 43 s against 88 s), expected to save about 1.7 minutes.
+        eval_minutes=6.5,
         train_overhead_s=30.0,  # measured: 30, 29, 34 and 71 s (VAE, distill, Phase 1, 2), rounds 8-9
         model="small",
         vae_model="small",
@@ -491,8 +493,7 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
             write_procs=max(1, min(cfg.write_procs, cfg.dagger_worlds)),
         )  # fmt: skip
         if r >= cfg.dagger_speed_from:
-            speeds = tuple(cfg.dagger_speed_range)
-            collect = dataclasses.replace(collect, env=dataclasses.replace(collect.env, speed_range=speeds))
+            collect = dataclasses.replace(collect, speed_range=tuple(cfg.dagger_speed_range))
         agg_data = dataclasses.replace(agg_data, sim=(*agg_data.sim, collect.out_dir))
         train_r = _train_cfg(p2_base, cfg, path(f"phase2_agg{r}"), cfg.dagger_train, agg_data,
                              vae_run=path("vae"), init_from=policy_run)  # fmt: skip
@@ -646,7 +647,7 @@ SAMPLER_TIE_ORDER = {"full": 0, "frozen": 1}
 
 def _chooser(candidates: list[str]) -> Callable:
     """The `choose` stage: validation success of each candidate run under each sampler its config's
-    planners name (train.evaluate.success_of_runs; "flowpilot" full, "depth_frozen" frozen); returns
+    planners name (train.evaluate.success_by_mode; "flowpilot" full, "depth_frozen" frozen); returns
     {"chosen": the best run, "sample_mode": its better sampler, "val_success": {run: rate} (full),
     "val_success_by_mode": {mode: {run: rate}}, "val_loss_action": {run: loss}}. A tie in success goes
     to the lower validation action loss (summary.json), then to the later run (a round trained a few
@@ -657,7 +658,7 @@ def _chooser(candidates: list[str]) -> Callable:
         from train import evaluate
 
         modes = [CHOICE_MODES[p] for p in val_cfg.planners if p in CHOICE_MODES]
-        by_mode = {m: evaluate.success_of_runs(candidates, val_cfg, mode=m) for m in modes}
+        by_mode = evaluate.success_by_mode(candidates, val_cfg, tuple(modes))
         losses = {c: val_loss_action(c) for c in candidates}
         pairs = [(i, j) for j in range(len(modes)) for i in range(len(candidates))]
 
