@@ -298,6 +298,13 @@ def test_the_gpu_small_preset_reserves_each_training_stages_overhead(tmp_path):
     )
     more = 6 * cfg.train_overhead_s * cfg.vae.minutes / weights
     assert 60 * (vae0.cfg.loop.max_minutes - vae.cfg.loop.max_minutes) == pytest.approx(more, abs=0.5)
+    # A round's steps only bound it: at the H100's measured 330 steps/s its time cap ends it first.
+    before = {
+        s.name: {"status": "ok", "wall_s": 0.0}
+        for s in stages[: [s.name for s in stages].index("phase2_agg2")]
+    }
+    agg = pipeline.at_start(st["phase2_agg2"], stages, before, {}, spend)
+    assert agg.cfg.loop.steps / (60 * agg.cfg.loop.max_minutes) > 330
 
 
 def test_action_only_gets_the_full_models_steps_and_minutes(tmp_path, monkeypatch):

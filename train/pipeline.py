@@ -289,21 +289,19 @@ PRESETS = {
     # results/dagger_ab_cpu.json), no indoor or generalisation forests.
     "gpu_small": PipelineConfig(
         root="runs/gpu_small",
-        # 24 leaves the training stages about 5 minutes inside the 25-minute target; success rises with
+        # 24 leaves the training stages about 7 minutes inside the 25-minute target; success rises with
         # them (results/flight.json, success_vs_training_minutes).
         minutes=24.0,
         recovery_fraction=0.5,
         # The walls of these stages as measured on an H100 (results/flight.json, stages_wall_s),
-        # compilation included: the training stages get what the budget leaves after them.
-        collect_minutes=2.3,
+        # compilation included: the training stages get what the budget leaves after them. A round's
+        # collection: 138 s for the first (its chunk program compiles, 51 s), 92 s for the second
+        # (the same program, from JAX's persistent cache).
+        collect_minutes=1.9,
         encode_minutes=0.8,
-        # The choice and the grid (whose frozen choice also flies the joint sampler): 8.25 minutes
-        # measured (121 s and 374 s) when the choice compiled its samplers' loops one after the
-        # other, the grid's loops waited for the latencies' compiles and the figures (110 s) flew a
-        # closed loop of their own; each of those now runs side by side or replays the grid's flight
-        # (on a CPU: the strip 43 s against 88 s), expected to save about 1.7 minutes.
-        eval_minutes=6.5,
-        train_overhead_s=30.0,  # measured: 30, 29, 34 and 71 s (VAE, distill, Phase 1, 2), rounds 8-9
+        # The choice and the grid (whose frozen choice also flies the joint sampler): 101 s and 244 s.
+        eval_minutes=6.0,
+        train_overhead_s=30.0,  # measured past the cap: 28, 27, 28 and 67 s (VAE, distill, Phase 1, 2)
         model="small",
         vae_model="small",
         encoder="small",
@@ -314,7 +312,9 @@ PRESETS = {
         # The rounds, not Phase 2, make this planner (results/flight.json, validation: each round's
         # checkpoint flies far better than Phase 2's), so they weigh more than it.
         phase2=TrainBox(steps=16000, batch_size=64, minutes=2.0, timeout_s=900),
-        dagger_train=TrainBox(steps=4000, batch_size=64, minutes=2.5, timeout_s=600),
+        # Steps only bound a round (the budget's time cap ends it): at 4000 (x4 headroom) both rounds
+        # stopped at 16,000 steps in 48 s of their 0.94- and 2.09-minute caps (330 steps/s).
+        dagger_train=TrainBox(steps=16000, batch_size=64, minutes=2.5, timeout_s=600),
         bc_ablation=False,
         # 300 validation episodes per run and sampler: 120 were too few to separate samplers that the
         # test grid separated; flying more costs seconds.
