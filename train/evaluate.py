@@ -567,6 +567,8 @@ def success_by_mode(runs: list[str], cfg: EvalConfig, modes=("full",)) -> dict[s
     arguments), and the modes' loops compile side by side."""
     from train.policy import Policy
 
+    if not runs:
+        return {m: {} for m in modes}
     progress = Progress()
     fly = Flyer(cfg, progress)
     state, speeds = grid_states(cfg)
