@@ -31,6 +31,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -79,7 +80,7 @@ class StereoConfig:
     # flat wall, several % at 4 m); a parabola on the SSD of the images, refine_window px square,
     # around SGBM's integer disparity is close to unbiased. 0 turns the refinement off.
     refine_window: int = 9
-    threads: int = 2
+    threads: int = 0  # frames matched (sgbm) or converted (jax) at once; 0: every host core
     # "sgbm": OpenCV on the host's cores (`threads`); "jax": envs.stereo_sgm, the same kind of matcher
     # (pre-filtered SAD, 4-path SGM, uniqueness, left-right check, the SSD re-fit) jitted over
     # `jax_batch` frames at a time on the default device; "auto": jax on a GPU, sgbm elsewhere.
@@ -100,7 +101,6 @@ class StereoConfig:
             "width",
             "height",
             "supersample",
-            "threads",
             "uniqueness_ratio",
             "speckle_range",
             "pre_filter_cap",
@@ -109,6 +109,8 @@ class StereoConfig:
                 raise ValueError(f"StereoConfig.{name}={getattr(self, name)!r} must be >= 1")
         if self.matcher not in ("sgbm", "jax", "auto"):
             raise ValueError(f"StereoConfig.matcher={self.matcher!r} must be 'sgbm', 'jax' or 'auto'")
+        if self.threads < 0:
+            raise ValueError(f"StereoConfig.threads={self.threads!r} must be >= 0 (0: every host core)")
         if self.jax_batch < 1:
             raise ValueError(f"StereoConfig.jax_batch={self.jax_batch!r} must be >= 1")
         if not 0 < self.hfov_deg < 180:
@@ -410,7 +412,7 @@ def stereo_from_ir_batch(left_BxHxW, right_BxHxW, cfg: StereoConfig) -> np.ndarr
     """`stereo_from_ir` over frames (B, h, w): matched by cfg's matcher, converted and resized in a
     thread pool."""
     left, right = to_u8(left_BxHxW), to_u8(right_BxHxW)
-    with concurrent.futures.ThreadPoolExecutor(cfg.threads) as pool:
+    with concurrent.futures.ThreadPoolExecutor(cfg.threads or os.cpu_count() or 1) as pool:
         if uses_jax_matcher(cfg):
             disp = match_batch_jax(left, right, cfg)
             return np.stack(list(pool.map(lambda d: depth_from_disparity(d, cfg), disp)))

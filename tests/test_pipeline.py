@@ -326,7 +326,7 @@ def test_level_one_data_join_every_training_stage(tmp_path):
     l1 = st["generate_l1"].cfg
     assert list(st)[:4] == ["generate", "generate_l1", "frames", "vae"]
     assert (l1.level, l1.stereo, l1.segments) == (1, True, 2)
-    assert l1.out_dir == str(tmp_path / "data_l1") and l1.d455.threads >= 1
+    assert l1.out_dir == str(tmp_path / "data_l1") and l1.d455.threads == 0  # every host core matches
     for name in ("vae", "distill", "phase1", "phase2", "phase2_agg1", "phase2_bc"):
         assert st[name].cfg.data.photoreal == (l1.out_dir,), name
     assert "generate_l1" not in _stages(dataclasses.replace(QUICK, root=str(tmp_path)))

@@ -151,6 +151,7 @@ def test_statistics_on_a_known_error_field():
         ({"dot_fill": 1.5}, "dot_fill"),
         ({"read_noise": -0.1}, "read_noise"),
         ({"supersample": 0}, "supersample"),
+        ({"threads": -1}, "threads"),
     ],
 )
 def test_config_errors_name_the_field(kwargs, field):

@@ -465,7 +465,6 @@ def plan(cfg: PipelineConfig) -> list[Stage]:
     gen_l1 = None if not cfg.level1_segments else dataclasses.replace(
         gen, out_dir=path("data_l1"), level=1, stereo=True, worlds=cfg.level1_worlds,
         segments=cfg.level1_segments, chunk_steps=10, env=_scene_env(gen.env, cfg.level1_scene),
-        d455=dataclasses.replace(gen.d455, threads=os.cpu_count() or 1),  # matching on every core
     )  # fmt: skip
     # Its own seed: the rich worlds' keys (and world ids) are not the base data's.
     gen_rich = None if not cfg.rich_segments else dataclasses.replace(
