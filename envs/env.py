@@ -175,6 +175,9 @@ def _with_obs(state: State) -> State:
     return dataclasses.replace(state, obs=obs)
 
 
+# Jitted (one program per config and shapes, and the persistent compilation cache's to share): run
+# op by op, a reset of 2 worlds took 20 s on 2 CPU cores, against 5 s to compile it whole.
+@functools.partial(jax.jit, static_argnames="cfg")
 def reset(key, cfg: EnvConfig, episode=0, world: forest.World | None = None, speed_range=None) -> State:
     """A new world (or the given one) and a hovering vehicle at its start, heading to the goal, at a
     commanded speed drawn from `speed_range` ((lo, hi) m/s; None: cfg.speed_range)."""
