@@ -72,7 +72,7 @@ def sample_step(policy: closed_loop.Planner, ecfg: expertlib.ExpertConfig, beta,
         memory, ctrl_pol = policy.plan(memory, state, k_pol)
         use_exp = jax.random.uniform(k_mix, state.speed_cmd.shape) < beta
         ctrl = jnp.where(use_exp[:, None, None], ctrl_exp, ctrl_pol)
-        state = jax.vmap(envlib.step)(state, ctrl)
+        state = envlib.step_batch(state, ctrl)
         tally = jax.tree.map(lambda a, t: a + t.astype(jnp.int32), tally, _tally(state, use_exp))
         return (memory, state, rec, tally), None
 

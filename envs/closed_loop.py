@@ -121,7 +121,7 @@ def run(planner: Planner, state_B: envlib.State, key, max_steps: int, record: bo
 
     def advance(memory, state, k):
         memory, ctrl = planner.plan(memory, state, k)
-        return memory, jax.vmap(envlib.step)(state, ctrl), ctrl
+        return memory, envlib.step_batch(state, ctrl), ctrl
 
     memory0 = planner.init(state_B)
     trace0 = None

@@ -323,4 +323,7 @@ def reset_batch(keys_B, cfg: EnvConfig, speed_range=None) -> State:
 
 @jax.jit
 def step_batch(state_B: State, ctrl_Bx8x3) -> State:
+    """`step` over worlds. Closed loops and data chunks call this inside their own programs: being a
+    jit, it is traced once per config and batch shape (about 4 s on 2 CPU cores) instead of in every
+    program, and XLA inlines it, so the compiled program is the same."""
     return jax.vmap(step)(state_B, ctrl_Bx8x3)

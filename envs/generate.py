@@ -187,7 +187,7 @@ def expert_step(state: envlib.State, key, ecfg: expertlib.ExpertConfig, d455=Non
         active = perturblib.active_B(sched, step, pcfg)
         executed = perturblib.apply(ctrl_ego, perturblib.offsets_Bx3(sched, step, pcfg), active)
         rec["perturbed"] = active
-    new = jax.vmap(envlib.step)(state, executed)
+    new = envlib.step_batch(state, executed)
     rec.update(done=new.status.done, success=new.status.success, collision=new.status.collision)
     return new, rec
 

@@ -52,7 +52,7 @@ def gaps(state_B: envlib.State, key, ecfg: expertlib.ExpertConfig, max_steps: in
         a, _ = closed_loop.expert_plan_batch(state, k, full)
         b, _ = closed_loop.expert_plan_batch(state, k, limited)
         gap = jnp.max(jnp.linalg.norm(bz.position(a, t) - bz.position(b, t), axis=-1), axis=-1)
-        return jax.vmap(envlib.step)(state, a), (gap, ~state.status.done)
+        return envlib.step_batch(state, a), (gap, ~state.status.done)
 
     _, (gap, live) = jax.lax.scan(step, state_B, jax.random.split(key, max_steps))
     return gap, live

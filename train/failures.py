@@ -77,7 +77,7 @@ def fly_with_shadow(planner: closed_loop.Planner, state_B: envlib.State, key, ma
         memory, ctrl = planner.plan(memory, state, k)
         shadow, _ = closed_loop.expert_plan_batch(state, jax.random.fold_in(k, 1), ecfg)
         to_world = jax.vmap(sv.ego_to_world_points)
-        new = jax.vmap(envlib.step)(state, ctrl)
+        new = envlib.step_batch(state, ctrl)
         row = {
             "pos": qs.pos_x3, "quat": qs.quat_x4, "live": ~state.status.done,
             "plan_w": to_world(ctrl, qs.pos_x3, yaw), "expert_w": to_world(shadow, qs.pos_x3, yaw),

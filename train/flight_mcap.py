@@ -299,7 +299,7 @@ def replay(state0_B: envlib.State, ctrl_SxBx8x3) -> dict:
         # The same ego-to-world map as envs.env.step applies to the plan it executes.
         world_ctrl = sv.ego_to_world_points(ctrl, row["pos"], sv.yaw_of_quat(row["quat"]))
         row["plan"] = bz.position(world_ctrl, t_K, cfg.horizon_s)
-        return jax.vmap(envlib.step)(state, ctrl), row
+        return envlib.step_batch(state, ctrl), row
 
     last, rows = jax.lax.scan(body, state0_B, ctrl_SxBx8x3)
     end = _at_replan(last)
