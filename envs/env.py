@@ -175,8 +175,9 @@ def _with_obs(state: State) -> State:
     return dataclasses.replace(state, obs=obs)
 
 
-# Jitted (one program per config and shapes, and the persistent compilation cache's to share): run
-# op by op, a reset of 2 worlds took 20 s on 2 CPU cores, against 5 s to compile it whole.
+# Jitted: one program per config and shapes, which the persistent compilation cache can share; run op
+# by op, a reset dispatches and compiles each of its hundreds of operations on its own, several times
+# slower.
 @functools.partial(jax.jit, static_argnames="cfg")
 def reset(key, cfg: EnvConfig, episode=0, world: forest.World | None = None, speed_range=None) -> State:
     """A new world (or the given one) and a hovering vehicle at its start, heading to the goal, at a
@@ -324,6 +325,6 @@ def reset_batch(keys_B, cfg: EnvConfig, speed_range=None) -> State:
 @jax.jit
 def step_batch(state_B: State, ctrl_Bx8x3) -> State:
     """`step` over worlds. Closed loops and data chunks call this inside their own programs: being a
-    jit, it is traced once per config and batch shape (about 4 s on 2 CPU cores) instead of in every
-    program, and XLA inlines it, so the compiled program is the same."""
+    jit, it is traced once per config and batch shape instead of in every program, and XLA inlines it,
+    so the compiled program is the same."""
     return jax.vmap(step)(state_B, ctrl_Bx8x3)

@@ -392,11 +392,10 @@ def replay_first(state0_B: envlib.State, ctrl_Sx8x3, n: int) -> list:
     """The batch's first episode flown again with the plans it flew (ego frame, a trace's ctrl_ego)
     -> its states at replans 0..n-1, each a batch of one."""
     state = jax.tree.map(lambda a: a[:1], state0_B)
-    step = jax.jit(jax.vmap(envlib.step))
     out = []
     for i in range(n):
         out.append(state)
-        state = step(state, jnp.asarray(ctrl_Sx8x3[i])[None])
+        state = envlib.step_batch(state, jnp.asarray(ctrl_Sx8x3[i])[None])
     return out
 
 
@@ -412,7 +411,7 @@ def future_depth_strip(policy, cfg, plt, at_step: int = 6, state0=None, ctrl_Sx8
         state = closed_loop.reset_episodes(jax.random.key(cfg.seed)[None], jnp.array([cfg.speeds[0]]), ecfg)
         planner = policy.planner()
         plan_step = jax.jit(
-            lambda c, s, k: jax.vmap(envlib.step)(s, closed_loop.bind(planner, c).plan((), s, k)[1])
+            lambda c, s, k: envlib.step_batch(s, closed_loop.bind(planner, c).plan((), s, k)[1])
         )
         states = []
         for i in range(n):
